@@ -1,0 +1,60 @@
+"""C code generation and compilation of CasADi functions, cached on disk by a hash of the code.
+
+The generated source depends only on the problem's structure (model expressions, step, number of
+steps and segments); parameter values and node times are inputs.  So a second run of the same
+problem, or of the same model with other parameter values, loads the shared object without
+compiling again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+
+CFLAGS = ("-O2", "-fPIC", "-shared")
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("CASBVP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "casbvp")
+    return Path(root) / "jit"
+
+
+def compile_functions(functions: list[ca.Function], stem: str) -> tuple[list[ca.Function], dict]:
+    """Compiled equivalents of ``functions`` and a report {compiled, cached, seconds, path}.
+
+    Raises ``RuntimeError`` with the compiler's message when no compiler is usable.
+    """
+    started = time.perf_counter()
+    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    for function in functions:
+        generator.add(function)
+    source = generator.dump()
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set CC or install gcc)")
+    key = hashlib.sha256("\n".join([ca.__version__, compiler, *CFLAGS, source]).encode()).hexdigest()[:24]
+    directory = cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    library = directory / f"{stem}_{key}.so"
+    cached = library.exists()
+    if not cached:
+        with tempfile.TemporaryDirectory(dir=directory) as work:
+            c_file = Path(work) / f"{stem}.c"
+            c_file.write_text(source)
+            built = Path(work) / f"{stem}.so"
+            result = subprocess.run([compiler, *CFLAGS, str(c_file), "-o", str(built), "-lm"],
+                                    capture_output=True, text=True)
+            if result.returncode != 0:
+                raise RuntimeError(f"C compilation failed: {result.stderr.strip().splitlines()[-1:]}")
+            # Rename is atomic: a concurrent run sees either no library or a complete one.
+            os.replace(built, library)
+    compiled = [ca.external(function.name(), str(library)) for function in functions]
+    report = {"compiled": not cached, "cached": cached, "seconds": time.perf_counter() - started, "path": str(library)}
+    return compiled, report

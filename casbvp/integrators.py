@@ -1,0 +1,307 @@
+"""Per-segment flow maps ``y(t_i) -> y(t_{i+1})`` with exact sensitivities.
+
+Every flow map works on uniform segments of length ``H`` and evaluates all segments at once
+(CasADi ``map``).  It offers
+
+* ``propagate(Y0, q)``: end states of every segment (no sensitivities);
+* ``sensitivities(Y0, q)``: end states and ``S_i = d y_{i+1} / d (y_i, p_unknown)``;
+* ``dense(Y_nodes, q, t)``: states at arbitrary times, re-integrated from the node that precedes
+  each time with the same integrator (never interpolated between nodes).
+
+``q`` is the vector of all parameter values followed by the input values.
+
+The fixed-step RK4 map is one RK4 step repeated with ``mapaccum`` (a loop, not an unrolled
+expression), with the sensitivity carried along as forward directional derivatives of the step.
+CVODES and collocation use CasADi's integrators and their own sensitivity machinery.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import casadi as ca
+import numpy as np
+
+from .errors import InputError
+
+INTEGRATORS = ("rk4", "cvodes", "collocation")
+
+
+def _selection(n_q: int, index) -> ca.DM:
+    selection = np.zeros((n_q, len(index)))
+    for column, row in enumerate(index):
+        selection[row, column] = 1.0
+    return ca.DM(selection)
+
+
+def _renamed(function: ca.Function, name: str) -> ca.Function:
+    # A stable, descriptive name: it becomes the C symbol when the function is compiled.
+    inputs = function.mx_in()
+    return ca.Function(name, inputs, function.call(inputs))
+
+
+class FlowMap:
+    """Common part of the flow maps (see the module docstring)."""
+
+    name = "?"
+
+    def __init__(self, model, t_nodes, sens_index=()):
+        self.model = model
+        self.t_nodes = np.asarray(t_nodes, dtype=float)
+        self.n_segments = len(self.t_nodes) - 1
+        self.H = float(self.t_nodes[1] - self.t_nodes[0])
+        self.n = model.n_states
+        self.sens_index = tuple(sens_index)
+        self.n_sens = self.n + len(self.sens_index)
+        self.n_q = len(model.param_names) + len(model.inputs)
+        self.build_seconds = 0.0
+        self.compile_report = None
+        self.n_flow_evaluations = 0
+        self.n_sensitivity_evaluations = 0
+        self._q = ca.SX.sym("q", self.n_q)
+
+    def _rhs(self, t, y, q):
+        n_p = len(self.model.param_names)
+        return self.model.rhs_function(t, y, q[:n_p], q[n_p:])
+
+    # -- evaluation ---------------------------------------------------------------------------
+    def propagate(self, Y0: np.ndarray, q: np.ndarray) -> np.ndarray:
+        self.n_flow_evaluations += 1
+        return np.array(self._flow_map(Y0, self.t_nodes[None, :-1], q))
+
+    def propagate_one(self, y0: np.ndarray, segment: int, q: np.ndarray) -> np.ndarray:
+        """End state of one segment (used to march an IVP node by node)."""
+        return np.array(self._flow_segment(y0, self.t_nodes[segment], q)).reshape(-1)
+
+    def sensitivities(self, Y0: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self.n_sensitivity_evaluations += 1
+        end, sens = self._sens_map(Y0, self.t_nodes[None, :-1], q)
+        end = np.array(end)
+        # Column i of `sens` is vec(S_i) in column-major order.
+        S = np.array(sens).reshape(self.n, self.n_sens, self.n_segments, order="F")
+        return end, S
+
+    def segment_of(self, t: np.ndarray) -> np.ndarray:
+        index = np.searchsorted(self.t_nodes, t, side="right") - 1
+        return np.clip(index, 0, self.n_segments - 1)
+
+    @property
+    def symbolic_flow_map(self) -> ca.Function:
+        """The mapped flow as a CasADi graph (differentiable), even after ``jit``."""
+        return getattr(self, "_symbolic_flow_map", self._flow_map)
+
+    def jit(self) -> None:
+        from ._jit import compile_functions
+
+        self._symbolic_flow_map = self._flow_map
+        (self._flow_map, self._sens_map), self.compile_report = compile_functions(
+            [self._flow_map, self._sens_map], f"casbvp_{self.name}"
+        )
+
+    def describe(self) -> dict:
+        return {"integrator": self.name, "segments": self.n_segments}
+
+
+class RK4Flow(FlowMap):
+    """Classical fixed-step RK4 with step ``h = H / steps_per_segment``."""
+
+    name = "rk4"
+
+    def __init__(self, model, t_nodes, steps_per_segment: int, sens_index=()):
+        super().__init__(model, t_nodes, sens_index)
+        started = time.perf_counter()
+        self.steps_per_segment = int(steps_per_segment)
+        self.h = self.H / self.steps_per_segment
+        n, q = self.n, self._q
+        y = ca.SX.sym("y", n)
+        t = ca.SX.sym("t")
+        h = ca.SX.sym("h")
+        y_next = self._rk4(y, t, q, h)
+        self._step_h = ca.Function("rk4_step_h", [y, t, h, q], [y_next])
+        y_fixed = ca.substitute(y_next, h, ca.SX(self.h))
+
+        state = ca.vertcat(y, t)
+        step = ca.Function("rk4_step", [state, q], [ca.vertcat(y_fixed, t + self.h)])
+        self._trajectory = step.mapaccum("rk4_steps", self.steps_per_segment)
+        start = ca.MX.sym("start", n + 1)
+        qm = ca.MX.sym("q", self.n_q)
+        segment = ca.Function("rk4_segment", [start, qm], [self._trajectory(start, qm)[:n, -1]])
+
+        S = ca.SX.sym("S", n, self.n_sens)
+        seed = ca.vertcat(S, ca.horzcat(ca.DM.zeros(self.n_q, n), _selection(self.n_q, self.sens_index)))
+        S_next = ca.jtimes(y_fixed, ca.vertcat(y, q), seed)
+        sens_state = ca.vertcat(y, t, ca.vec(S))
+        sens_step = ca.Function("rk4_sens_step", [sens_state, q], [ca.vertcat(y_fixed, t + self.h, ca.vec(S_next))])
+        sens_steps = sens_step.mapaccum("rk4_sens_steps", self.steps_per_segment)
+        y0 = ca.MX.sym("y0", n)
+        t0 = ca.MX.sym("t0")
+        eye = ca.DM.eye(n)
+        start_sens = ca.vertcat(y0, t0, ca.vec(ca.horzcat(eye, ca.DM.zeros(n, len(self.sens_index)))))
+        last = sens_steps(start_sens, qm)[:, -1]
+        sens_segment = ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
+        flow_segment = ca.Function("rk4_flow_segment", [y0, t0, qm], [segment(ca.vertcat(y0, t0), qm)])
+        M = self.n_segments
+        self._flow_segment = flow_segment
+        self._flow_map = _renamed(flow_segment.map(M), f"rk4_flow_{M}")
+        self._sens_map = _renamed(sens_segment.map(M), f"rk4_sens_{M}")
+        self.build_seconds = time.perf_counter() - started
+
+    def _rk4(self, y, t, q, h):
+        k1 = self._rhs(t, y, q)
+        k2 = self._rhs(t + h / 2, y + h / 2 * k1, q)
+        k3 = self._rhs(t + h / 2, y + h / 2 * k2, q)
+        k4 = self._rhs(t + h, y + h * k3, q)
+        return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        segments = self.segment_of(t)
+        out = np.empty((self.n, t.size))
+        for i in np.unique(segments):
+            mask = segments == i
+            t_i = self.t_nodes[i]
+            grid = np.array(self._trajectory(np.append(Y_nodes[:, i], t_i), q))[: self.n]
+            grid = np.hstack([Y_nodes[:, i : i + 1], grid])
+            offset = (t[mask] - t_i) / self.h
+            k = np.clip(np.floor(offset + 1e-9).astype(int), 0, self.steps_per_segment)
+            remainder = t[mask] - (t_i + k * self.h)
+            remainder[np.abs(remainder) < 1e-12 * max(1.0, self.h)] = 0.0
+            starts = grid[:, k]
+            need = remainder != 0.0
+            values = starts.copy()
+            if np.any(need):
+                step = self._step_h.map(int(need.sum()))
+                values[:, need] = np.array(step(starts[:, need], (t_i + k[need] * self.h)[None, :],
+                                                remainder[need][None, :], q))
+            out[:, mask] = values
+        return out
+
+    def describe(self) -> dict:
+        return {"integrator": "rk4", "segments": self.n_segments, "step": self.h,
+                "steps_per_segment": self.steps_per_segment}
+
+
+class _CasadiIntegratorFlow(FlowMap):
+    """CVODES or collocation through ``casadi.integrator`` on each segment."""
+
+    plugin = "?"
+
+    def __init__(self, model, t_nodes, sens_index=(), options=None):
+        super().__init__(model, t_nodes, sens_index)
+        started = time.perf_counter()
+        self.options = dict(options or {})
+        n = self.n
+        y = ca.SX.sym("y", n)
+        tau = ca.SX.sym("tau")
+        t0 = ca.SX.sym("t0")
+        dt = ca.SX.sym("dt")
+        q = self._q
+        # Local time tau in [0, 1] so one integrator serves every segment and every partial span.
+        dae = {"x": y, "p": ca.vertcat(q, t0, dt), "t": tau, "ode": dt * self._rhs(t0 + dt * tau, y, q)}
+        self._integrator = ca.integrator(f"{self.plugin}_F", self.plugin, dae, 0.0, 1.0, self.options)
+        y0 = ca.MX.sym("y0", n)
+        t0m = ca.MX.sym("t0")
+        qm = ca.MX.sym("q", self.n_q)
+        end = self._integrator(x0=y0, p=ca.vertcat(qm, t0m, self.H))["xf"]
+        columns = [ca.jacobian(end, y0)]
+        if self.sens_index:
+            columns.append(ca.jtimes(end, qm, _selection(self.n_q, self.sens_index)))
+        S = ca.horzcat(*columns)
+        M = self.n_segments
+        flow = ca.Function(f"{self.plugin}_flow_segment", [y0, t0m, qm], [end])
+        sens = ca.Function(f"{self.plugin}_sens_segment", [y0, t0m, qm], [end, ca.vec(S)])
+        self._flow_segment = flow
+        self._flow_map = flow.map(M)
+        self._sens_map = sens.map(M)
+        dtm = ca.MX.sym("dt")
+        partial = self._integrator(x0=y0, p=ca.vertcat(qm, t0m, dtm))["xf"]
+        self._partial = ca.Function(f"{self.plugin}_partial", [y0, t0m, dtm, qm], [partial])
+        self.build_seconds = time.perf_counter() - started
+
+    def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        segments = self.segment_of(t)
+        span = t - self.t_nodes[segments]
+        out = Y_nodes[:, segments].astype(float).copy()
+        need = span > 0
+        if np.any(need):
+            partial = self._partial.map(int(need.sum()))
+            out[:, need] = np.array(partial(Y_nodes[:, segments[need]], self.t_nodes[segments[need]][None, :],
+                                            span[need][None, :], q))
+        return out
+
+    def jit(self) -> None:
+        raise RuntimeError(f"jit applies to the fixed-step rk4 integrator; {self.plugin} runs in CasADi's own code")
+
+
+class CvodesFlow(_CasadiIntegratorFlow):
+    """SUNDIALS CVODES (BDF/Adams, variable step) with tolerances ``rtol`` and ``atol``."""
+
+    name = plugin = "cvodes"
+
+    def __init__(self, model, t_nodes, rtol: float, atol: float, sens_index=()):
+        self.rtol, self.atol = float(rtol), float(atol)
+        options = {"reltol": self.rtol, "abstol": self.atol, "max_num_steps": 1_000_000,
+                   "fsens_err_con": True, "scale_abstol": False, "show_eval_warnings": False}
+        super().__init__(model, t_nodes, sens_index, options)
+
+    def describe(self) -> dict:
+        return {"integrator": "cvodes", "segments": self.n_segments, "rtol": self.rtol, "atol": self.atol}
+
+
+class CollocationFlow(_CasadiIntegratorFlow):
+    """Gauss-Legendre collocation (implicit, fixed step) with ``elements`` finite elements per segment."""
+
+    name = plugin = "collocation"
+
+    def __init__(self, model, t_nodes, elements: int, degree: int = 3, sens_index=()):
+        self.elements, self.degree = int(elements), int(degree)
+        options = {"number_of_finite_elements": self.elements, "interpolation_order": self.degree,
+                   "collocation_scheme": "legendre", "show_eval_warnings": False}
+        super().__init__(model, t_nodes, sens_index, options)
+
+    def describe(self) -> dict:
+        return {"integrator": "collocation", "segments": self.n_segments, "step": self.H / self.elements,
+                "elements_per_segment": self.elements, "degree": self.degree}
+
+
+def choose_step(omega_max: float, H: float, step: float | None) -> tuple[int, float, str | None]:
+    """Steps per segment and the step used; a note when the requested step had to change.
+
+    With no ``step``, h is picked so that h·ω_max ≤ 0.1 (ω_max: largest |eigenvalue| of the
+    linearization).  A segment that is not a whole number of steps uses the nearest step that
+    divides it.
+    """
+    if step is None:
+        wanted = 0.1 / omega_max if omega_max > 0 else H / 100
+        wanted = min(wanted, H)
+        count = max(1, math.ceil(H / wanted - 1e-9))
+        return count, H / count, None
+    if not step > 0 or not math.isfinite(step):
+        raise InputError(f"`step` must be a positive number of seconds, got {step}")
+    count = max(1, round(H / step))
+    used = H / count
+    note = None
+    if abs(used - step) > 1e-12 * max(1.0, step):
+        note = f"step {step:g} s does not divide the segment length {H:g} s; used {used:.6g} s ({count} steps per segment)"
+    return count, used, note
+
+
+def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, atol=None, sens_index=(),
+              omega_max: float = 1.0, degree: int = 3):
+    """Build the flow map named ``integrator``; returns (flow, note about the step or None)."""
+    if integrator not in INTEGRATORS:
+        raise InputError(f"unknown integrator {integrator!r}; expected one of: {', '.join(INTEGRATORS)}")
+    H = float(t_nodes[1] - t_nodes[0])
+    if integrator == "cvodes":
+        rtol = 1e-10 if rtol is None else float(rtol)
+        atol = 1e-10 if atol is None else float(atol)
+        for name, value in (("rtol", rtol), ("atol", atol)):
+            if not (value > 0 and math.isfinite(value)):
+                raise InputError(f"`{name}` must be a positive number, got {value}")
+        return CvodesFlow(model, t_nodes, rtol, atol, sens_index), None
+    count, _, note = choose_step(omega_max, H, step)
+    if integrator == "rk4":
+        return RK4Flow(model, t_nodes, count, sens_index), note
+    return CollocationFlow(model, t_nodes, count, degree, sens_index), note

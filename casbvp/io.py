@@ -1,0 +1,229 @@
+"""Problem files (TOML) <-> BVP objects, and the bundled problems.
+
+Every key is checked: an unknown key, a missing section or a value of the wrong type raises
+:class:`ProblemFileError` with one line naming the file, the key and what was expected.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from pathlib import Path
+
+from .bc import LinearBC, NonlinearBC
+from .errors import InputError, ProblemFileError
+from .models import Model, chain, duffing, rayleigh, van_der_pol
+from .problem import BVP
+
+MODEL_KINDS = ("chain", "ode", "van_der_pol", "rayleigh", "duffing")
+_TOP_KEYS = {"title", "description", "model", "params", "inputs", "interval", "bc", "unknowns", "solver"}
+_CHAIN_KEYS = {"kind", "m", "k", "k3", "c", "c3", "alpha", "beta", "gamma", "inputs"}
+_ODE_KEYS = {"kind", "states", "rhs", "pairs", "units", "inputs", "name"}
+_NAMED_KEYS = {"van_der_pol": {"kind", "mu"}, "rayleigh": {"kind", "mu"},
+               "duffing": {"kind", "delta", "alpha", "beta", "gamma", "omega"}}
+SOLVER_KEYS = {"method": str, "segments": int, "integrator": str, "step": float, "rtol": float, "atol": float,
+               "tol": float, "max_iter": int, "guess": (str, float), "jit": bool, "objective": str}
+
+
+def problems_dir() -> Path:
+    """Folder of the bundled problem files (``CASBVP_PROBLEMS`` overrides it)."""
+    env = os.environ.get("CASBVP_PROBLEMS")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "problems"
+
+
+def bundled_problems() -> dict[str, Path]:
+    """Bundled problem names (``folder/stem``) and their paths, sorted by name."""
+    root = problems_dir()
+    if not root.is_dir():
+        return {}
+    return {str(path.relative_to(root).with_suffix("")): path for path in sorted(root.rglob("*.toml"))}
+
+
+def resolve(path_or_name) -> Path:
+    """A path as given if it exists, else a bundled problem by name (``thesis/x``, ``x`` or ``x.toml``)."""
+    path = Path(path_or_name)
+    if path.is_file():
+        return path
+    if path.exists():
+        raise ProblemFileError(f"{path}: is not a file")
+    name = str(path_or_name).removesuffix(".toml")
+    bundled = bundled_problems()
+    if name in bundled:
+        return bundled[name]
+    matches = [p for key, p in bundled.items() if key.split("/")[-1] == name]
+    if len(matches) == 1:
+        return matches[0]
+    if len(matches) > 1:
+        raise ProblemFileError(f"{path_or_name}: ambiguous problem name; use one of: "
+                               + ", ".join(str(m.relative_to(problems_dir()).with_suffix("")) for m in matches))
+    raise ProblemFileError(f"{path_or_name}: no such file or bundled problem (see `casbvp list`)")
+
+
+def load(path) -> BVP:
+    """Read a problem file (or a bundled problem by name) into a validated BVP."""
+    path = resolve(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ProblemFileError(f"{path}: cannot read the file ({err.__class__.__name__})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ProblemFileError(f"{path}: not valid TOML: {err}") from None
+    try:
+        return from_dict(data, source=str(path))
+    except ProblemFileError as err:
+        raise ProblemFileError(f"{path}: {err}") from None
+    except InputError as err:
+        raise ProblemFileError(f"{path}: {err}") from None
+
+
+def from_dict(data: dict, *, source: str | None = None) -> BVP:
+    """Build a BVP from the parsed contents of a problem file."""
+    _check_keys(data, _TOP_KEYS, "top level")
+    for section in ("model", "interval", "bc"):
+        if section not in data:
+            raise ProblemFileError(f"missing section [{section}]")
+    title = _typed(data.get("title", None), str, "title", optional=True)
+    params = {key: _number(value, f"params.{key}") for key, value in _section(data, "params", {}).items()}
+    unknowns = {key: _number(value, f"unknowns.{key}") for key, value in _section(data, "unknowns", {}).items()}
+    model = _model(_section(data, "model"), {**unknowns, **params})
+    if data["model"].get("kind") == "ode":
+        params = {}  # a generic ODE declares its parameters in [params]: they are the model's defaults
+    inputs = {key: _number(value, f"inputs.{key}") for key, value in _section(data, "inputs", {}).items()}
+    interval = _section(data, "interval")
+    _check_keys(interval, {"a", "b"}, "[interval]")
+    for key in ("a", "b"):
+        if key not in interval:
+            raise ProblemFileError(f"[interval] needs `{key}`")
+    a, b = _number(interval["a"], "interval.a"), _number(interval["b"], "interval.b")
+    bc = _conditions(_section(data, "bc"), model, len(unknowns))
+    solver = _solver(_section(data, "solver", {}))
+    return BVP(model, (a, b), bc, params=params, unknowns=unknowns, inputs=inputs, title=title,
+               solver_options=solver, source=source)
+
+
+# -- sections -------------------------------------------------------------------------------------
+def _model(section: dict, ode_params: dict) -> Model:
+    kind = section.get("kind")
+    if kind not in MODEL_KINDS:
+        raise ProblemFileError(f"[model] kind must be one of {', '.join(MODEL_KINDS)}, got {kind!r}")
+    if kind == "chain":
+        _check_keys(section, _CHAIN_KEYS, "[model]")
+        if "m" not in section or "k" not in section:
+            raise ProblemFileError("[model] a chain needs `m` and `k` (one entry per mass)")
+        lists = {key: _number_list(section[key], f"model.{key}") for key in _CHAIN_KEYS - {"kind", "inputs"} if key in section}
+        n_dof = len(lists["m"])
+        for key, values in lists.items():
+            if len(values) != n_dof:
+                raise ProblemFileError(f"[model] `{key}` has {len(values)} entries but `m` has {n_dof}; give one per mass")
+        inputs = section.get("inputs", False)
+        if not isinstance(inputs, (bool, list)):
+            raise ProblemFileError(f"[model] `inputs` must be true/false or a list of mass numbers, got {inputs!r}")
+        return chain(**lists, inputs=inputs)
+    if kind == "ode":
+        _check_keys(section, _ODE_KEYS, "[model]")
+        states = section.get("states")
+        if not isinstance(states, list) or not states or not all(isinstance(s, str) for s in states):
+            raise ProblemFileError("[model] `states` must be a non-empty list of state names")
+        rhs = section.get("rhs")
+        if not isinstance(rhs, dict):
+            raise ProblemFileError("[model.rhs] must give one string expression per state")
+        pairs = section.get("pairs", None)
+        if pairs is not None and (not isinstance(pairs, list) or not all(isinstance(p, list) and len(p) == 2 for p in pairs)):
+            raise ProblemFileError("[model] `pairs` must be a list of [position, velocity] state-name pairs")
+        units = section.get("units", {})
+        if not isinstance(units, dict):
+            raise ProblemFileError("[model] `units` must be a table of state = \"unit\"")
+        inputs = section.get("inputs", [])
+        if not isinstance(inputs, list):
+            raise ProblemFileError("[model] `inputs` must be a list of input names")
+        return Model(states, rhs, params=ode_params, inputs=inputs,
+                     name=_typed(section.get("name", "ode"), str, "model.name"), pairs=pairs, units=units)
+    _check_keys(section, _NAMED_KEYS[kind], "[model]")
+    values = {key: _number(value, f"model.{key}") for key, value in section.items() if key != "kind"}
+    return {"van_der_pol": van_der_pol, "rayleigh": rayleigh, "duffing": duffing}[kind](**values)
+
+
+def _conditions(section: dict, model: Model, n_unknowns: int):
+    keys = set(section)
+    if keys & {"a", "b"}:
+        extra = keys - {"a", "b"}
+        if extra:
+            raise ProblemFileError(f"[bc] mixes named values [bc.a]/[bc.b] with {sorted(extra)}; use one form")
+        at_a = _section(section, "a", {}, prefix="bc.")
+        at_b = _section(section, "b", {}, prefix="bc.")
+        return LinearBC.from_values(model, at_a, at_b, extra_rows=n_unknowns)
+    if "g" in keys:
+        _check_keys(section, {"g"}, "[bc]")
+        g = section["g"]
+        if not isinstance(g, list) or not all(isinstance(item, str) for item in g):
+            raise ProblemFileError("[bc] `g` must be a list of string expressions")
+        return NonlinearBC(g)
+    if keys >= {"A", "B", "C"}:
+        _check_keys(section, {"A", "B", "C"}, "[bc]")
+        return LinearBC(section["A"], section["B"], section["C"])
+    raise ProblemFileError("[bc] must have [bc.a]/[bc.b] named values, A/B/C matrices, or g expressions")
+
+
+def _solver(section: dict) -> dict:
+    _check_keys(section, set(SOLVER_KEYS), "[solver]")
+    out = {}
+    for key, value in section.items():
+        expected = SOLVER_KEYS[key]
+        if key == "guess":
+            if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+                raise ProblemFileError(f"[solver] `guess` must be \"zeros\", \"simulate\" or a number, got {value!r}")
+            out[key] = value
+        elif expected is float:
+            out[key] = _number(value, f"solver.{key}")
+        elif expected is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ProblemFileError(f"[solver] `{key}` must be an integer, got {value!r}")
+            out[key] = value
+        else:
+            out[key] = _typed(value, expected, f"solver.{key}")
+    return out
+
+
+# -- checks ---------------------------------------------------------------------------------------
+def _section(data: dict, key: str, default=None, prefix: str = ""):
+    if key not in data:
+        if default is None:
+            raise ProblemFileError(f"missing section [{prefix}{key}]")
+        return default
+    value = data[key]
+    if not isinstance(value, dict):
+        raise ProblemFileError(f"[{prefix}{key}] must be a table (section), got {type(value).__name__}")
+    return value
+
+
+def _check_keys(table: dict, allowed: set, where: str) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ProblemFileError(f"unknown key(s) {unknown} in {where}; expected some of: {', '.join(sorted(allowed))}")
+
+
+def _typed(value, expected, what: str, optional: bool = False):
+    if value is None and optional:
+        return None
+    if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
+        name = expected.__name__ if isinstance(expected, type) else " or ".join(t.__name__ for t in expected)
+        raise ProblemFileError(f"`{what}` must be of type {name}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _number(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ProblemFileError(f"`{what}` must be a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ProblemFileError(f"`{what}` must be finite, got {value}")
+    return value
+
+
+def _number_list(value, what: str) -> list[float]:
+    if not isinstance(value, list) or not value:
+        raise ProblemFileError(f"`{what}` must be a non-empty list of numbers, got {type(value).__name__} {value!r}")
+    return [_number(item, f"{what}[{i + 1}]") for i, item in enumerate(value)]

@@ -1,0 +1,136 @@
+"""N-DOF chain of masses with cubic springs, nonlinear dampers and self-excited forces.
+
+Element i joins mass i-1 (mass 0 is the ground) to mass i, with ``dx = x_i - x_{i-1}`` and
+``dv = v_i - v_{i-1}``; it carries the force ``k_i*dx + k3_i*dx^3 + c_i*dv + c3_i*dv*dx^2``.
+Mass i also feels the self-excited force ``F_i = alpha_i*x_i + beta_i*v_i + gamma_i*x_i^2*v_i``
+and, optionally, an input force ``u_i``:
+
+    m_i * dv_i/dt = F_i + u_i - e_i + e_{i+1}
+
+For two masses this is the thesis's system (3.13)-(3.16) term by term.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from .ode import Model
+
+ELEMENT_PARAMS = ("m", "k", "k3", "c", "c3", "alpha", "beta", "gamma")
+UNITS = {"m": "kg", "k": "N/m", "k3": "N/m^3", "c": "Ns/m", "c3": "Ns/m^3", "alpha": "N/m", "beta": "Ns/m", "gamma": "Ns/m^3"}
+
+
+def _per_mass(name: str, value, n_dof: int | None) -> list[float]:
+    if value is None:
+        value = 0.0
+    if np.isscalar(value):
+        if n_dof is None:
+            raise InputError(f"`{name}` must be a list with one entry per mass")
+        return [value] * n_dof
+    values = list(value)
+    if n_dof is not None and len(values) != n_dof:
+        raise InputError(f"`{name}` must have {n_dof} entries (one per mass, as `m`), got {len(values)}")
+    return values
+
+
+def chain(
+    m: Sequence[float],
+    k: Sequence[float] | float,
+    k3: Sequence[float] | float = 0.0,
+    c: Sequence[float] | float = 0.0,
+    c3: Sequence[float] | float = 0.0,
+    alpha: Sequence[float] | float = 0.0,
+    beta: Sequence[float] | float = 0.0,
+    gamma: Sequence[float] | float = 0.0,
+    *,
+    inputs: bool | Sequence[int] = False,
+    name: str | None = None,
+) -> Model:
+    """Build the N-DOF chain model (N = ``len(m)``).
+
+    Parameters
+    ----------
+    m : sequence of float
+        Masses in kg, one per mass; its length sets N. Must be positive.
+    k, k3 : sequence of float or float
+        Linear (N/m) and cubic (N/m^3) spring coefficients of elements 1..N.
+    c, c3 : sequence of float or float
+        Linear (Ns/m) and nonlinear (Ns/m^3) damper coefficients of elements 1..N.
+    alpha, beta, gamma : sequence of float or float
+        Self-excited force coefficients per mass (N/m, Ns/m, Ns/m^3).
+    inputs : bool or sequence of int
+        ``True`` adds an input force ``u1..uN`` on every mass; a sequence of 1-based mass indices
+        adds them on those masses only.
+
+    Returns
+    -------
+    Model
+        States ``x1, v1, ..., xN, vN`` (aliases ``y1..y2N``), parameters ``m[i]``, ``k[i]``, ...
+    """
+    masses = _per_mass("m", m, None)
+    n_dof = len(masses)
+    if n_dof < 1:
+        raise InputError("`m` must list at least one mass")
+    values = {"m": masses}
+    for key, value in (("k", k), ("k3", k3), ("c", c), ("c3", c3), ("alpha", alpha), ("beta", beta), ("gamma", gamma)):
+        values[key] = _per_mass(key, value, n_dof)
+    params = {}
+    for key in ELEMENT_PARAMS:
+        for i, value in enumerate(values[key], start=1):
+            params[f"{key}[{i}]"] = value
+    for i, mass in enumerate(masses, start=1):
+        if not isinstance(mass, (int, float, np.floating, np.integer)) or isinstance(mass, bool):
+            raise InputError(f"`m[{i}]` must be a number, got {mass!r}")
+        if not mass > 0:
+            raise InputError(f"`m[{i}]` must be a positive mass in kg, got {mass}")
+
+    if inputs is True:
+        actuated = list(range(1, n_dof + 1))
+    elif inputs is False or inputs is None:
+        actuated = []
+    else:
+        actuated = [int(i) for i in inputs]
+        bad = [i for i in actuated if not 1 <= i <= n_dof]
+        if bad:
+            raise InputError(f"`inputs` must name masses 1..{n_dof}, got {bad}")
+    input_names = [f"u{i}" for i in actuated]
+
+    states = []
+    for i in range(1, n_dof + 1):
+        states += [f"x{i}", f"v{i}"]
+
+    def rhs(t, y, p, u):
+        x = [0.0] + [y[2 * i] for i in range(n_dof)]
+        v = [0.0] + [y[2 * i + 1] for i in range(n_dof)]
+
+        def element(i):  # force carried by element i (1-based), tension positive
+            dx = x[i] - x[i - 1]
+            dv = v[i] - v[i - 1]
+            return p[f"k[{i}]"] * dx + p[f"k3[{i}]"] * dx**3 + p[f"c[{i}]"] * dv + p[f"c3[{i}]"] * dv * dx**2
+
+        forces = [element(i) for i in range(1, n_dof + 1)] + [0.0]
+        out = []
+        for i in range(1, n_dof + 1):
+            self_excited = p[f"alpha[{i}]"] * x[i] + p[f"beta[{i}]"] * v[i] + p[f"gamma[{i}]"] * x[i] ** 2 * v[i]
+            drive = u[f"u{i}"] if i in actuated else 0.0
+            out += [v[i], (self_excited + drive - forces[i - 1] + forces[i]) / p[f"m[{i}]"]]
+        return out
+
+    units = {}
+    for i in range(1, n_dof + 1):
+        units[f"x{i}"] = "m"
+        units[f"v{i}"] = "m/s"
+    return Model(
+        states,
+        rhs,
+        params,
+        input_names,
+        name=name or f"chain{n_dof}",
+        pairs=[(f"x{i}", f"v{i}") for i in range(1, n_dof + 1)],
+        aliases={f"y{j + 1}": s for j, s in enumerate(states)},
+        units=units,
+        positive=[f"m[{i}]" for i in range(1, n_dof + 1)],
+    )

@@ -1,0 +1,108 @@
+"""Safe parser of the string expressions found in problem files.
+
+The text is parsed by Python's own grammar (``ast.parse`` builds a tree, it runs nothing) and the
+tree is then walked with a whitelist: numbers, known names, ``+ - * / ^ **``, parentheses and a
+fixed set of functions.  Anything else -- attribute access, subscripts, keyword arguments,
+comparisons, unknown names -- is rejected with a message that names the offending token.  User
+text is never given to ``eval`` or ``exec``.
+"""
+
+from __future__ import annotations
+
+import ast
+from collections.abc import Mapping
+
+import casadi as ca
+
+from ..errors import ExpressionError
+
+FUNCTIONS = {
+    "sin": ca.sin,
+    "cos": ca.cos,
+    "tan": ca.tan,
+    "exp": ca.exp,
+    "log": ca.log,
+    "sqrt": ca.sqrt,
+    "tanh": ca.tanh,
+    "sinh": ca.sinh,
+    "cosh": ca.cosh,
+    "abs": ca.fabs,
+    "sign": ca.sign,
+    "min": ca.fmin,
+    "max": ca.fmax,
+}
+_ARITY = {name: 2 if name in ("min", "max") else 1 for name in FUNCTIONS}
+
+_BINARY = {
+    ast.Add: lambda x, y: x + y,
+    ast.Sub: lambda x, y: x - y,
+    ast.Mult: lambda x, y: x * y,
+    ast.Div: lambda x, y: x / y,
+    ast.Pow: lambda x, y: x**y,
+    # '^' is the power operator in problem files, as in the thesis's notation.
+    ast.BitXor: lambda x, y: x**y,
+}
+
+
+def _token(node: ast.AST, text: str) -> str:
+    segment = ast.get_source_segment(text, node)
+    return segment if segment else type(node).__name__
+
+
+def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "expression"):
+    """Turn ``text`` into a CasADi expression over ``symbols``.
+
+    Parameters
+    ----------
+    text : str
+        For instance ``"mu*(1 - x^2)*v - x"``.
+    symbols : mapping
+        Allowed names and the CasADi symbols (or numbers) they stand for.
+    where : str
+        What the expression is, for error messages (e.g. ``"model.rhs.v"``).
+    """
+    if not isinstance(text, str):
+        raise ExpressionError(f"{where} must be a string expression, got {type(text).__name__}")
+    stripped = text.strip()
+    if not stripped:
+        raise ExpressionError(f"{where} is empty; expected an expression such as 'v' or '-k*x'")
+    try:
+        tree = ast.parse(stripped, mode="eval")
+    except SyntaxError as err:
+        near = f" near {stripped[err.offset - 1:]!r}" if err.offset else ""
+        raise ExpressionError(f"{where}: cannot parse {stripped!r}{near}") from None
+
+    def walk(node: ast.AST):
+        if isinstance(node, ast.Expression):
+            return walk(node.body)
+        if isinstance(node, ast.Constant):
+            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
+                raise ExpressionError(f"{where}: {_token(node, stripped)!r} is not a number")
+            return float(node.value)
+        if isinstance(node, ast.Name):
+            if node.id in symbols:
+                return symbols[node.id]
+            if node.id in FUNCTIONS:
+                raise ExpressionError(f"{where}: function {node.id!r} must be called, as {node.id}(...)")
+            allowed = ", ".join(sorted(symbols))
+            raise ExpressionError(f"{where}: unknown name {node.id!r}; expected one of: {allowed}")
+        if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
+            return _BINARY[type(node.op)](walk(node.left), walk(node.right))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            operand = walk(node.operand)
+            return -operand if isinstance(node.op, ast.USub) else operand
+        if isinstance(node, ast.Call):
+            name = node.func.id if isinstance(node.func, ast.Name) else None
+            if name not in FUNCTIONS:
+                raise ExpressionError(
+                    f"{where}: call of {_token(node.func, stripped)!r} is not allowed; "
+                    f"allowed functions: {', '.join(FUNCTIONS)}"
+                )
+            if node.keywords:
+                raise ExpressionError(f"{where}: keyword arguments are not allowed in {name}(...)")
+            if len(node.args) != _ARITY[name]:
+                raise ExpressionError(f"{where}: {name}() takes {_ARITY[name]} argument(s), got {len(node.args)}")
+            return FUNCTIONS[name](*[walk(arg) for arg in node.args])
+        raise ExpressionError(f"{where}: {_token(node, stripped)!r} is not allowed in an expression")
+
+    return walk(tree)

@@ -1,0 +1,148 @@
+"""The boundary value problem: model + interval + conditions + unknown parameters."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from types import MappingProxyType
+
+import casadi as ca
+import numpy as np
+
+from .bc import LinearBC, NonlinearBC
+from .errors import InputError
+from .models.ode import Model, _finite_float
+
+
+class BVP:
+    """A two-point boundary value problem, frozen and validated on construction.
+
+    Parameters
+    ----------
+    model : Model
+        The ODE ``dy/dt = f(t, y, p, u)``.
+    interval : (float, float)
+        ``(a, b)`` with ``a < b``, in seconds.
+    bc : LinearBC or NonlinearBC
+        ``A·y(a) + B·y(b) = C`` or ``g(ya, yb, p) = 0``; ``n_states + len(unknowns)`` rows.
+    params : mapping, optional
+        Overrides of the model's parameter defaults.
+    unknowns : mapping, optional
+        Parameters to solve for, with a first guess each (one extra condition each).
+    inputs : mapping, optional
+        Constant values of the model's inputs (zero by default).
+    title : str, optional
+        Human-readable description.
+    solver_options : mapping, optional
+        Default keyword arguments of :func:`casbvp.solve` (from a problem file's ``[solver]``).
+    """
+
+    __slots__ = ("model", "a", "b", "bc", "params", "unknowns", "inputs", "title", "solver_options",
+                 "source", "_p", "_u", "_unknown_index", "_bc_function", "_bc_scale")
+
+    def __init__(self, model: Model, interval, bc, *, params: Mapping[str, float] | None = None,
+                 unknowns: Mapping[str, float] | None = None, inputs: Mapping[str, float] | None = None,
+                 title: str | None = None, solver_options: Mapping | None = None, source: str | None = None):
+        if not isinstance(model, Model):
+            raise InputError(f"`model` must be a casbvp Model, got {type(model).__name__}")
+        try:
+            a, b = interval
+        except (TypeError, ValueError):
+            raise InputError(f"`interval` must be a pair (a, b), got {interval!r}") from None
+        a = _finite_float(a, "interval start `a`")
+        b = _finite_float(b, "interval end `b`")
+        if not a < b:
+            raise InputError(f"interval must have a < b, got a = {a}, b = {b}")
+        if not isinstance(bc, (LinearBC, NonlinearBC)):
+            raise InputError(f"`bc` must be a LinearBC or NonlinearBC, got {type(bc).__name__}")
+        bc.check_states(model.n_states)
+
+        p = model.param_values(params)
+        unknowns = dict(unknowns or {})
+        index = []
+        for name, guess in unknowns.items():
+            if name not in model.param_names:
+                raise InputError(f"unknown parameter {name!r} to solve for; expected one of: {', '.join(model.param_names)}")
+            p[model.param_names.index(name)] = _finite_float(guess, f"first guess of unknown {name!r}")
+            index.append(model.param_names.index(name))
+
+        u = np.zeros(len(model.inputs))
+        for name, value in (inputs or {}).items():
+            if name not in model.inputs:
+                raise InputError(f"unknown input {name!r}; expected one of: {', '.join(model.inputs) or '(none)'}")
+            u[model.inputs.index(name)] = _finite_float(value, f"input {name!r}")
+
+        ya = ca.SX.sym("ya", model.n_states)
+        yb = ca.SX.sym("yb", model.n_states)
+        g = bc.residual(ya, yb, model.p, (model.states, model.param_names))
+        expected_rows = model.n_states + len(unknowns)
+        if g.numel() != expected_rows:
+            what = f"{model.n_states} states" + (f" + {len(unknowns)} unknown parameter(s)" if unknowns else "")
+            raise InputError(f"the conditions must have {expected_rows} rows ({what}), got {g.numel()}")
+
+        set_ = object.__setattr__
+        set_(self, "model", model)
+        set_(self, "a", a)
+        set_(self, "b", b)
+        set_(self, "bc", bc)
+        set_(self, "params", MappingProxyType(dict(zip(model.param_names, p.tolist()))))
+        set_(self, "unknowns", MappingProxyType(unknowns))
+        set_(self, "inputs", MappingProxyType(dict(zip(model.inputs, u.tolist()))))
+        set_(self, "title", title or f"{model.name} on [{a:g}, {b:g}]")
+        set_(self, "solver_options", MappingProxyType(dict(solver_options or {})))
+        set_(self, "source", source)
+        p.setflags(write=False)
+        u.setflags(write=False)
+        set_(self, "_p", p)
+        set_(self, "_u", u)
+        set_(self, "_unknown_index", tuple(index))
+        set_(self, "_bc_function", ca.Function("bc", [ya, yb, model.p], [g], ["ya", "yb", "p"], ["g"]))
+        scale = bc.scale() if isinstance(bc, LinearBC) else bc.scale(expected_rows)
+        set_(self, "_bc_scale", scale)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("BVP is frozen; build a new one (see BVP.replace)")
+
+    def replace(self, **changes) -> "BVP":
+        """A copy with some fields changed (``params`` are merged into the current ones)."""
+        fields = dict(model=self.model, interval=(self.a, self.b), bc=self.bc, params=dict(self.params),
+                      unknowns=dict(self.unknowns), inputs=dict(self.inputs), title=self.title,
+                      solver_options=dict(self.solver_options), source=self.source)
+        if "params" in changes:
+            fields["params"].update(changes.pop("params"))
+        fields.update(changes)
+        model = fields.pop("model")
+        interval = fields.pop("interval")
+        bc = fields.pop("bc")
+        return BVP(model, interval, bc, **fields)
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return (self.a, self.b)
+
+    @property
+    def n_states(self) -> int:
+        return self.model.n_states
+
+    @property
+    def n_unknowns(self) -> int:
+        return len(self._unknown_index)
+
+    @property
+    def param_vector(self) -> np.ndarray:
+        """All parameter values in model order (unknowns at their first guesses)."""
+        return self._p
+
+    @property
+    def input_vector(self) -> np.ndarray:
+        return self._u
+
+    def horizon_rates(self) -> tuple[float, float]:
+        """(fastest |eigenvalue|, largest growth rate) of the linearization at y = 0, t = a."""
+        omega, growth = self.model.fastest_rate(self.a, np.zeros(self.n_states), self._p, self._u)
+        if not math.isfinite(omega):
+            raise InputError("the model's Jacobian at y = 0 is not finite; give `step` and `segments` explicitly")
+        return omega, growth
+
+    def __repr__(self):
+        return f"BVP({self.title!r}, interval=({self.a}, {self.b}), bc={self.bc!r}, unknowns={dict(self.unknowns)})"

@@ -1,0 +1,215 @@
+"""Solution: node states, dense evaluation, recomputed residuals, statistics, export and plots."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+
+class Status(Enum):
+    """Outcome of a solve; ``advice`` says what to try next."""
+
+    SOLVED = "solved"
+    MAX_ITERATIONS = "max_iterations"
+    NOT_CONVERGED = "not_converged"
+    SINGULAR_JACOBIAN = "singular_jacobian"
+    NON_FINITE = "non_finite"
+    BACKEND_FAILED = "backend_failed"
+    RESIDUAL_ABOVE_TOL = "residual_above_tol"
+    SIMULATED = "simulated"
+
+    @property
+    def advice(self) -> str:
+        return _ADVICE[self]
+
+
+_ADVICE = {
+    Status.SOLVED: "every scaled continuity defect and condition row is within tol",
+    Status.SIMULATED: "initial value problem integrated; the trajectory is finite",
+    Status.MAX_ITERATIONS: "the iteration limit was reached first: raise max_iter, use more segments, "
+                           "or start from a better guess (guess='simulate' or a previous Solution)",
+    Status.NOT_CONVERGED: "Newton could not reduce the residual from this guess: use more segments, "
+                          "guess='simulate', or continuation from an easier problem",
+    Status.SINGULAR_JACOBIAN: "the shooting Jacobian is singular: check that the conditions determine the "
+                              "solution (rows of [A B]), or start from another guess",
+    Status.NON_FINITE: "NaN or Inf appeared: the flow blows up over a segment; use more segments, a smaller "
+                       "step, or a guess closer to the solution",
+    Status.BACKEND_FAILED: "the backend stopped without a solution; try method='newton', more segments or "
+                           "a better guess",
+    Status.RESIDUAL_ABOVE_TOL: "the method stopped, but casbvp's recomputed residual exceeds tol: tighten the "
+                               "backend's tolerance or use more segments",
+}
+
+
+class Solution:
+    """Result of :func:`casbvp.solve` or :func:`casbvp.simulate`.
+
+    Attributes
+    ----------
+    success : bool
+        True only when casbvp's recomputed residuals are finite and within ``tol``.
+    status : Status
+    message : str
+    method : str
+    t_nodes : ndarray, shape (M+1,)
+    y_nodes : ndarray, shape (n_states, M+1)
+    params : dict
+        All parameter values, unknowns at their solved values.
+    residuals : dict
+        ``continuity`` (max scaled defect per segment), ``conditions`` (scaled, per row), ``max``.
+    conditioning : float
+        Estimate of ||(W J D)^-1||_1 at the returned point (see ARCHITECTURE: Verification).
+    stats : dict
+        Iterations, evaluations, build/compile/solve seconds, integrator settings, Newton log.
+    """
+
+    def __init__(self, *, model, flow, q, t_nodes, y_nodes, params, unknowns, status, message, method,
+                 residuals, tol, stats, conditioning=math.nan, bvp=None, title=None):
+        self.model = model
+        self.bvp = bvp
+        self._flow = flow
+        self._q = np.asarray(q, dtype=float)
+        self.t_nodes = np.asarray(t_nodes, dtype=float)
+        self.y_nodes = np.asarray(y_nodes, dtype=float)
+        self.params = dict(params)
+        self.unknowns = dict(unknowns)
+        self.status = status
+        self.method = method
+        self.residuals = residuals
+        self.tol = tol
+        self.stats = stats
+        self.conditioning = conditioning
+        self.title = title or (bvp.title if bvp is not None else model.name)
+        self.success = status in (Status.SOLVED, Status.SIMULATED)
+        self.message = message
+
+    # -- values -------------------------------------------------------------------------------
+    @property
+    def states(self) -> tuple[str, ...]:
+        return self.model.states
+
+    @property
+    def y_a(self) -> np.ndarray:
+        return self.y_nodes[:, 0].copy()
+
+    @property
+    def y_b(self) -> np.ndarray:
+        return self.y_nodes[:, -1].copy()
+
+    @property
+    def a(self) -> float:
+        return float(self.t_nodes[0])
+
+    @property
+    def b(self) -> float:
+        return float(self.t_nodes[-1])
+
+    @property
+    def max_residual(self) -> float:
+        return float(self.residuals["max"])
+
+    def __call__(self, t) -> np.ndarray:
+        """States at times ``t``, re-integrated from the preceding node; shape (n_states, len(t))."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.size and (t.min() < self.a - 1e-12 * max(1.0, abs(self.a)) or t.max() > self.b + 1e-12 * max(1.0, abs(self.b))):
+            from .errors import InputError
+
+            raise InputError(f"times must lie in [{self.a:g}, {self.b:g}], got [{t.min():g}, {t.max():g}]")
+        return self._flow.dense(self.y_nodes, self._q, np.clip(t, self.a, self.b))
+
+    def default_times(self) -> np.ndarray:
+        return np.linspace(self.a, self.b, max(2001, 20 * (len(self.t_nodes) - 1) + 1))
+
+    def to_dataframe(self, t=None):
+        """A DataFrame with a ``t`` column and one column per state name."""
+        import pandas as pd
+
+        t = self.default_times() if t is None else np.atleast_1d(np.asarray(t, dtype=float))
+        values = self(t)
+        frame = pd.DataFrame(values.T, columns=list(self.states))
+        frame.insert(0, "t", t)
+        return frame
+
+    # -- reporting ------------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """JSON-ready summary: outcome, end values keyed by state name, residual, conditioning, stats."""
+        stats = {key: value for key, value in self.stats.items() if key != "log"}
+        return {
+            "title": self.title,
+            "success": self.success,
+            "status": self.status.value,
+            "message": self.message,
+            "method": self.method,
+            "y_a": dict(zip(self.states, map(float, self.y_a))),
+            "y_b": dict(zip(self.states, map(float, self.y_b))),
+            "unknowns": {k: float(v) for k, v in self.unknowns.items()},
+            "max_residual": _json_float(self.max_residual),
+            "tol": self.tol,
+            "conditioning": _json_float(self.conditioning),
+            "iterations": int(self.stats.get("iterations", 0)),
+            "wall_time": float(self.stats.get("wall_time", 0.0)),
+            "segments": len(self.t_nodes) - 1,
+            "stats": _jsonable(stats),
+        }
+
+    def plot(self, path=None, *, t=None):
+        """x-t curves, one panel per mass (or per state for a generic model)."""
+        from .plotting import plot_xt
+
+        return plot_xt(self, path, t=t)
+
+    def phase_plot(self, path=None, *, t=None):
+        """Phase planes (v against x), one panel per mass."""
+        from .plotting import plot_phase
+
+        return plot_phase(self, path, t=t)
+
+    def save(self, directory) -> dict:
+        """Write ``trajectory.csv``, ``summary.json``, ``xt.png`` and ``phase.png`` into ``directory``.
+
+        Every file is written under a temporary name and renamed into place, so an interrupted save
+        leaves either the previous file or the complete new one.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        paths = {}
+        with tempfile.TemporaryDirectory(dir=directory, prefix=".casbvp-") as work:
+            work = Path(work)
+            self.to_dataframe().to_csv(work / "trajectory.csv", index=False)
+            (work / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
+            self.plot(work / "xt.png")
+            if self.model.pairs or self.model.n_states >= 2:
+                self.phase_plot(work / "phase.png")
+            for item in sorted(work.iterdir()):
+                os.replace(item, directory / item.name)
+                paths[item.stem] = str(directory / item.name)
+        return paths
+
+    def __repr__(self):
+        return (f"Solution(success={self.success}, status={self.status.value}, method={self.method!r}, "
+                f"segments={len(self.t_nodes) - 1}, max_residual={self.max_residual:.3e})")
+
+
+def _json_float(value: float):
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return _json_float(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    return value

@@ -1,0 +1,179 @@
+"""Methods for BVPs and the one entry point :func:`solve`; plus :func:`simulate` for IVPs."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..errors import InputError, SolveError
+from ..problem import BVP
+from ..solution import Solution, Status
+from .ipopt import ipopt
+from .newton import newton
+from .shooting import Transcription, conditioning, default_segments, simulate_nodes, verify
+
+# Names used by the CLI and problem files -> implementations.
+METHODS = {"newton": newton, "ipopt": ipopt}
+
+_SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "step": None, "rtol": None,
+                   "atol": None, "tol": 1e-9, "max_iter": 50, "guess": None, "jit": False}
+
+
+def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, integrator: str | None = None,
+          step: float | None = None, rtol: float | None = None, atol: float | None = None, tol: float | None = None,
+          max_iter: int | None = None, guess=None, jit: bool | None = None, throw: bool = True, verbose: int = 0,
+          **method_options) -> Solution:
+    """Solve a BVP by multiple shooting.
+
+    Keywords left at ``None`` take the BVP's ``solver_options`` (a problem file's ``[solver]``
+    section) and otherwise the defaults: ``method="newton"``, ``integrator="rk4"``,
+    ``tol=1e-9``, ``max_iter=50``, segments and step chosen from the model's linearization.
+
+    Parameters
+    ----------
+    bvp : BVP
+    method : {"newton", "ipopt"}
+    segments : int, optional
+        Number of shooting segments M.
+    integrator : {"rk4", "cvodes", "collocation"}
+    step : float, optional
+        Fixed step (s) of rk4 / element length of collocation; by default h·ω_max ≤ 0.1.
+    rtol, atol : float, optional
+        CVODES tolerances (default 1e-10).
+    tol : float
+        casbvp's success tolerance on every scaled defect and condition row.
+    max_iter : int
+    guess : None, "zeros", "simulate", ("simulate", free), number, array, callable or Solution
+    jit : bool
+        Generate C for the rk4 flow map, compile it and cache the library on disk.
+    throw : bool
+        Raise :class:`SolveError` (carrying the Solution) when not solved.
+    verbose : int
+        > 0 prints the iteration log on stderr.
+    **method_options
+        Method-specific options, e.g. ``objective``, ``bounds``, ``ipopt_options`` for IPOPT.
+
+    Returns
+    -------
+    Solution
+    """
+    started = time.perf_counter()
+    if not isinstance(bvp, BVP):
+        raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
+    given = {"method": method, "segments": segments, "integrator": integrator, "step": step, "rtol": rtol,
+             "atol": atol, "tol": tol, "max_iter": max_iter, "guess": guess, "jit": jit}
+    settings = dict(_SOLVE_DEFAULTS)
+    file_options = dict(bvp.solver_options)
+    extra = {k: v for k, v in file_options.items() if k not in settings}
+    settings.update({k: v for k, v in file_options.items() if k in settings})
+    settings.update({k: v for k, v in given.items() if v is not None})
+    method_options = {**extra, **method_options}
+    name = settings["method"]
+    if name not in METHODS:
+        raise InputError(f"unknown method {name!r}; expected one of: {', '.join(METHODS)}")
+    tol = settings["tol"]
+    if not (isinstance(tol, (int, float)) and tol > 0 and math.isfinite(tol)):
+        raise InputError(f"`tol` must be a positive number, got {tol!r}")
+    max_iter = settings["max_iter"]
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")
+
+    tr = Transcription(bvp, segments=settings["segments"], integrator=settings["integrator"], step=settings["step"],
+                       rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]))
+    z0 = tr.initial(settings["guess"])
+    build_done = time.perf_counter()
+    result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, **method_options)
+    solve_done = time.perf_counter()
+    solution = _make_solution(tr, result, name, tol, started, build_done, solve_done)
+    if verbose:
+        import sys
+
+        print(f"{name}: {solution.status.value}: {solution.message}", file=sys.stderr)
+    if throw and not solution.success:
+        raise SolveError(solution)
+    return solution
+
+
+def _make_solution(tr, result, method, tol, started, build_done, solve_done) -> Solution:
+    check = verify(tr, result.z)
+    status = result.status
+    if status is Status.SOLVED and not check["finite"]:
+        status = Status.NON_FINITE
+    elif status is Status.SOLVED and check["max"] > tol:
+        status = Status.RESIDUAL_ABOVE_TOL
+    if check["finite"] and np.all(np.isfinite(result.z)):
+        cond = conditioning(tr, result.z, lu=result.lu if status is Status.SOLVED and result.lu is not None else None)
+    else:
+        cond = math.inf
+    Y, pu = tr.unpack(result.z)
+    bvp = tr.bvp
+    params = dict(bvp.params)
+    unknowns = {name: float(value) for name, value in zip(bvp.unknowns, pu)}
+    params.update(unknowns)
+    message = f"{status.value}: max scaled residual {check['max']:.3e} (tol {tol:g}); {status.advice}"
+    if result.detail:
+        message += f" [{result.detail}]"
+    notes = [note for note in (tr.step_note, tr.jit_note) if note]
+    if notes:
+        message += " (" + "; ".join(notes) + ")"
+    flow = tr.flow
+    stats = {
+        "iterations": result.iterations,
+        "residual_evaluations": tr.n_residual_evaluations,
+        "jacobian_evaluations": tr.n_jacobian_evaluations,
+        "build_seconds": build_done - started,
+        "compile_seconds": flow.compile_report["seconds"] if flow.compile_report else 0.0,
+        "compiled": bool(flow.compile_report and flow.compile_report["compiled"]),
+        "jit": flow.compile_report is not None,
+        "solve_seconds": solve_done - build_done,
+        "wall_time": time.perf_counter() - started,
+        **flow.describe(),
+        "notes": notes,
+        "log": result.log,
+    }
+    if hasattr(result, "backend"):
+        stats["backend"] = result.backend
+    return Solution(model=bvp.model, flow=flow, q=tr.q_of(pu), t_nodes=tr.t_nodes, y_nodes=Y, params=params,
+                    unknowns=unknowns, status=status, message=message, method=method,
+                    residuals=check, tol=tol, stats=stats, conditioning=cond, bvp=bvp)
+
+
+def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "rk4", step: float | None = None,
+             rtol: float | None = None, atol: float | None = None, segments: int | None = None,
+             jit: bool = False) -> Solution:
+    """Integrate the initial value problem ``y(t_span[0]) = y0`` with the same models and integrators.
+
+    Returns a Solution whose nodes are the segment ends; ``sol(t)`` re-integrates from them.
+    ``success`` means the trajectory stayed finite.
+    """
+    from ..bc import LinearBC
+
+    started = time.perf_counter()
+    y0 = np.asarray(y0, dtype=float).reshape(-1)
+    if y0.shape != (model.n_states,):
+        raise InputError(f"`y0` must have {model.n_states} entries (one per state), got {y0.size}")
+    if not np.all(np.isfinite(y0)):
+        raise InputError("`y0` must be finite")
+    # An IVP is the BVP with A = I, B = 0, C = y0; this reuses its validation and default segments.
+    bvp = BVP(model, t_span, LinearBC(np.eye(model.n_states), np.zeros((model.n_states,) * 2), y0),
+              params=params, inputs=inputs, title=f"{model.name}: initial value problem")
+    if segments is None:
+        segments = default_segments(bvp)
+    tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
+    build_done = time.perf_counter()
+    Y = simulate_nodes(tr.flow, y0, tr.q_base)
+    done = time.perf_counter()
+    finite = bool(np.all(np.isfinite(Y)))
+    status = Status.SIMULATED if finite else Status.NON_FINITE
+    message = f"{status.value}: {status.advice}"
+    if not finite:
+        bad = int(np.argmax(~np.all(np.isfinite(Y), axis=0)))
+        message += f" (first non-finite node at t = {tr.t_nodes[bad]:g})"
+    stats = {"iterations": 0, "build_seconds": build_done - started, "solve_seconds": done - build_done,
+             "wall_time": done - started, **tr.flow.describe()}
+    residuals = verify(tr, tr.pack(Y, np.zeros(0)))
+    return Solution(model=model, flow=tr.flow, q=tr.q_base, t_nodes=tr.t_nodes, y_nodes=Y, params=dict(bvp.params),
+                    unknowns={}, status=status, message=message, method="simulate", residuals=residuals, tol=0.0,
+                    stats=stats, conditioning=math.nan, bvp=None, title=bvp.title)

@@ -1,0 +1,264 @@
+"""Multiple-shooting transcription: unknowns, residual, sparse Jacobian, scaling and guesses.
+
+Unknowns ``z = [y_0, y_1, ..., y_M, p_unknown]`` (node states, then unknown parameters).
+Residual ``r = [F_0(y_0) - y_1, ..., F_{M-1}(y_{M-1}) - y_M, g(y_0, y_M, p)]``.
+The Jacobian is block bidiagonal plus the condition rows; its pattern is fixed, only the values
+of the sensitivity blocks change from one iteration to the next.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import casadi as ca
+import numpy as np
+
+from ..errors import InputError
+from ..integrators import make_flow
+
+MAX_DEFAULT_SEGMENTS = 2000
+
+
+def default_segments(bvp) -> int:
+    """Segments from the horizon and the linearization at the origin.
+
+    A segment spans at most one period of the fastest linearized mode and at most the time in
+    which the fastest growing mode grows tenfold, so that a segment's sensitivity stays moderate.
+    """
+    omega, growth = bvp.horizon_rates()
+    length = bvp.b - bvp.a
+    limits = [length]
+    if omega > 0:
+        limits.append(2 * math.pi / omega)
+    if growth > 0:
+        limits.append(math.log(10.0) / growth)
+    return int(min(MAX_DEFAULT_SEGMENTS, max(1, math.ceil(length / min(limits) - 1e-9))))
+
+
+class Transcription:
+    """The multiple-shooting system of one BVP for one integrator and segment count."""
+
+    def __init__(self, bvp, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None, jit=False):
+        started = time.perf_counter()
+        self.bvp = bvp
+        model = bvp.model
+        self.n = n = model.n_states
+        if segments is None:
+            segments = default_segments(bvp)
+        if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 1:
+            raise InputError(f"`segments` must be a positive integer, got {segments!r}")
+        self.M = M = int(segments)
+        self.t_nodes = np.linspace(bvp.a, bvp.b, M + 1)
+        self.unknown_index = bvp._unknown_index
+        self.n_unknowns = len(self.unknown_index)
+        n_p = len(model.param_names)
+        self.q_base = np.concatenate([bvp.param_vector, bvp.input_vector])
+        omega, _ = bvp.horizon_rates() if step is None and integrator != "cvodes" else (1.0, 0.0)
+        self.flow, self.step_note = make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
+                                              sens_index=self.unknown_index, omega_max=omega)
+        self.jit_note = None
+        if jit:
+            try:
+                self.flow.jit()
+            except RuntimeError as err:
+                self.jit_note = f"jit not used: {err}"
+        # Condition rows and their derivatives, all as one small function.
+        ya, yb = ca.SX.sym("ya", n), ca.SX.sym("yb", n)
+        p = ca.SX.sym("p", n_p)
+        g = bvp._bc_function(ya, yb, p)
+        dg_dp = ca.jacobian(g, p)[:, list(self.unknown_index)] if self.unknown_index else ca.SX(g.numel(), 0)
+        self._bc = ca.Function("bc_jac", [ya, yb, p], [g, ca.jacobian(g, ya), ca.jacobian(g, yb), dg_dp])
+        self.n_rows_bc = g.numel()
+        self.size = n * (M + 1) + self.n_unknowns
+        self._pattern()
+        self.build_seconds = time.perf_counter() - started
+        self.n_residual_evaluations = 0
+        self.n_jacobian_evaluations = 0
+
+    # -- packing --------------------------------------------------------------------------------
+    def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Y = z[: self.n * (self.M + 1)].reshape(self.M + 1, self.n).T
+        return Y, z[self.n * (self.M + 1):]
+
+    def pack(self, Y: np.ndarray, p_unknown: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.asarray(Y, dtype=float).T.reshape(-1), np.asarray(p_unknown, dtype=float)])
+
+    def q_of(self, p_unknown: np.ndarray) -> np.ndarray:
+        q = self.q_base.copy()
+        q[list(self.unknown_index)] = p_unknown
+        return q
+
+    # -- residual and Jacobian ----------------------------------------------------------------
+    def residual(self, z: np.ndarray) -> np.ndarray:
+        self.n_residual_evaluations += 1
+        Y, pu = self.unpack(z)
+        q = self.q_of(pu)
+        end = self.flow.propagate(Y[:, :-1], q)
+        g = np.array(self._bc(Y[:, 0], Y[:, -1], q[: len(self.bvp.model.param_names)])[0]).reshape(-1)
+        return np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g])
+
+    def residual_and_jacobian(self, z: np.ndarray):
+        from scipy.sparse import csc_matrix
+
+        self.n_residual_evaluations += 1
+        self.n_jacobian_evaluations += 1
+        Y, pu = self.unpack(z)
+        q = self.q_of(pu)
+        end, S = self.flow.sensitivities(Y[:, :-1], q)
+        g, ga, gb, gp = (np.array(x) for x in self._bc(Y[:, 0], Y[:, -1], q[: len(self.bvp.model.param_names)]))
+        r = np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g.reshape(-1)])
+        data = np.concatenate([
+            S.transpose(2, 0, 1).reshape(-1),      # segment blocks, row-major per segment
+            self._minus_ones,
+            ga.reshape(-1), gb.reshape(-1), gp.reshape(-1),
+        ])
+        J = csc_matrix((data, (self._rows, self._cols)), shape=(self.size, self.size))
+        return r, J
+
+    def _pattern(self):
+        n, M, q = self.n, self.M, self.n_unknowns
+        rows, cols = [], []
+        for i in range(M):
+            block_rows = i * n + np.arange(n)
+            columns = np.concatenate([i * n + np.arange(n), n * (M + 1) + np.arange(q)])
+            rows.append(np.repeat(block_rows, n + q))
+            cols.append(np.tile(columns, n))
+        rows.append(np.arange(n * M))
+        cols.append(n + np.arange(n * M))
+        self._minus_ones = -np.ones(n * M)
+        r0 = n * M
+        bc_rows = r0 + np.arange(self.n_rows_bc)
+        rows.append(np.repeat(bc_rows, n))
+        cols.append(np.tile(np.arange(n), self.n_rows_bc))
+        rows.append(np.repeat(bc_rows, n))
+        cols.append(np.tile(n * M + np.arange(n), self.n_rows_bc))
+        rows.append(np.repeat(bc_rows, q))
+        cols.append(np.tile(n * (M + 1) + np.arange(q), self.n_rows_bc))
+        self._rows = np.concatenate(rows)
+        self._cols = np.concatenate(cols)
+
+    # -- scaling ------------------------------------------------------------------------------
+    def weights(self, z: np.ndarray) -> np.ndarray:
+        """Row weights: each defect by 1/(1+|y|) of the node it lands on, each condition by 1/(1+|C_j|)."""
+        Y, _ = self.unpack(z)
+        return np.concatenate([1.0 / (1.0 + np.abs(Y[:, 1:].T.reshape(-1))), 1.0 / self.bvp._bc_scale])
+
+    def variable_scale(self, z: np.ndarray) -> np.ndarray:
+        return 1.0 + np.abs(z)
+
+    # -- guesses ------------------------------------------------------------------------------
+    def initial(self, guess) -> np.ndarray:
+        """Unknowns from a guess: None/"zeros", a number, a state vector, a (n, M+1) array, a callable
+        of t, a previous Solution, "simulate" or ("simulate", free_values)."""
+        bvp, n, t = self.bvp, self.n, self.t_nodes
+        p_unknown = np.array([bvp.unknowns[name] for name in bvp.unknowns], dtype=float)
+        if guess is None or (isinstance(guess, str) and guess == "zeros"):
+            Y = np.zeros((n, self.M + 1))
+        elif isinstance(guess, str) and guess == "simulate" or (isinstance(guess, tuple) and guess and guess[0] == "simulate"):
+            free = np.zeros(n) if isinstance(guess, str) else _vector(guess[1], n, "simulate guess")
+            Y = self.simulated_guess(free, p_unknown)
+        elif isinstance(guess, str):
+            raise InputError(f"unknown guess {guess!r}; expected 'zeros', 'simulate', a number, an array, a callable or a Solution")
+        elif hasattr(guess, "y_nodes") and callable(guess):
+            Y = np.asarray(guess(t), dtype=float)
+            known = getattr(guess, "params", {})
+            p_unknown = np.array([known.get(name, bvp.unknowns[name]) for name in bvp.unknowns], dtype=float)
+        elif callable(guess):
+            values = np.asarray(guess(t), dtype=float)
+            if values.shape == (n, t.size):
+                Y = values
+            else:
+                Y = np.column_stack([_vector(guess(ti), n, "guess(t)") for ti in t])
+        else:
+            array = np.asarray(guess, dtype=float)
+            if array.ndim == 0:
+                Y = np.full((n, self.M + 1), float(array))
+            elif array.shape == (n,):
+                Y = np.tile(array[:, None], (1, self.M + 1))
+            elif array.shape == (n, self.M + 1):
+                Y = array.copy()
+            else:
+                raise InputError(f"guess array must have shape ({n},) or ({n}, {self.M + 1}), got {array.shape}")
+        if Y.shape != (n, self.M + 1):
+            raise InputError(f"guess must give {n} states at {self.M + 1} nodes, got shape {Y.shape}")
+        return self.pack(Y, p_unknown)
+
+    def simulated_guess(self, free: np.ndarray, p_unknown: np.ndarray) -> np.ndarray:
+        """Node states of the IVP from y(a): the conditions at a, completed by ``free``."""
+        from ..bc import LinearBC
+
+        y0 = free.astype(float).copy()
+        bc = self.bvp.bc
+        if isinstance(bc, LinearBC):
+            rows = bc.rows_at_a()
+            if rows.size:
+                A_a, C_a = bc.A[rows], bc.C[rows]
+                # The point closest to `free` that satisfies the conditions at a.
+                y0 = y0 + np.linalg.pinv(A_a) @ (C_a - A_a @ y0)
+        return simulate_nodes(self.flow, y0, self.q_of(p_unknown))
+
+
+def simulate_nodes(flow, y0: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Node states of the IVP from ``y0`` with the flow map, segment after segment."""
+    M, n = flow.n_segments, flow.n
+    Y = np.empty((n, M + 1))
+    Y[:, 0] = y0
+    for i in range(M):
+        Y[:, i + 1] = flow.propagate_one(Y[:, i], i, q)
+        if not np.all(np.isfinite(Y[:, i + 1])):
+            Y[:, i + 1:] = np.nan
+            break
+    return Y
+
+
+def _vector(value, n: int, what: str) -> np.ndarray:
+    array = np.asarray(value, dtype=float).reshape(-1)
+    if array.shape != (n,):
+        raise InputError(f"{what} must have {n} entries (one per state), got {array.size}")
+    return array
+
+
+def verify(tr: Transcription, z: np.ndarray) -> dict:
+    """casbvp's own check of a candidate: scaled continuity defects and condition rows.
+
+    Recomputed from the node states with the flow map of the integrator the solve used, whatever
+    method produced them.
+    """
+    r = tr.residual(z)
+    scaled = np.abs(r * tr.weights(z))
+    n, M = tr.n, tr.M
+    continuity = scaled[: n * M].reshape(M, n).max(axis=1) if M else np.zeros(0)
+    conditions = scaled[n * M:]
+    finite = bool(np.all(np.isfinite(scaled)))
+    maximum = float(np.max(scaled)) if finite else math.inf
+    return {"continuity": continuity, "conditions": conditions, "max": maximum, "finite": finite}
+
+
+def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
+    """Estimate of ||(W J D)^-1||_1: how much relative residuals are amplified into relative errors.
+
+    W scales the rows as in the success test, D = diag(1 + |z|).  Hager-Higham 1-norm estimate
+    from a few solves with the sparse LU factors.
+    """
+    from scipy.sparse.linalg import LinearOperator, onenormest, splu
+
+    try:
+        if lu is None:
+            if J is None:
+                _, J = tr.residual_and_jacobian(z)
+            lu = splu(J.tocsc())
+        w = tr.weights(z)
+        d = tr.variable_scale(z)
+        size = tr.size
+        # (W J D)^-1 x = D^-1 J^-1 W^-1 x, and its transpose W^-1 J^-T D^-1 x.
+        operator = LinearOperator(
+            (size, size),
+            matvec=lambda x: lu.solve(np.ravel(x) / w) / d,
+            rmatvec=lambda x: lu.solve(np.ravel(x) / d, trans="T") / w,
+            dtype=float,
+        )
+        value = float(onenormest(operator))
+    except (RuntimeError, ValueError, np.linalg.LinAlgError):
+        return math.inf
+    return value if math.isfinite(value) else math.inf
