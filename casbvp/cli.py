@@ -1,0 +1,173 @@
+"""`casbvp ...`: a thin shell over the public API.
+
+Exit codes: 0 solved, 1 not solved, 2 bad input (one line on stderr, no traceback, nothing written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit code 2, like every other bad input
+        print(f"casbvp: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="casbvp", description="Boundary value problems of nonlinear vibrating systems.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
+    solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
+    solve.add_argument("--method", choices=["newton", "ipopt"])
+    solve.add_argument("--segments", type=int)
+    solve.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"])
+    solve.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    solve.add_argument("--rtol", type=float, help="CVODES relative tolerance")
+    solve.add_argument("--atol", type=float, help="CVODES absolute tolerance")
+    solve.add_argument("--tol", type=float, help="success tolerance on scaled residuals (default 1e-9)")
+    solve.add_argument("--max-iter", type=int, dest="max_iter")
+    solve.add_argument("--guess", help="zeros | simulate | a number")
+    solve.add_argument("--jit", action="store_true", default=None, help="compile the flow map to C (cached)")
+    solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
+    solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    solve.add_argument("-v", "--verbose", action="count", default=0)
+
+    simulate = sub.add_parser("simulate", help="integrate the IVP from y(a) of a problem file")
+    simulate.add_argument("file")
+    simulate.add_argument("--y0", help="comma-separated initial state (default: the conditions at a, zeros elsewhere)")
+    simulate.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"])
+    simulate.add_argument("--step", type=float)
+    simulate.add_argument("--segments", type=int)
+    simulate.add_argument("--out")
+    simulate.add_argument("--json", action="store_true")
+
+    sub.add_parser("list", help="list the bundled problems with their titles")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from .errors import InputError
+
+    try:
+        if args.command == "list":
+            return _list()
+        if args.command == "solve":
+            return _solve(args)
+        return _simulate(args)
+    except InputError as err:
+        print(f"casbvp: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("casbvp: interrupted", file=sys.stderr)
+        return 130
+
+
+def _list() -> int:
+    from .io import bundled_problems, load
+
+    for name, path in bundled_problems().items():
+        try:
+            title = load(path).title
+        except Exception as err:  # a broken bundled file is listed, not fatal for the listing
+            title = f"(cannot load: {err})"
+        print(f"{name:40s} {title}")
+    return 0
+
+
+def _guess(text):
+    if text is None:
+        return None
+    if text in ("zeros", "simulate"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        from .errors import InputError
+
+        raise InputError(f"--guess must be 'zeros', 'simulate' or a number, got {text!r}") from None
+
+
+def _check_out(path):
+    """Refuse an --out that cannot become a directory before any work is done."""
+    if path is None:
+        return
+    from pathlib import Path
+
+    from .errors import InputError
+
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise InputError(f"--out {path!r} exists and is not a directory")
+
+
+def _solve(args) -> int:
+    from . import load, solve
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    bvp = load(args.file)
+    solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
+                     rtol=args.rtol, atol=args.atol, tol=args.tol, max_iter=args.max_iter, guess=_guess(args.guess),
+                     jit=args.jit, throw=False, verbose=args.verbose)
+    return _report(solution, args, started)
+
+
+def _simulate(args) -> int:
+    import numpy as np
+
+    from . import load, simulate
+    from .bc import LinearBC
+    from .errors import InputError
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    bvp = load(args.file)
+    n = bvp.n_states
+    if args.y0 is not None:
+        try:
+            y0 = np.array([float(x) for x in args.y0.split(",")])
+        except ValueError:
+            raise InputError(f"--y0 must be {n} comma-separated numbers, got {args.y0!r}") from None
+    else:
+        y0 = np.zeros(n)
+        if isinstance(bvp.bc, LinearBC):
+            rows = bvp.bc.rows_at_a()
+            if rows.size:
+                A_a = bvp.bc.A[rows]
+                y0 = np.linalg.pinv(A_a) @ bvp.bc.C[rows]
+    options = {k: v for k, v in (("integrator", args.integrator), ("step", args.step), ("segments", args.segments)) if v is not None}
+    solution = simulate(bvp.model, y0, bvp.interval, params={k: v for k, v in bvp.params.items()},
+                        inputs=dict(bvp.inputs), **options)
+    return _report(solution, args, started)
+
+
+def _report(solution, args, started) -> int:
+    summary = solution.summary()
+    summary["wall_time"] = time.perf_counter() - started
+    if args.out:
+        summary["files"] = solution.save(args.out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{solution.title}")
+        print(f"  {solution.method}: {solution.message}")
+        print(f"  segments {summary['segments']}, iterations {summary['iterations']}, "
+              f"conditioning {summary['conditioning'] if summary['conditioning'] is not None else 'inf'}, "
+              f"wall time {summary['wall_time']:.2f} s")
+        width = max(len(s) for s in solution.states)
+        print(f"  {'state':{width}s} {'y(a)':>14s} {'y(b)':>14s}")
+        for name, ya, yb in zip(solution.states, solution.y_a, solution.y_b):
+            print(f"  {name:{width}s} {ya:14.6g} {yb:14.6g}")
+        if args.out:
+            print(f"  wrote {', '.join(summary['files'].values())}")
+    return 0 if solution.success else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
