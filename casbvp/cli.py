@@ -158,7 +158,7 @@ def _report(solution, args, started) -> int:
         print(f"{solution.title}")
         print(f"  {solution.method}: {solution.message}")
         print(f"  segments {summary['segments']}, iterations {summary['iterations']}, "
-              f"conditioning {summary['conditioning'] if summary['conditioning'] is not None else 'inf'}, "
+              f"conditioning {_fmt(summary['conditioning'])}, "
               f"wall time {summary['wall_time']:.2f} s")
         width = max(len(s) for s in solution.states)
         print(f"  {'state':{width}s} {'y(a)':>14s} {'y(b)':>14s}")
@@ -167,6 +167,10 @@ def _report(solution, args, started) -> int:
         if args.out:
             print(f"  wrote {', '.join(summary['files'].values())}")
     return 0 if solution.success else 1
+
+
+def _fmt(value) -> str:
+    return "inf" if value is None else f"{value:.3g}"
 
 
 if __name__ == "__main__":

@@ -236,10 +236,11 @@ def verify(tr: Transcription, z: np.ndarray) -> dict:
 
 
 def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
-    """Estimate of ||(W J D)^-1||_1: how much relative residuals are amplified into relative errors.
+    """Estimate of ||(W J D)^-1||_inf: how much the largest scaled residual is amplified into the
+    largest relative error of the unknowns.
 
-    W scales the rows as in the success test, D = diag(1 + |z|).  Hager-Higham 1-norm estimate
-    from a few solves with the sparse LU factors.
+    W scales the rows as in the success test, D = diag(1 + |z|).  Hager-Higham estimate (1-norm of
+    the transpose) from a few solves with the sparse LU factors.
     """
     from scipy.sparse.linalg import LinearOperator, onenormest, splu
 
@@ -251,11 +252,11 @@ def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
         w = tr.weights(z)
         d = tr.variable_scale(z)
         size = tr.size
-        # (W J D)^-1 x = D^-1 J^-1 W^-1 x, and its transpose W^-1 J^-T D^-1 x.
+        # X = (W J D)^-1 = D^-1 J^-1 W^-1; ||X||_inf = ||X^T||_1, so the operator is X^T.
         operator = LinearOperator(
             (size, size),
-            matvec=lambda x: lu.solve(np.ravel(x) / w) / d,
-            rmatvec=lambda x: lu.solve(np.ravel(x) / d, trans="T") / w,
+            matvec=lambda x: lu.solve(np.ravel(x) / d, trans="T") / w,
+            rmatvec=lambda x: lu.solve(np.ravel(x) / w) / d,
             dtype=float,
         )
         value = float(onenormest(operator))
