@@ -10,6 +10,8 @@ text is never given to ``eval`` or ``exec``.
 from __future__ import annotations
 
 import ast
+import io
+import tokenize
 from collections.abc import Mapping
 
 import casadi as ca
@@ -39,9 +41,24 @@ _BINARY = {
     ast.Mult: lambda x, y: x * y,
     ast.Div: lambda x, y: x / y,
     ast.Pow: lambda x, y: x**y,
-    # '^' is the power operator in problem files, as in the thesis's notation.
-    ast.BitXor: lambda x, y: x**y,
 }
+
+
+def _caret_to_power(text: str) -> str:
+    """'^' means power in problem files (the thesis's notation); Python's grammar gives '^' the
+    precedence of bitwise xor, below '+', so each '^' operator token is rewritten as '**' first."""
+    try:
+        tokens = list(tokenize.generate_tokens(io.StringIO(text).readline))
+    except (tokenize.TokenError, IndentationError, SyntaxError):
+        return text  # ast.parse reports the error with its position
+    line_starts = [0]
+    for line in text.splitlines(keepends=True):
+        line_starts.append(line_starts[-1] + len(line))
+    carets = [line_starts[tok.start[0] - 1] + tok.start[1] for tok in tokens
+              if tok.type == tokenize.OP and tok.string == "^"]
+    for offset in reversed(carets):
+        text = text[:offset] + "**" + text[offset + 1:]
+    return text
 
 
 def _token(node: ast.AST, text: str) -> str:
@@ -66,10 +83,11 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
     stripped = text.strip()
     if not stripped:
         raise ExpressionError(f"{where} is empty; expected an expression such as 'v' or '-k*x'")
+    source = _caret_to_power(stripped)
     try:
-        tree = ast.parse(stripped, mode="eval")
+        tree = ast.parse(source, mode="eval")
     except SyntaxError as err:
-        near = f" near {stripped[err.offset - 1:]!r}" if err.offset else ""
+        near = f" near {source[err.offset - 1:]!r}" if err.offset else ""
         raise ExpressionError(f"{where}: cannot parse {stripped!r}{near}") from None
 
     def walk(node: ast.AST):
@@ -77,7 +95,7 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
             return walk(node.body)
         if isinstance(node, ast.Constant):
             if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
-                raise ExpressionError(f"{where}: {_token(node, stripped)!r} is not a number")
+                raise ExpressionError(f"{where}: {_token(node, source)!r} is not a number")
             return float(node.value)
         if isinstance(node, ast.Name):
             if node.id in symbols:
@@ -95,7 +113,7 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
             name = node.func.id if isinstance(node.func, ast.Name) else None
             if name not in FUNCTIONS:
                 raise ExpressionError(
-                    f"{where}: call of {_token(node.func, stripped)!r} is not allowed; "
+                    f"{where}: call of {_token(node.func, source)!r} is not allowed; "
                     f"allowed functions: {', '.join(FUNCTIONS)}"
                 )
             if node.keywords:
@@ -103,6 +121,6 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
             if len(node.args) != _ARITY[name]:
                 raise ExpressionError(f"{where}: {name}() takes {_ARITY[name]} argument(s), got {len(node.args)}")
             return FUNCTIONS[name](*[walk(arg) for arg in node.args])
-        raise ExpressionError(f"{where}: {_token(node, stripped)!r} is not allowed in an expression")
+        raise ExpressionError(f"{where}: {_token(node, source)!r} is not allowed in an expression")
 
     return walk(tree)
