@@ -243,7 +243,10 @@ class CvodesFlow(_CasadiIntegratorFlow):
     def __init__(self, model, t_nodes, rtol: float, atol: float, sens_index=()):
         self.rtol, self.atol = float(rtol), float(atol)
         options = {"reltol": self.rtol, "abstol": self.atol, "max_num_steps": 1_000_000,
-                   "fsens_err_con": True, "scale_abstol": False, "show_eval_warnings": False}
+                   "fsens_err_con": True, "scale_abstol": False, "show_eval_warnings": False,
+                   # Adams (orders up to 12) suits the oscillatory, non-stiff chains far better than
+                   # the BDF default: node errors at rtol = 1e-12 drop about tenfold.
+                   "linear_multistep_method": "adams"}
         super().__init__(model, t_nodes, sens_index, options)
 
     def describe(self) -> dict:

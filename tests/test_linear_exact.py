@@ -1,0 +1,101 @@
+"""Linear chains against their exact (matrix-exponential) solutions; observed order of RK4."""
+
+import numpy as np
+import pytest
+
+import casbvp
+from reference import exact_linear
+
+
+def random_linear_problem(seed: int):
+    """A random linear chain (N = 1..5, horizon 1-20 s) and a random rank-n condition pattern."""
+    rng = np.random.default_rng(seed)
+    n_dof = int(rng.integers(1, 6))
+    n = 2 * n_dof
+    model = casbvp.chain(rng.uniform(1, 100, n_dof), rng.uniform(10, 1000, n_dof), c=rng.uniform(0, 5, n_dof),
+                         alpha=rng.uniform(0, 0.5, n_dof), beta=rng.uniform(0, 0.5, n_dof))
+    horizon = float(rng.uniform(1, 20))
+    # Each state is fixed at a, at b, or appears in a random mixed row; the whole is rank n.
+    kind = rng.integers(0, 3, n)
+    A = np.zeros((n, n))
+    B = np.zeros((n, n))
+    for j in range(n):
+        if kind[j] == 0:
+            A[j, j] = 1.0
+        elif kind[j] == 1:
+            B[j, j] = 1.0
+        else:
+            A[j] = rng.normal(size=n) * (rng.random(n) < 0.4)
+            B[j] = rng.normal(size=n) * (rng.random(n) < 0.4)
+            B[j, j] += 1.0
+    C = rng.normal(scale=0.1, size=n)
+    return model, horizon, A, B, C
+
+
+def condensed_conditioning(model, A, B, horizon):
+    import scipy.linalg
+
+    J = model.jacobian(0.0, np.zeros(model.n_states), model.param_values())
+    return np.linalg.cond(A + B @ scipy.linalg.expm(J * horizon))
+
+
+def kept_problems(count: int):
+    kept, seed = [], 0
+    while len(kept) < count:
+        model, horizon, A, B, C = random_linear_problem(seed)
+        seed += 1
+        try:
+            bc = casbvp.LinearBC(A, B, C)
+        except casbvp.InputError:
+            continue  # a rank-deficient draw
+        if condensed_conditioning(model, A, B, horizon) < 1e4:
+            kept.append((seed - 1, model, horizon, bc))
+    return kept
+
+
+PROBLEMS = kept_problems(12)
+
+
+@pytest.mark.parametrize("seed, model, horizon, bc", PROBLEMS, ids=[f"seed{p[0]}-N{p[1].n_states // 2}" for p in PROBLEMS])
+def test_cvodes_nodes_equal_the_matrix_exponential(seed, model, horizon, bc):
+    bvp = casbvp.BVP(model, (0.0, horizon), bc)
+    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12)
+    exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, horizon)(sol.t_nodes)
+    assert sol.success and sol.max_residual <= 1e-9
+    # CVODES at rtol = atol = 1e-12 misses the exact flow over a segment by ~1e-10 (measured here
+    # on the exact nodes); the shooting system amplifies such defects by at most `conditioning`.
+    # That product bounds the node error, and casbvp's estimate must honour it.
+    flow_error = np.max(np.abs(sol._flow.propagate(exact[:, :-1], sol._q) - exact[:, 1:]) / (1 + np.abs(exact[:, 1:])))
+    scaled_error = np.max(np.abs(sol.y_nodes - exact) / (1 + np.abs(exact)))
+    assert flow_error < 1e-9
+    assert scaled_error <= 2 * sol.conditioning * flow_error + 1e-13
+    # And relative to each state's largest value, as the project's error measure does.
+    relative = np.max(np.abs(sol.y_nodes - exact) / np.abs(exact).max(axis=1, keepdims=True))
+    assert relative < 2e-8
+
+
+def test_rk4_converges_with_order_four():
+    model = casbvp.chain([10.0, 10.0], [100.0, 100.0], c=[0.5, 0.2], alpha=[0.3, 0.3], beta=[0.3, 0.3])
+    bc = casbvp.LinearBC.from_values(model, {"x1": 0.01, "x2": 0.02}, {"v1": -0.6, "v2": -0.8})
+    bvp = casbvp.BVP(model, (0.0, 20.0), bc)
+    exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, 20.0)
+    errors = []
+    for step in (0.04, 0.02, 0.01):
+        sol = casbvp.solve(bvp, segments=20, step=step)
+        errors.append(np.max(np.abs(sol.y_nodes - exact(sol.t_nodes))))
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    # Global error of a 4th-order method scales as h^4: halving h divides it by 16.
+    assert all(13.0 < r < 19.0 for r in ratios), ratios
+
+
+def test_dense_output_is_reintegrated_not_interpolated():
+    model = casbvp.chain([10.0, 10.0], [100.0, 100.0], alpha=[0.3, 0.3], beta=[0.3, 0.3])
+    bc = casbvp.LinearBC.from_values(model, {"x1": 0.01, "x2": 0.02}, {"v1": -0.6113, "v2": -0.8557})
+    bvp = casbvp.BVP(model, (0.0, 100.0), bc)
+    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12, segments=50)
+    exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, 100.0)
+    t = np.linspace(0.0, 100.0, 2001)
+    scale = np.abs(exact(t)).max(axis=1, keepdims=True)
+    # Between nodes 2 s apart (about 1.6 periods) an interpolant would be off by O(1).
+    assert np.max(np.abs(sol(t) - exact(t)) / scale) < 1e-7  # CVODES-level accuracy over 100 s
+    np.testing.assert_allclose(sol(sol.t_nodes), sol.y_nodes, rtol=0, atol=1e-9)
