@@ -1,0 +1,88 @@
+"""Manufactured nonlinear BVPs from the thesis's data: conditions read off an IVP, then solved.
+
+y(a) is chosen, an IVP is integrated to b, half of the conditions are kept at a and half at b.
+With the same flow map on both sides the BVP's exact discrete solution is that IVP, so y(a) must be
+recovered up to rounding (consistency); with CVODES on both sides, up to CVODES's accuracy.
+"""
+
+import itertools
+
+import numpy as np
+import pytest
+
+import casbvp
+from reference import CASES, COMBINATIONS, TABLE10, TABLE12, manufactured, thesis_chain
+
+YA_2DOF = np.array([0.01, 0.70, 0.02, 0.80])           # Table 5 values
+YA_3DOF = np.array([0.01, 0.70, 0.02, 0.80, 0.80, 0.90])  # Table 11 values
+PATTERNS_2DOF = {"table9": ["x1", "x2"], "velocities-at-a": ["v1", "v2"], "mass1-at-a": ["x1", "v1"]}
+PATTERNS_3DOF = {"table11": ["x1", "x2", "x3"], "mixed": ["x1", "v2", "x3"]}
+SETS = list(itertools.product(COMBINATIONS, CASES))
+
+
+def relative_error(sol, ya):
+    return float(np.linalg.norm(sol.y_a - ya) / np.linalg.norm(ya))
+
+
+@pytest.mark.parametrize("method", ["newton", "ipopt"])
+@pytest.mark.parametrize("combination, case", SETS)
+def test_table10_set1_rk4_consistency(combination, case, method):
+    model = thesis_chain(TABLE10[1], combination, case)
+    for pattern, at_a in PATTERNS_2DOF.items():
+        bvp, _ = manufactured(model, YA_2DOF, 0.0, 100.0, at_a, step=0.02, segments=50)
+        for guess in (None, "simulate"):
+            sol = casbvp.solve(bvp, method, segments=50, step=0.02, guess=guess)
+            assert sol.success and sol.max_residual <= 1e-9
+            assert relative_error(sol, YA_2DOF) < 1e-8, (pattern, guess)
+
+
+@pytest.mark.parametrize("method", ["newton", "ipopt"])
+@pytest.mark.parametrize("combination, case", SETS)
+def test_table12_3dof_rk4_consistency(combination, case, method):
+    model = thesis_chain(TABLE12, combination, case)
+    for pattern, at_a in PATTERNS_3DOF.items():
+        bvp, _ = manufactured(model, YA_3DOF, 0.0, 50.0, at_a, step=0.02, segments=25)
+        sol = casbvp.solve(bvp, method, segments=25, step=0.02, guess="simulate")
+        assert sol.success and sol.max_residual <= 1e-9
+        assert relative_error(sol, YA_3DOF) < 1e-8, pattern
+
+
+CVODES = dict(integrator="cvodes", rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["newton", "ipopt"])
+@pytest.mark.parametrize("combination, case", SETS)
+def test_table10_set1_cvodes(combination, case, method):
+    model = thesis_chain(TABLE10[1], combination, case)
+    bvp, _ = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], segments=50, **CVODES)
+    sol = casbvp.solve(bvp, method, segments=50, **CVODES)
+    assert sol.success
+    assert relative_error(sol, YA_2DOF) < 1e-7
+
+
+@pytest.mark.parametrize("method", ["newton", "ipopt"])
+@pytest.mark.parametrize("combination", COMBINATIONS)
+def test_table12_3dof_cvodes(combination, method):
+    model = thesis_chain(TABLE12, combination, "d")
+    bvp, _ = manufactured(model, YA_3DOF, 0.0, 50.0, PATTERNS_3DOF["table11"], segments=25, **CVODES)
+    sol = casbvp.solve(bvp, method, segments=25, **CVODES)
+    assert sol.success
+    assert relative_error(sol, YA_3DOF) < 1e-7
+
+
+@pytest.mark.parametrize("combination, case", SETS)
+def test_table10_set2_error_is_bounded_by_conditioning(combination, case):
+    # Data set 2 under the Table 9 pattern amplifies errors by about 1e5: the error achieved with
+    # CVODES is reported beside casbvp's conditioning estimate.  The manufactured nodes are exact
+    # for this flow map, so the error comes from the residual left at the solution (CVODES's
+    # step selection makes the flow non-smooth at ~1e-13) and must stay within conditioning x residual.
+    model = thesis_chain(TABLE10[2], combination, case)
+    bvp, ivp = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], segments=50, **CVODES)
+    sol = casbvp.solve(bvp, segments=50, **CVODES)
+    assert sol.success
+    exact = ivp.y_nodes
+    scaled_error = np.max(np.abs(sol.y_nodes - exact) / (1 + np.abs(exact)))
+    print(f"set 2, combination {combination}, case {case}: error(y(a)) {relative_error(sol, YA_2DOF):.2e}, "
+          f"conditioning {sol.conditioning:.2e}, residual {sol.max_residual:.1e}")
+    assert sol.conditioning > 1e4  # this family is ill-conditioned, and the estimate says so
+    assert scaled_error <= 2 * sol.conditioning * max(sol.max_residual, 1e-16)

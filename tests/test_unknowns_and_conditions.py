@@ -1,0 +1,116 @@
+"""Unknown parameters, nonlinear conditions, and the simulate / guess paths."""
+
+import math
+import textwrap
+
+import numpy as np
+import pytest
+
+import casbvp
+
+
+def oscillator():
+    return casbvp.Model(["x", "v"], {"x": "v", "v": "-w^2*x"}, {"w": 1.0}, pairs=[("x", "v")])
+
+
+@pytest.mark.parametrize("method", ["newton", "ipopt"])
+@pytest.mark.parametrize("integrator", ["rk4", "cvodes", "collocation"])
+def test_unknown_frequency_is_pi(method, integrator):
+    # x'' = -w^2 x, x(0) = 0, v(0) = 1, x(1) = 0: the first eigenvalue is w = pi, x = sin(pi t)/pi.
+    model = oscillator()
+    bc = casbvp.LinearBC.from_values(model, {"x": 0.0, "v": 1.0}, {"x": 0.0}, extra_rows=1)
+    bvp = casbvp.BVP(model, (0.0, 1.0), bc, unknowns={"w": 3.0})
+    options = {"rk4": dict(step=1e-3), "cvodes": dict(rtol=1e-12, atol=1e-12), "collocation": dict(step=1e-2)}[integrator]
+    # From zeros the Jacobian column of w vanishes (x = 0 makes -w^2 x independent of w): start
+    # from the IVP through the conditions at a instead.
+    sol = casbvp.solve(bvp, method, integrator=integrator, segments=5, guess="simulate", **options)
+    assert sol.unknowns["w"] == pytest.approx(math.pi, rel=1e-9)
+    t = np.linspace(0, 1, 11)
+    np.testing.assert_allclose(sol(t)[0], np.sin(math.pi * t) / math.pi, atol=1e-9)
+
+
+def test_nonlinear_conditions_from_strings_and_callables():
+    model = oscillator()
+    texts = casbvp.NonlinearBC(["x_a^2 + v_a^2 - 1", "x_b"])
+    func = casbvp.NonlinearBC(lambda ya, yb, p: [ya["x"] ** 2 + ya["v"] ** 2 - 1, yb["x"]])
+    for bc in (texts, func):
+        bvp = casbvp.BVP(model, (0.0, math.pi / 2), bc)
+        sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12, guess=lambda t: [np.cos(t), -np.sin(t)])
+        # x = cos t: x(pi/2) = 0 and x(0)^2 + v(0)^2 = 1.
+        assert sol.y_a == pytest.approx([1.0, 0.0], abs=1e-9)
+
+
+def test_problem_file_with_generic_ode_and_unknowns(tmp_path):
+    path = tmp_path / "eigen.toml"
+    path.write_text(textwrap.dedent("""
+        title = "first eigenvalue"
+        [model]
+        kind = "ode"
+        states = ["x", "v"]
+        [model.rhs]
+        x = "v"
+        v = "-w^2*x"
+        [interval]
+        a = 0.0
+        b = 1.0
+        [unknowns]
+        w = 3.0
+        [bc.a]
+        x = 0.0
+        v = 1.0
+        [bc.b]
+        x = 0.0
+        [solver]
+        guess = "simulate"
+        integrator = "cvodes"
+        rtol = 1e-12
+        atol = 1e-12
+        segments = 4
+    """))
+    sol = casbvp.solve(casbvp.load(path))
+    assert sol.unknowns["w"] == pytest.approx(math.pi, rel=1e-9)
+    assert sol.summary()["unknowns"]["w"] == pytest.approx(math.pi, rel=1e-9)
+
+
+def test_guess_forms_agree():
+    model = casbvp.chain([10.0, 10.0], [100.0, 100.0], alpha=[0.3, 0.3], beta=[0.3, 0.3])
+    bc = casbvp.LinearBC.from_values(model, {"x1": 0.01, "x2": 0.02}, {"v1": -0.6113, "v2": -0.8557})
+    bvp = casbvp.BVP(model, (0.0, 20.0), bc)
+    first = casbvp.solve(bvp, segments=16)
+    for guess in ("zeros", 0.1, [0.01, 0.0, 0.02, 0.0], "simulate", ("simulate", [0, 1, 0, 1]),
+                  lambda t: np.zeros((4, np.size(t))), first, first.y_nodes):
+        sol = casbvp.solve(bvp, segments=16, guess=guess)
+        assert np.max(np.abs(sol.y_nodes - first.y_nodes)) < 1e-12
+    with pytest.raises(casbvp.InputError, match="guess array must have shape"):
+        casbvp.solve(bvp, segments=16, guess=np.zeros((3, 3)))
+
+
+def test_simulate_matches_the_solution_it_started_from():
+    bvp = casbvp.load("divergence-2dof")
+    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12)
+    ivp = casbvp.simulate(bvp.model, sol.y_a, (0.0, 5.0), params=dict(bvp.params), integrator="cvodes",
+                          rtol=1e-12, atol=1e-12)
+    assert ivp.success and ivp.method == "simulate"
+    t = np.linspace(0.0, 5.0, 51)
+    np.testing.assert_allclose(ivp(t), sol(t), atol=1e-8)
+
+
+def test_jit_gives_the_same_answer_and_is_cached():
+    bvp = casbvp.load("table4-set1-fdv")
+    plain = casbvp.solve(bvp, segments=40, step=0.01)
+    first = casbvp.solve(bvp, segments=40, step=0.01, jit=True)
+    second = casbvp.solve(bvp, segments=40, step=0.01, jit=True)
+    assert first.stats["jit"] and second.stats["jit"]
+    assert not second.stats["compiled"]  # loaded from the on-disk cache
+    np.testing.assert_allclose(first.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(second.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
+    # Other parameter values reuse the same compiled library: parameters are inputs, not constants.
+    other = casbvp.solve(bvp.replace(params={"beta[1]": 0.1}), segments=40, step=0.01, jit=True)
+    assert other.success and not other.stats["compiled"]
+
+
+def test_step_that_does_not_divide_the_segment_is_reported():
+    bvp = casbvp.load("table4-set1-fdv")
+    sol = casbvp.solve(bvp, segments=10, step=0.03)
+    assert sol.stats["step"] == pytest.approx(10.0 / 333)
+    assert "does not divide" in sol.message
