@@ -18,10 +18,11 @@ Matched accuracy: each method gets its own best settings that reach an error <= 
   number of segments M (the discrete RK4 trajectory is the same), so M is then picked among a few
   values (each a whole number of steps per segment) by the fastest warm jit solve.
 * scipy solve_bvp (4th-order collocation, adaptive mesh, analytic Jacobians, zero guess): for
-  each uniform initial mesh of a few hundred to a few thousand nodes, ``tol`` is tightened by
-  decades from 1e-3 until the error of ``res.sol`` is <= 1e-6; the fastest mesh wins.  As a
-  supplementary line (not used for the headline ratio) larger uniform initial meshes are also
-  tried, at which solve_bvp can reach 1e-6 without refining.
+  each uniform initial mesh of a few hundred to a few thousand nodes, ``tol`` is tightened from
+  1e-3 by decades (with 5e-7 and 2e-7 in between, where solve_bvp crosses the target; the step
+  grid of casbvp is finer than halving too) until the error of ``res.sol`` is <= 1e-6; the
+  fastest mesh wins.  As a supplementary line (not used for the headline ratio) larger uniform
+  initial meshes are also tried, at which solve_bvp reaches 1e-6 without refining.
 
 Timings (time.perf_counter, medians):
 
@@ -34,6 +35,9 @@ Timings (time.perf_counter, medians):
 * The command line end to end: ``casbvp solve table4-set1-fdv --json --jit --step H --segments M``
   in a subprocess, once to warm up, then the median wall clock of 5 runs including interpreter
   start-up (the project's target is < 2 s); its JSON must report ``"success": true``.
+
+Minimum times and the load average are recorded too: other work on the machine makes single
+timings noisy (solve_bvp more than casbvp).
 
 A fresh temporary directory is used as the jit cache (CASBVP_CACHE, set before casbvp is
 imported and passed to the subprocesses) and removed at the end.  Results are printed as a table

@@ -184,7 +184,28 @@ def _solver(section: dict) -> dict:
             out[key] = value
         else:
             out[key] = _typed(value, expected, f"solver.{key}")
+    _check_solver_values(out)
     return out
+
+
+def _check_solver_values(options: dict) -> None:
+    """The [solver] values that can be judged without solving, judged at load time."""
+    from .integrators import INTEGRATORS
+    from .solvers import METHODS
+
+    choices = {"method": tuple(METHODS), "integrator": INTEGRATORS, "objective": ("feasibility", "least-squares")}
+    for key, allowed in choices.items():
+        if key in options and options[key] not in allowed:
+            raise ProblemFileError(f"[solver] unknown {key} {options[key]!r}; expected one of: {', '.join(allowed)}")
+    for key in ("segments", "max_iter"):
+        if key in options and options[key] < 1:
+            raise ProblemFileError(f"[solver] `{key}` must be a positive integer, got {options[key]}")
+    for key in ("step", "rtol", "atol", "tol"):
+        if key in options and not options[key] > 0:
+            raise ProblemFileError(f"[solver] `{key}` must be positive, got {options[key]}")
+    guess = options.get("guess")
+    if isinstance(guess, str) and guess not in ("zeros", "simulate"):
+        raise ProblemFileError(f"[solver] `guess` must be \"zeros\", \"simulate\" or a number, got {guess!r}")
 
 
 # -- checks ---------------------------------------------------------------------------------------
