@@ -3,7 +3,8 @@
 The generated source depends only on the problem's structure (model expressions, step, number of
 steps and segments); parameter values and node times are inputs.  So a second run of the same
 problem, or of the same model with other parameter values, loads the shared object without
-compiling again.
+compiling again -- and without generating the code, since the key is a hash of a description
+of that structure rather than of the code itself.
 """
 
 from __future__ import annotations
@@ -26,25 +27,27 @@ def cache_dir() -> Path:
     return Path(root) / "jit"
 
 
-def compile_functions(functions: list[ca.Function], stem: str) -> tuple[list[ca.Function], dict]:
-    """Compiled equivalents of ``functions`` and a report {compiled, cached, seconds, path}.
+def compile_functions(names: list[str], build, stem: str, identity: str) -> tuple[list[ca.Function], dict]:
+    """Compiled functions ``names`` and a report {compiled, cached, seconds, path}.
 
-    Raises ``RuntimeError`` with the compiler's message when no compiler is usable.
+    ``identity`` is a description of everything the generated code depends on; the library is
+    looked up by its hash, and ``build()`` (returning the CasADi functions to generate) is called
+    only when it is not in the cache.  Raises ``RuntimeError`` when no compiler is usable.
     """
     started = time.perf_counter()
-    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
-    for function in functions:
-        generator.add(function)
-    source = generator.dump()
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
-    key = hashlib.sha256("\n".join([ca.__version__, compiler, *CFLAGS, source]).encode()).hexdigest()[:24]
+    key = hashlib.sha256("\n".join([ca.__version__, compiler, *CFLAGS, stem, identity]).encode()).hexdigest()[:24]
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     library = directory / f"{stem}_{key}.so"
     cached = library.exists()
     if not cached:
+        generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+        for function in build():
+            generator.add(function)
+        source = generator.dump()
         with tempfile.TemporaryDirectory(dir=directory) as work:
             c_file = Path(work) / f"{stem}.c"
             c_file.write_text(source)
@@ -55,6 +58,6 @@ def compile_functions(functions: list[ca.Function], stem: str) -> tuple[list[ca.
                 raise RuntimeError(f"C compilation failed: {result.stderr.strip().splitlines()[-1:]}")
             # Rename is atomic: a concurrent run sees either no library or a complete one.
             os.replace(built, library)
-    compiled = [ca.external(function.name(), str(library)) for function in functions]
+    compiled = [ca.external(name, str(library)) for name in names]
     report = {"compiled": not cached, "cached": cached, "seconds": time.perf_counter() - started, "path": str(library)}
     return compiled, report

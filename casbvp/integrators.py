@@ -17,8 +17,11 @@ CVODES and collocation use CasADi's integrators and their own sensitivity machin
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
 import time
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -26,6 +29,8 @@ import numpy as np
 from .errors import InputError
 
 INTEGRATORS = ("rk4", "cvodes", "collocation")
+# Generated code depends on how this module builds it: part of the compiled-code cache key.
+_SOURCE_DIGEST = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
 
 
 def _selection(n_q: int, index) -> ca.DM:
@@ -92,19 +97,18 @@ class FlowMap:
         return getattr(self, "_symbolic_flow_map", self._flow_map)
 
     def jit(self) -> None:
-        from ._jit import compile_functions
-
-        self._symbolic_flow_map = self._flow_map
-        (self._flow_map, self._sens_map), self.compile_report = compile_functions(
-            [self._flow_map, self._sens_map], f"casbvp_{self.name}"
-        )
+        raise RuntimeError(f"jit applies to the fixed-step rk4 integrator; {self.name} runs in CasADi's own code")
 
     def describe(self) -> dict:
         return {"integrator": self.name, "segments": self.n_segments}
 
 
 class RK4Flow(FlowMap):
-    """Classical fixed-step RK4 with step ``h = H / steps_per_segment``."""
+    """Classical fixed-step RK4 with step ``h = H / steps_per_segment``.
+
+    The CasADi functions are built on first use: a solve whose compiled library is already in
+    the cache never builds the symbolic sensitivity graph at all.
+    """
 
     name = "rk4"
 
@@ -114,38 +118,85 @@ class RK4Flow(FlowMap):
         self.steps_per_segment = int(steps_per_segment)
         self.h = self.H / self.steps_per_segment
         n, q = self.n, self._q
-        y = ca.SX.sym("y", n)
-        t = ca.SX.sym("t")
+        self._y = ca.SX.sym("y", n)
+        self._t = ca.SX.sym("t")
         h = ca.SX.sym("h")
-        y_next = self._rk4(y, t, q, h)
-        self._step_h = ca.Function("rk4_step_h", [y, t, h, q], [y_next])
-        y_fixed = ca.substitute(y_next, h, ca.SX(self.h))
-
-        state = ca.vertcat(y, t)
-        step = ca.Function("rk4_step", [state, q], [ca.vertcat(y_fixed, t + self.h)])
-        self._trajectory = step.mapaccum("rk4_steps", self.steps_per_segment)
-        start = ca.MX.sym("start", n + 1)
-        qm = ca.MX.sym("q", self.n_q)
-        segment = ca.Function("rk4_segment", [start, qm], [self._trajectory(start, qm)[:n, -1]])
-
-        S = ca.SX.sym("S", n, self.n_sens)
-        seed = ca.vertcat(S, ca.horzcat(ca.DM.zeros(self.n_q, n), _selection(self.n_q, self.sens_index)))
-        S_next = ca.jtimes(y_fixed, ca.vertcat(y, q), seed)
-        sens_state = ca.vertcat(y, t, ca.vec(S))
-        sens_step = ca.Function("rk4_sens_step", [sens_state, q], [ca.vertcat(y_fixed, t + self.h, ca.vec(S_next))])
-        sens_steps = sens_step.mapaccum("rk4_sens_steps", self.steps_per_segment)
-        y0 = ca.MX.sym("y0", n)
-        t0 = ca.MX.sym("t0")
-        eye = ca.DM.eye(n)
-        start_sens = ca.vertcat(y0, t0, ca.vec(ca.horzcat(eye, ca.DM.zeros(n, len(self.sens_index)))))
-        last = sens_steps(start_sens, qm)[:, -1]
-        sens_segment = ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
-        flow_segment = ca.Function("rk4_flow_segment", [y0, t0, qm], [segment(ca.vertcat(y0, t0), qm)])
-        M = self.n_segments
-        self._flow_segment = flow_segment
-        self._flow_map = _renamed(flow_segment.map(M), f"rk4_flow_{M}")
-        self._sens_map = _renamed(sens_segment.map(M), f"rk4_sens_{M}")
+        y_next = self._rk4(self._y, self._t, q, h)
+        self._step_h = ca.Function("rk4_step_h", [self._y, self._t, h, q], [y_next])
+        self._y_fixed = ca.substitute(y_next, h, ca.SX(self.h))
         self.build_seconds = time.perf_counter() - started
+
+    def _timed(self, build):
+        started = time.perf_counter()
+        value = build()
+        self.build_seconds += time.perf_counter() - started
+        return value
+
+    @functools.cached_property
+    def _trajectory(self) -> ca.Function:
+        def build():
+            state = ca.vertcat(self._y, self._t)
+            step = ca.Function("rk4_step", [state, self._q], [ca.vertcat(self._y_fixed, self._t + self.h)])
+            return step.mapaccum("rk4_steps", self.steps_per_segment)
+        return self._timed(build)
+
+    @functools.cached_property
+    def _flow_segment(self) -> ca.Function:
+        def build():
+            y0, t0, qm = ca.MX.sym("y0", self.n), ca.MX.sym("t0"), ca.MX.sym("q", self.n_q)
+            return ca.Function("rk4_flow_segment", [y0, t0, qm], [self._trajectory(ca.vertcat(y0, t0), qm)[: self.n, -1]])
+        return self._timed(build)
+
+    @functools.cached_property
+    def _flow_map(self) -> ca.Function:
+        return self._timed(lambda: _renamed(self._flow_segment.map(self.n_segments), f"rk4_flow_{self.n_segments}"))
+
+    @functools.cached_property
+    def _sens_map(self) -> ca.Function:
+        def build():
+            n, q, y, t = self.n, self._q, self._y, self._t
+            S = ca.SX.sym("S", n, self.n_sens)
+            if self.sens_index:
+                seed = ca.vertcat(S, ca.horzcat(ca.DM.zeros(self.n_q, n), _selection(self.n_q, self.sens_index)))
+                S_next = ca.jtimes(self._y_fixed, ca.vertcat(y, q), seed)
+            else:
+                S_next = ca.jtimes(self._y_fixed, y, S)
+            sens_state = ca.vertcat(y, t, ca.vec(S))
+            sens_step = ca.Function("rk4_sens_step", [sens_state, q], [ca.vertcat(self._y_fixed, t + self.h, ca.vec(S_next))])
+            sens_steps = sens_step.mapaccum("rk4_sens_steps", self.steps_per_segment)
+            y0, t0, qm = ca.MX.sym("y0", n), ca.MX.sym("t0"), ca.MX.sym("q", self.n_q)
+            start = ca.vertcat(y0, t0, ca.vec(ca.horzcat(ca.DM.eye(n), ca.DM.zeros(n, len(self.sens_index)))))
+            last = sens_steps(start, qm)[:, -1]
+            segment = ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
+            return _renamed(segment.map(self.n_segments), f"rk4_sens_{self.n_segments}")
+        return self._timed(build)
+
+    def _code_identity(self) -> str:
+        """Everything the generated code depends on (the expressions, step, counts, this file)."""
+        return "|".join([self.name, str(self._y_fixed), repr(self.h), str(self.steps_per_segment), str(self.n_segments),
+                         str(self.sens_index), str(self.n_q), _SOURCE_DIGEST])
+
+    def jit(self) -> None:
+        from ._jit import compile_functions
+
+        symbolic = {}
+
+        def build():
+            symbolic["flow"] = self._flow_map
+            return [self._flow_map, self._sens_map]
+
+        names = [f"rk4_flow_{self.n_segments}", f"rk4_sens_{self.n_segments}"]
+        compiled, self.compile_report = compile_functions(names, build, f"casbvp_{self.name}", self._code_identity())
+        if "flow" in symbolic:
+            self._symbolic_flow_map = symbolic["flow"]
+        self.__dict__["_flow_map"], self.__dict__["_sens_map"] = compiled
+
+    @property
+    def symbolic_flow_map(self) -> ca.Function:
+        if "_symbolic_flow_map" not in self.__dict__:
+            self.__dict__["_symbolic_flow_map"] = self._timed(
+                lambda: _renamed(self._flow_segment.map(self.n_segments), f"rk4_flow_{self.n_segments}"))
+        return self.__dict__["_symbolic_flow_map"]
 
     def _rk4(self, y, t, q, h):
         k1 = self._rhs(t, y, q)
@@ -231,8 +282,6 @@ class _CasadiIntegratorFlow(FlowMap):
                                             span[need][None, :], q))
         return out
 
-    def jit(self) -> None:
-        raise RuntimeError(f"jit applies to the fixed-step rk4 integrator; {self.plugin} runs in CasADi's own code")
 
 
 class CvodesFlow(_CasadiIntegratorFlow):

@@ -10,7 +10,6 @@ with the LU factors already at hand.
 
 from __future__ import annotations
 
-import math
 import sys
 from dataclasses import dataclass, field
 
@@ -38,8 +37,10 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
            lambda_min: float = 1e-8, verbose: int = 0) -> NewtonResult:
     """Solve ``r(z) = 0`` for the transcription ``tr`` from ``z0``.
 
-    Converged when every scaled residual is ≤ ``tol`` and the last Newton correction is small
-    (scaled RMS ≤ ``step_tol``) or no longer reduces the residual (rounding floor).
+    Converged when every scaled residual is ≤ ``tol`` and the next correction is small (scaled
+    RMS ≤ ``step_tol``), or no longer reduces the residual (the rounding floor).  The correction
+    at an accepted iterate is the simplified Newton step that the monotonicity test has already
+    computed, so a converged iterate costs no new Jacobian.
     """
     from scipy.sparse.linalg import splu
 
@@ -47,10 +48,9 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     log: list[dict] = []
     lam = 1.0
     lu = J = None
+    r, J = tr.residual_and_jacobian(z)
     for iteration in range(max_iter + 1):
-        r, J = tr.residual_and_jacobian(z)
-        w = tr.weights(z)
-        scaled = np.abs(r * w)
+        scaled = np.abs(r * tr.weights(z))
         if not np.all(np.isfinite(scaled)) or not np.all(np.isfinite(J.data)):
             return NewtonResult(z, Status.NON_FINITE, iteration, "non-finite residual or Jacobian at the current iterate", log)
         res = float(scaled.max())
@@ -66,20 +66,22 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
         scale = tr.variable_scale(z)
         step_norm = _norm(dz, scale)
         entry = {"iteration": iteration, "residual": res, "step": step_norm}
+
         if res <= tol:
+            # Within tolerance already (e.g. a previous solution as guess): one full step, kept if it helps.
             z_try = z + dz
             r_try = tr.residual(z_try)
             res_try = float(np.max(np.abs(r_try * tr.weights(z_try))))
-            polished = bool(np.isfinite(res_try) and res_try <= res)
-            entry.update(lam=1.0 if polished else 0.0)
-            log.append(entry)
-            _report(verbose, entry)
-            if polished:
-                z = z_try
-                if step_norm <= step_tol:
-                    return NewtonResult(z, Status.SOLVED, iteration + 1, "", log, lu, J)
-                continue
-            return NewtonResult(z, Status.SOLVED, iteration, "rounding floor reached", log, lu, J)
+            improved = bool(np.isfinite(res_try) and res_try <= res)
+            entry.update(lam=1.0 if improved else 0.0)
+            _record(log, verbose, entry)
+            if not improved:
+                return NewtonResult(z, Status.SOLVED, iteration, "rounding floor reached", log, lu, J)
+            if step_norm <= step_tol:
+                return NewtonResult(z_try, Status.SOLVED, iteration + 1, "", log, lu, J)
+            z = z_try
+            r, J = tr.residual_and_jacobian(z)
+            continue
 
         # Damped step with the natural monotonicity test.
         lam = min(1.0, lam * 4.0) if iteration else 1.0
@@ -99,18 +101,24 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
             gap = _norm(dz_bar - (1.0 - lam) * dz, scale)
             mu = 0.5 * step_norm * lam * lam / max(gap, 1e-300)
             lam = min(mu, 0.5 * lam)
+        entry.update(lam=lam if accepted else 0.0)
+        _record(log, verbose, entry)
         if not accepted:
-            entry.update(lam=0.0)
-            log.append(entry)
-            _report(verbose, entry)
-            what = "every trial step gave NaN/Inf" if not np.all(np.isfinite(r_try)) else "no damped step passed the monotonicity test"
-            status = Status.NON_FINITE if not np.all(np.isfinite(r_try)) else Status.NOT_CONVERGED
+            finite = bool(np.all(np.isfinite(r_try)))
+            what = "no damped step passed the monotonicity test" if finite else "every trial step gave NaN/Inf"
+            status = Status.NOT_CONVERGED if finite else Status.NON_FINITE
             return NewtonResult(z, status, iteration, f"{what} (λ < {lambda_min:g}); max scaled residual {res:.3e}", log, lu, J)
-        entry.update(lam=lam)
-        log.append(entry)
-        _report(verbose, entry)
         z = z_try
+        res_new = float(np.max(np.abs(r_try * tr.weights(z))))
+        if lam == 1.0 and res_new <= tol and _norm(dz_bar, tr.variable_scale(z)) <= step_tol:
+            return NewtonResult(z, Status.SOLVED, iteration + 1, "", log, lu, J)
+        r, J = tr.residual_and_jacobian(z)
     raise AssertionError("unreachable")
+
+
+def _record(log: list, verbose: int, entry: dict) -> None:
+    log.append(entry)
+    _report(verbose, entry)
 
 
 def _report(verbose: int, entry: dict) -> None:

@@ -75,6 +75,7 @@ class Transcription:
         self.build_seconds = time.perf_counter() - started
         self.n_residual_evaluations = 0
         self.n_jacobian_evaluations = 0
+        self._last_residual = None
 
     # -- packing --------------------------------------------------------------------------------
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,6 +92,16 @@ class Transcription:
 
     # -- residual and Jacobian ----------------------------------------------------------------
     def residual(self, z: np.ndarray) -> np.ndarray:
+        # The last evaluation is kept: verifying the point a line search has just evaluated is the
+        # same computation on the same input, and is not repeated.
+        key = z.tobytes()
+        if self._last_residual is not None and self._last_residual[0] == key:
+            return self._last_residual[1].copy()
+        r = self._residual(z)
+        self._last_residual = (key, r)
+        return r.copy()
+
+    def _residual(self, z: np.ndarray) -> np.ndarray:
         self.n_residual_evaluations += 1
         Y, pu = self.unpack(z)
         q = self.q_of(pu)
@@ -239,10 +250,10 @@ def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
     """Estimate of ||(W J D)^-1||_inf: how much the largest scaled residual is amplified into the
     largest relative error of the unknowns.
 
-    W scales the rows as in the success test, D = diag(1 + |z|).  Hager-Higham estimate (1-norm of
-    the transpose) from a few solves with the sparse LU factors.
+    W scales the rows as in the success test, D = diag(1 + |z|).  Hager's estimator (as in
+    LAPACK's xLACON, deterministic) from a few solves with the sparse LU factors.
     """
-    from scipy.sparse.linalg import LinearOperator, onenormest, splu
+    from scipy.sparse.linalg import splu
 
     try:
         if lu is None:
@@ -251,15 +262,29 @@ def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
             lu = splu(J.tocsc())
         w = tr.weights(z)
         d = tr.variable_scale(z)
-        size = tr.size
-        # X = (W J D)^-1 = D^-1 J^-1 W^-1; ||X||_inf = ||X^T||_1, so the operator is X^T.
-        operator = LinearOperator(
-            (size, size),
-            matvec=lambda x: lu.solve(np.ravel(x) / d, trans="T") / w,
-            rmatvec=lambda x: lu.solve(np.ravel(x) / w) / d,
-            dtype=float,
-        )
-        value = float(onenormest(operator))
+        # X = (W J D)^-1 = D^-1 J^-1 W^-1 and ||X||_inf = ||X^T||_1: estimate the 1-norm of X^T.
+        value = _hager_one_norm(lambda x: lu.solve(x / d, trans="T") / w, lambda x: lu.solve(x / w) / d, tr.size)
     except (RuntimeError, ValueError, np.linalg.LinAlgError):
         return math.inf
     return value if math.isfinite(value) else math.inf
+
+
+def _hager_one_norm(apply, apply_transpose, size: int, iterations: int = 5) -> float:
+    """Lower estimate of ||A||_1 from products with A and A^T (Hager 1984, Higham 1988)."""
+    x = np.full(size, 1.0 / size)
+    estimate = 0.0
+    last = -1
+    for _ in range(iterations):
+        y = apply(x)
+        estimate = float(np.sum(np.abs(y)))
+        xi = np.where(y >= 0, 1.0, -1.0)
+        g = apply_transpose(xi)
+        j = int(np.argmax(np.abs(g)))
+        if j == last or np.abs(g[j]) <= g @ x:
+            break
+        x = np.zeros(size)
+        x[j] = 1.0
+        last = j
+    # Higham's safeguard: an alternating vector catches matrices the iteration underestimates.
+    alternating = np.array([(-1.0) ** i * (1.0 + i / max(size - 1, 1)) for i in range(size)])
+    return max(estimate, 2.0 * float(np.sum(np.abs(apply(alternating)))) / (3.0 * size))
