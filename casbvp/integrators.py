@@ -153,6 +153,10 @@ class RK4Flow(FlowMap):
 
     @functools.cached_property
     def _sens_map(self) -> ca.Function:
+        return self._timed(lambda: _renamed(self._sens_segment.map(self.n_segments), f"rk4_sens_{self.n_segments}"))
+
+    @functools.cached_property
+    def _sens_segment(self) -> ca.Function:
         def build():
             n, q, y, t = self.n, self._q, self._y, self._t
             S = ca.SX.sym("S", n, self.n_sens)
@@ -167,8 +171,7 @@ class RK4Flow(FlowMap):
             y0, t0, qm = ca.MX.sym("y0", n), ca.MX.sym("t0"), ca.MX.sym("q", self.n_q)
             start = ca.vertcat(y0, t0, ca.vec(ca.horzcat(ca.DM.eye(n), ca.DM.zeros(n, len(self.sens_index)))))
             last = sens_steps(start, qm)[:, -1]
-            segment = ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
-            return _renamed(segment.map(self.n_segments), f"rk4_sens_{self.n_segments}")
+            return ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
         return self._timed(build)
 
     def _code_identity(self) -> str:
@@ -179,21 +182,22 @@ class RK4Flow(FlowMap):
     def jit(self) -> None:
         from ._jit import compile_functions
 
-        symbolic = {}
+        names = [f"rk4_flow_{self.n_segments}", f"rk4_sens_{self.n_segments}"]
 
         def build():
-            symbolic["flow"] = self._flow_map
+            # Serial maps: generated OpenMP maps from this CasADi build crashed when called (the
+            # work memory it reports is sized for one thread).
             return [self._flow_map, self._sens_map]
 
-        names = [f"rk4_flow_{self.n_segments}", f"rk4_sens_{self.n_segments}"]
         compiled, self.compile_report = compile_functions(names, build, f"casbvp_{self.name}", self._code_identity())
-        if "flow" in symbolic:
-            self._symbolic_flow_map = symbolic["flow"]
         self.__dict__["_flow_map"], self.__dict__["_sens_map"] = compiled
+        self._jitted = True
 
     @property
     def symbolic_flow_map(self) -> ca.Function:
-        if "_symbolic_flow_map" not in self.__dict__:
+        if not getattr(self, "_jitted", False):
+            return self._flow_map
+        if "_symbolic_flow_map" not in self.__dict__:  # compiled code has no derivatives: rebuild the graph
             self.__dict__["_symbolic_flow_map"] = self._timed(
                 lambda: _renamed(self._flow_segment.map(self.n_segments), f"rk4_flow_{self.n_segments}"))
         return self.__dict__["_symbolic_flow_map"]
