@@ -158,7 +158,7 @@ def _report(solution, args, started) -> int:
         print(f"{solution.title}")
         print(f"  {solution.method}: {solution.message}")
         print(f"  segments {summary['segments']}, iterations {summary['iterations']}, "
-              f"conditioning {_fmt(summary['conditioning'])}, "
+              f"conditioning {_fmt(solution.conditioning)}, "
               f"wall time {summary['wall_time']:.2f} s")
         width = max(len(s) for s in solution.states)
         print(f"  {'state':{width}s} {'y(a)':>14s} {'y(b)':>14s}")
@@ -169,8 +169,8 @@ def _report(solution, args, started) -> int:
     return 0 if solution.success else 1
 
 
-def _fmt(value) -> str:
-    return "inf" if value is None else f"{value:.3g}"
+def _fmt(value: float) -> str:
+    return "n/a" if value != value else f"{value:.3g}"  # NaN: not estimated (an IVP)
 
 
 if __name__ == "__main__":
