@@ -38,7 +38,7 @@ class BVP:
     """
 
     __slots__ = ("model", "a", "b", "bc", "params", "unknowns", "inputs", "title", "solver_options",
-                 "source", "_p", "_u", "_unknown_index", "_bc_function", "_bc_scale")
+                 "source", "_p", "_u", "_unknown_index", "_bc_function", "_bc_scale", "_bc_derivatives")
 
     def __init__(self, model: Model, interval, bc, *, params: Mapping[str, float] | None = None,
                  unknowns: Mapping[str, float] | None = None, inputs: Mapping[str, float] | None = None,
@@ -99,6 +99,21 @@ class BVP:
         set_(self, "_bc_function", ca.Function("bc", [ya, yb, model.p], [g], ["ya", "yb", "p"], ["g"]))
         scale = bc.scale() if isinstance(bc, LinearBC) else bc.scale(expected_rows)
         set_(self, "_bc_scale", scale)
+
+    def bc_derivatives(self) -> ca.Function:
+        """``(ya, yb, p) -> (g, dg/dya, dg/dyb, dg/dp_unknown)``, built once per BVP."""
+        try:
+            return self._bc_derivatives
+        except AttributeError:
+            pass
+        n, n_p = self.n_states, len(self.model.param_names)
+        ya, yb, p = ca.SX.sym("ya", n), ca.SX.sym("yb", n), ca.SX.sym("p", n_p)
+        g = self._bc_function(ya, yb, p)
+        index = list(self._unknown_index)
+        dg_dp = ca.jacobian(g, p)[:, index] if index else ca.SX(g.numel(), 0)
+        function = ca.Function("bc_jac", [ya, yb, p], [g, ca.jacobian(g, ya), ca.jacobian(g, yb), dg_dp])
+        object.__setattr__(self, "_bc_derivatives", function)
+        return function
 
     def __setattr__(self, name, value):
         raise AttributeError("BVP is frozen; build a new one (see BVP.replace)")

@@ -63,13 +63,8 @@ class Transcription:
                 self.flow.jit()
             except RuntimeError as err:
                 self.jit_note = f"jit not used: {err}"
-        # Condition rows and their derivatives, all as one small function.
-        ya, yb = ca.SX.sym("ya", n), ca.SX.sym("yb", n)
-        p = ca.SX.sym("p", n_p)
-        g = bvp._bc_function(ya, yb, p)
-        dg_dp = ca.jacobian(g, p)[:, list(self.unknown_index)] if self.unknown_index else ca.SX(g.numel(), 0)
-        self._bc = ca.Function("bc_jac", [ya, yb, p], [g, ca.jacobian(g, ya), ca.jacobian(g, yb), dg_dp])
-        self.n_rows_bc = g.numel()
+        self._bc = bvp.bc_derivatives()
+        self.n_rows_bc = self._bc.size1_out(0)
         self.size = n * (M + 1) + self.n_unknowns
         self._pattern()
         self.build_seconds = time.perf_counter() - started
@@ -128,24 +123,19 @@ class Transcription:
         return r, J
 
     def _pattern(self):
-        n, M, q = self.n, self.M, self.n_unknowns
-        rows, cols = [], []
-        for i in range(M):
-            block_rows = i * n + np.arange(n)
-            columns = np.concatenate([i * n + np.arange(n), n * (M + 1) + np.arange(q)])
-            rows.append(np.repeat(block_rows, n + q))
-            cols.append(np.tile(columns, n))
-        rows.append(np.arange(n * M))
-        cols.append(n + np.arange(n * M))
+        """Row and column of every Jacobian entry, in the order `residual_and_jacobian` fills them."""
+        n, M, q, r = self.n, self.M, self.n_unknowns, self.n_rows_bc
+        segment = np.arange(M)[:, None, None]
+        row_in, col_in = np.arange(n)[None, :, None], np.arange(n + q)[None, None, :]
+        # Block i: rows of defect i, columns of node i (first n) and of the unknown parameters.
+        block_cols = np.where(col_in < n, segment * n + col_in, n * (M + 1) + col_in - n)
+        rows = [np.broadcast_to(segment * n + row_in, (M, n, n + q)).reshape(-1),
+                np.arange(n * M),
+                np.repeat(n * M + np.arange(r), n), np.repeat(n * M + np.arange(r), n), np.repeat(n * M + np.arange(r), q)]
+        cols = [np.broadcast_to(block_cols, (M, n, n + q)).reshape(-1),
+                n + np.arange(n * M),
+                np.tile(np.arange(n), r), np.tile(n * M + np.arange(n), r), np.tile(n * (M + 1) + np.arange(q), r)]
         self._minus_ones = -np.ones(n * M)
-        r0 = n * M
-        bc_rows = r0 + np.arange(self.n_rows_bc)
-        rows.append(np.repeat(bc_rows, n))
-        cols.append(np.tile(np.arange(n), self.n_rows_bc))
-        rows.append(np.repeat(bc_rows, n))
-        cols.append(np.tile(n * M + np.arange(n), self.n_rows_bc))
-        rows.append(np.repeat(bc_rows, q))
-        cols.append(np.tile(n * (M + 1) + np.arange(q), self.n_rows_bc))
         self._rows = np.concatenate(rows)
         self._cols = np.concatenate(cols)
 
