@@ -201,6 +201,13 @@ class RK4Flow(FlowMap):
         self.__dict__["_flow_map"], self.__dict__["_sens_map"] = compiled
         self._jitted = True
 
+    def symbolic_sens_map(self, *args):
+        """The mapped sensitivity sweep as a CasADi graph (for code generation), even after ``jit``."""
+        if "_symbolic_sens_map" not in self.__dict__:
+            self.__dict__["_symbolic_sens_map"] = self._timed(
+                lambda: _renamed(self._sens_segment.map(self.n_segments), f"rk4_sens_{self.n_segments}"))
+        return self.__dict__["_symbolic_sens_map"](*args)
+
     @property
     def symbolic_flow_map(self) -> ca.Function:
         if not getattr(self, "_jitted", False):
