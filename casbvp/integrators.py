@@ -337,6 +337,17 @@ class CollocationFlow(_CasadiIntegratorFlow):
                 "elements_per_segment": self.elements, "degree": self.degree}
 
 
+def refined(flow: FlowMap, sens_index=()) -> FlowMap:
+    """The same kind of flow map on the same segments, about 16x more accurate: half the RK4 step,
+    twice the collocation elements, or CVODES tolerances divided by 100 (down to 1e-14).  Used to
+    estimate the discretization error of a solution."""
+    if isinstance(flow, RK4Flow):
+        return RK4Flow(flow.model, flow.t_nodes, 2 * flow.steps_per_segment, sens_index)
+    if isinstance(flow, CollocationFlow):
+        return CollocationFlow(flow.model, flow.t_nodes, 2 * flow.elements, flow.degree, sens_index)
+    return CvodesFlow(flow.model, flow.t_nodes, max(flow.rtol / 100, 1e-14), max(flow.atol / 100, 1e-14), sens_index)
+
+
 def choose_step(omega_max: float, H: float, step: float | None) -> tuple[int, float, str | None]:
     """Steps per segment and the step used; a note when the requested step had to change.
 

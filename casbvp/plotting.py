@@ -82,7 +82,11 @@ def plot_phase(solution, path=None, *, t=None):
 
 
 def _title(solution) -> str:
-    verdict = "verified" if solution.success else f"NOT solved ({solution.status.value})"
     if solution.method == "simulate":
-        verdict = "IVP"
-    return f"{solution.title}\n{solution.method}, {len(solution.t_nodes) - 1} segments, {verdict}, max residual {solution.max_residual:.1e}"
+        return f"{solution.title}\ninitial value problem, {solution.stats.get('integrator', '')}"
+    if not solution.success:
+        return f"{solution.title}\n{solution.method}: NOT solved ({solution.status.value}), last iterate shown"
+    error = solution.error_estimate
+    accuracy = f", est. error {error:.0e}" if error is not None else ""
+    return (f"{solution.title}\n{solution.method}, {len(solution.t_nodes) - 1} segments: residual "
+            f"{solution.max_residual:.0e}{accuracy}")

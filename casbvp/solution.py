@@ -111,6 +111,12 @@ class Solution:
         return float(self.t_nodes[-1])
 
     @property
+    def error_estimate(self) -> float | None:
+        """Estimated discretization error of the nodes, relative to each state's largest value
+        (None when not estimated: a failed solve, ``estimate_error=False``, or an IVP)."""
+        return self.stats.get("error_estimate")
+
+    @property
     def max_residual(self) -> float:
         return float(self.residuals["max"])
 
@@ -152,6 +158,7 @@ class Solution:
             "max_residual": _json_float(self.max_residual),
             "tol": self.tol,
             "conditioning": _json_float(self.conditioning),
+            "error_estimate": None if self.error_estimate is None else _json_float(self.error_estimate),
             "iterations": int(self.stats.get("iterations", 0)),
             "wall_time": float(self.stats.get("wall_time", 0.0)),
             "segments": len(self.t_nodes) - 1,

@@ -99,3 +99,28 @@ def test_dense_output_is_reintegrated_not_interpolated():
     # Between nodes 2 s apart (about 1.6 periods) an interpolant would be off by O(1).
     assert np.max(np.abs(sol(t) - exact(t)) / scale) < 1e-7  # CVODES-level accuracy over 100 s
     np.testing.assert_allclose(sol(sol.t_nodes), sol.y_nodes, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("options, order", [
+    (dict(step=0.02), 4), (dict(step=0.01), 4), (dict(integrator="collocation", step=0.05), 6),
+])
+def test_discretization_error_estimate_matches_the_true_error(options, order):
+    # The estimate compares with a flow of half the step: for a method of order p it captures
+    # the fraction 1 - 2^-p of the true error (15/16 for RK4, 63/64 for 3-stage Gauss-Legendre).
+    bvp = casbvp.load("table4-set1-fdv")
+    bc = bvp.bc
+    sol = casbvp.solve(bvp, segments=50, **options)
+    exact = exact_linear(bvp.model, bvp.param_vector, bc.A, bc.B, bc.C, 0.0, 100.0)(sol.t_nodes)
+    true = np.max(np.abs(sol.y_nodes - exact).max(axis=1) / np.abs(sol.y_nodes).max(axis=1))
+    assert sol.error_estimate == pytest.approx((1 - 2.0**-order) * true, rel=0.02)
+    assert sol.summary()["error_estimate"] == sol.error_estimate
+
+
+def test_cvodes_error_estimate_is_of_the_right_size():
+    bvp = casbvp.load("table4-set1-fdv")
+    bc = bvp.bc
+    sol = casbvp.solve(bvp, segments=50, integrator="cvodes", rtol=1e-8, atol=1e-8)
+    exact = exact_linear(bvp.model, bvp.param_vector, bc.A, bc.B, bc.C, 0.0, 100.0)(sol.t_nodes)
+    true = np.max(np.abs(sol.y_nodes - exact).max(axis=1) / np.abs(sol.y_nodes).max(axis=1))
+    # Tolerances / 100 give a reference ~100x closer; the estimate is then within 10% of the truth.
+    assert sol.error_estimate == pytest.approx(true, rel=0.1)

@@ -12,7 +12,7 @@ from ..problem import BVP
 from ..solution import Solution, Status
 from .ipopt import ipopt
 from .newton import newton
-from .shooting import Transcription, conditioning, default_segments, simulate_nodes, verify
+from .shooting import Transcription, conditioning, default_segments, discretization_error, factorize, simulate_nodes, verify
 
 # Names used by the CLI and problem files -> implementations.
 METHODS = {"newton": newton, "ipopt": ipopt}
@@ -24,7 +24,7 @@ _SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "s
 def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, integrator: str | None = None,
           step: float | None = None, rtol: float | None = None, atol: float | None = None, tol: float | None = None,
           max_iter: int | None = None, guess=None, jit: bool | None = None, throw: bool = True, verbose: int = 0,
-          **method_options) -> Solution:
+          estimate_error: bool = True, **method_options) -> Solution:
     """Solve a BVP by multiple shooting.
 
     Keywords left at ``None`` take the BVP's ``solver_options`` (a problem file's ``[solver]``
@@ -50,6 +50,10 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         Generate C for the rk4 flow map, compile it and cache the library on disk.
     throw : bool
         Raise :class:`SolveError` (carrying the Solution) when not solved.
+    estimate_error : bool
+        Estimate the discretization error of a solved BVP with a flow map about 16x more accurate
+        (one more sweep); ``sol.error_estimate``.  The residual check says the discrete equations
+        hold; this says how close their solution is to the ODE's.
     verbose : int
         > 0 prints the iteration log on stderr.
     **method_options
@@ -86,7 +90,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     build_done = time.perf_counter()
     result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, **method_options)
     solve_done = time.perf_counter()
-    solution = _make_solution(tr, result, name, tol, started, build_done, solve_done)
+    solution = _make_solution(tr, result, name, tol, started, build_done, solve_done, estimate_error)
     if verbose:
         import sys
 
@@ -96,23 +100,30 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     return solution
 
 
-def _make_solution(tr, result, method, tol, started, build_done, solve_done) -> Solution:
+def _make_solution(tr, result, method, tol, started, build_done, solve_done, estimate_error=True) -> Solution:
     check = verify(tr, result.z)
     status = result.status
     if status is Status.SOLVED and not check["finite"]:
         status = Status.NON_FINITE
     elif status is Status.SOLVED and check["max"] > tol:
         status = Status.RESIDUAL_ABOVE_TOL
+    cond, error = math.inf, None
     if check["finite"] and np.all(np.isfinite(result.z)):
-        cond = conditioning(tr, result.z, lu=result.lu if status is Status.SOLVED and result.lu is not None else None)
-    else:
-        cond = math.inf
+        # Newton's factors are from its last iterate, which a converged solve barely moved from.
+        lu = result.lu if status is Status.SOLVED and result.lu is not None else factorize(tr, result.z)
+        if lu is not None:
+            cond = conditioning(tr, result.z, lu=lu)
+            if estimate_error and status is Status.SOLVED:
+                error = discretization_error(tr, result.z, lu)
     Y, pu = tr.unpack(result.z)
     bvp = tr.bvp
     params = dict(bvp.params)
     unknowns = {name: float(value) for name, value in zip(bvp.unknowns, pu)}
     params.update(unknowns)
     message = f"{status.value}: max scaled residual {check['max']:.3e} (tol {tol:g}); {status.advice}"
+    if error is not None:
+        message += (f"; estimated discretization error {error['max']:.1e} (relative to each state's largest value;"
+                    " a smaller step or tighter tolerances reduce it)")
     if result.detail:
         message += f" [{result.detail}]"
     notes = [note for note in (tr.step_note, tr.jit_note) if note]
@@ -131,6 +142,7 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done) -> 
         "wall_time": time.perf_counter() - started,
         **flow.describe(),
         "notes": notes,
+        "error_estimate": error["max"] if error else None,
         "log": result.log,
     }
     if hasattr(result, "backend"):

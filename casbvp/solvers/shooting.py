@@ -236,6 +236,46 @@ def verify(tr: Transcription, z: np.ndarray) -> dict:
     return {"continuity": continuity, "conditions": conditions, "max": maximum, "finite": finite}
 
 
+def factorize(tr: Transcription, z: np.ndarray):
+    """Sparse LU factors of the shooting Jacobian at z, or None when it is singular."""
+    from scipy.sparse.linalg import splu
+
+    _, J = tr.residual_and_jacobian(z)
+    if not np.all(np.isfinite(J.data)):
+        return None
+    try:
+        return splu(J.tocsc())
+    except RuntimeError:
+        return None
+
+
+def discretization_error(tr: Transcription, z: np.ndarray, lu) -> dict:
+    """Estimate of how far the node states are from the exact ODE's solution of the BVP.
+
+    The solution satisfies the discrete system r_h(z) = 0.  With a flow map about 16x more accurate
+    (see ``integrators.refined``), r_fine(z) is nearly the exact residual at z, and one linearized
+    correction dz = J^-1 r_fine(z) estimates the node error.  Reported relative to each state's
+    largest |value| over the nodes (the project's error measure); ``max`` is the largest over states.
+    """
+    from ..integrators import refined
+
+    fine = refined(tr.flow)
+    if getattr(tr.flow, "_jitted", False):
+        try:
+            fine.jit()
+        except RuntimeError:
+            pass
+    Y, pu = tr.unpack(z)
+    defects = fine.propagate(Y[:, :-1], tr.q_of(pu)) - Y[:, 1:]
+    r_fine = np.concatenate([defects.T.reshape(-1), np.zeros(tr.n_rows_bc)])
+    dz = lu.solve(r_fine)
+    dY, _ = tr.unpack(dz)
+    scale = np.maximum(np.abs(Y).max(axis=1), np.finfo(float).tiny)
+    per_state = np.abs(dY).max(axis=1) / scale
+    value = float(per_state.max()) if np.all(np.isfinite(per_state)) else math.inf
+    return {"max": value, "per_state": per_state, "reference": fine.describe()}
+
+
 def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
     """Estimate of ||(W J D)^-1||_inf: how much the largest scaled residual is amplified into the
     largest relative error of the unknowns.
