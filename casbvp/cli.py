@@ -18,19 +18,23 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="casbvp", description="Boundary value problems of nonlinear vibrating systems.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    from . import __version__
+
+    parser = _Parser(prog="casbvp", description="Boundary value problems of nonlinear vibrating systems.",
+                     epilog="Exit codes: 0 solved, 1 not solved, 2 bad input. `casbvp COMMAND --help` for details.")
+    parser.add_argument("--version", action="version", version=f"casbvp {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="{solve,simulate,list}")
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
-    solve.add_argument("--method", choices=["newton", "ipopt"])
-    solve.add_argument("--segments", type=int)
-    solve.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"])
+    solve.add_argument("--method", choices=["newton", "ipopt"], help="solver (default: the file's, else newton)")
+    solve.add_argument("--segments", type=int, help="number of shooting segments (default: from the linearization)")
+    solve.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"], help="flow map of each segment (default rk4)")
     solve.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
     solve.add_argument("--rtol", type=float, help="CVODES relative tolerance")
     solve.add_argument("--atol", type=float, help="CVODES absolute tolerance")
     solve.add_argument("--tol", type=float, help="success tolerance on scaled residuals (default 1e-9)")
-    solve.add_argument("--max-iter", type=int, dest="max_iter")
+    solve.add_argument("--max-iter", type=int, dest="max_iter", help="iteration limit (default 50)")
     solve.add_argument("--guess", help="zeros | simulate | a number")
     solve.add_argument("--jit", action="store_true", default=None, help="compile the flow map to C (cached)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
@@ -38,13 +42,14 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("-v", "--verbose", action="count", default=0)
 
     simulate = sub.add_parser("simulate", help="integrate the IVP from y(a) of a problem file")
-    simulate.add_argument("file")
-    simulate.add_argument("--y0", help="comma-separated initial state (default: the conditions at a, zeros elsewhere)")
-    simulate.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"])
-    simulate.add_argument("--step", type=float)
-    simulate.add_argument("--segments", type=int)
-    simulate.add_argument("--out")
-    simulate.add_argument("--json", action="store_true")
+    simulate.add_argument("file", help="problem file, or a bundled problem name (its model, parameters and interval)")
+    simulate.add_argument("--y0", help="comma-separated initial state in the model's state order, e.g. x1,v1,x2,v2 "
+                                       "(default: the conditions at a, zeros elsewhere)")
+    simulate.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"], help="default rk4")
+    simulate.add_argument("--step", type=float, help="fixed step in s")
+    simulate.add_argument("--segments", type=int, help="output nodes are the segment ends")
+    simulate.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
+    simulate.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
 
     sub.add_parser("list", help="list the bundled problems with their titles")
     return parser
@@ -66,6 +71,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("casbvp: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `casbvp list | head`: the reader left; not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 def _list() -> int:
@@ -94,16 +104,25 @@ def _guess(text):
 
 
 def _check_out(path):
-    """Refuse an --out that cannot become a directory before any work is done."""
+    """Refuse an --out that cannot become a writable directory, before any work and without
+    creating anything."""
     if path is None:
         return
+    import os
     from pathlib import Path
 
     from .errors import InputError
 
-    target = Path(path)
+    target = Path(path).absolute()
     if target.exists() and not target.is_dir():
         raise InputError(f"--out {path!r} exists and is not a directory")
+    existing = target
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"--out {path!r}: {str(existing)!r} is not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"--out {path!r}: no permission to write in {str(existing)!r}")
 
 
 def _solve(args) -> int:
@@ -151,7 +170,12 @@ def _report(solution, args, started) -> int:
     summary = solution.summary()
     summary["wall_time"] = time.perf_counter() - started
     if args.out:
-        summary["files"] = solution.save(args.out)
+        try:
+            summary["files"] = solution.save(args.out)
+        except OSError as err:
+            from .errors import InputError
+
+            raise InputError(f"--out {args.out!r}: cannot write the results ({err.strerror or err})") from None
     if args.json:
         print(json.dumps(summary))
     else:
@@ -161,6 +185,8 @@ def _report(solution, args, started) -> int:
               f"conditioning {_fmt(solution.conditioning)}, "
               f"wall time {summary['wall_time']:.2f} s")
         width = max(len(s) for s in solution.states)
+        if not solution.success:
+            print("  last iterate (NOT a solution):")
         print(f"  {'state':{width}s} {'y(a)':>14s} {'y(b)':>14s}")
         for name, ya, yb in zip(solution.states, solution.y_a, solution.y_b):
             print(f"  {name:{width}s} {ya:14.6g} {yb:14.6g}")

@@ -370,6 +370,9 @@ def choose_step(omega_max: float, H: float, step: float | None) -> tuple[int, fl
     return count, used, note
 
 
+MAX_TOTAL_STEPS = 10_000_000
+
+
 def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, atol=None, sens_index=(),
               omega_max: float = 1.0, degree: int = 3):
     """Build the flow map named ``integrator``; returns (flow, note about the step or None)."""
@@ -383,7 +386,18 @@ def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, 
             if not (value > 0 and math.isfinite(value)):
                 raise InputError(f"`{name}` must be a positive number, got {value}")
         return CvodesFlow(model, t_nodes, rtol, atol, sens_index), None
-    count, _, note = choose_step(omega_max, H, step)
+    count, used, note = choose_step(omega_max, H, step)
+    total = count * (len(t_nodes) - 1)
+    if total > MAX_TOTAL_STEPS:
+        raise InputError(f"`step` {used:.3g} s over {t_nodes[-1] - t_nodes[0]:g} s means {total:.2e} steps in all; "
+                         f"at most {MAX_TOTAL_STEPS:.0e} are allowed (give a larger step)")
+    if omega_max * used > 2.5:
+        # RK4's stability region reaches 2.83 along the imaginary axis.
+        stability = f"h·ω_max = {omega_max * used:.2g} is beyond RK4's stability limit (about 2.8): use a smaller step"
+        note = f"{note}; {stability}" if note else stability
+    if rtol is not None or atol is not None:
+        ignored = f"rtol/atol apply to cvodes only; ignored by {integrator}"
+        note = f"{note}; {ignored}" if note else ignored
     if integrator == "rk4":
         return RK4Flow(model, t_nodes, count, sens_index), note
     return CollocationFlow(model, t_nodes, count, degree, sens_index), note

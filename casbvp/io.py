@@ -27,9 +27,18 @@ SOLVER_KEYS = {"method": str, "segments": int, "integrator": str, "step": float,
 
 
 def problems_dir() -> Path:
-    """Folder of the bundled problem files (``CASBVP_PROBLEMS`` overrides it)."""
+    """Folder of the bundled problem files (``CASBVP_PROBLEMS`` overrides it).
+
+    In a source checkout it is the top-level ``problems/``; an installed wheel carries the same
+    files as ``casbvp/problems``.
+    """
     env = os.environ.get("CASBVP_PROBLEMS")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "problems"
+    if env:
+        return Path(env)
+    checkout = Path(__file__).resolve().parent.parent / "problems"
+    if checkout.is_dir():
+        return checkout
+    return Path(__file__).resolve().parent / "problems"
 
 
 def bundled_problems() -> dict[str, Path]:
@@ -57,7 +66,11 @@ def resolve(path_or_name) -> Path:
     if len(matches) > 1:
         raise ProblemFileError(f"{path_or_name}: ambiguous problem name; use one of: "
                                + ", ".join(str(m.relative_to(problems_dir()).with_suffix("")) for m in matches))
-    raise ProblemFileError(f"{path_or_name}: no such file or bundled problem (see `casbvp list`)")
+    import difflib
+
+    close = difflib.get_close_matches(name, [*bundled, *(key.split("/")[-1] for key in bundled)], n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise ProblemFileError(f"{path_or_name}: no such file or bundled problem (see `casbvp list`){hint}")
 
 
 def load(path) -> BVP:

@@ -47,13 +47,15 @@ def plot_xt(solution, path=None, *, t=None):
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.2 + 1.8 * len(panels)), sharex=True, squeeze=False)
     for ax, (x_name, _) in zip(axes[:, 0], panels):
         i = model.states.index(x_name)
-        ax.plot(t, y[i], lw=0.9, color="tab:blue")
-        ax.plot(solution.t_nodes, solution.y_nodes[i], ".", ms=3, color="tab:red", label="nodes")
+        ax.plot(t, y[i], lw=0.9, color="tab:blue", label=x_name)
+        if solution.method != "simulate":
+            ax.plot(solution.t_nodes, solution.y_nodes[i], ".", ms=3, color="tab:red", label="shooting nodes")
         ax.set_ylabel(model.state_label(x_name))
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
     axes[-1, 0].set_xlabel("t (s)")
-    axes[0, 0].legend(loc="upper right", fontsize=8)
+    # Outside the axes, so it never hides the end of a curve.
+    axes[0, 0].legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, fontsize=8, frameon=False)
     fig.suptitle(_title(solution), fontsize=10)
     fig.tight_layout()
     return _finish(fig, path)

@@ -14,6 +14,9 @@ from .ipopt import ipopt
 from .newton import newton
 from .shooting import Transcription, conditioning, default_segments, discretization_error, factorize, simulate_nodes, verify
 
+# Scaled residuals are relative quantities: below a few ulps no method can reach them.
+MIN_TOL = 1e-15
+
 # Names used by the CLI and problem files -> implementations.
 METHODS = {"newton": newton, "ipopt": ipopt}
 
@@ -80,6 +83,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     tol = settings["tol"]
     if not (isinstance(tol, (int, float)) and tol > 0 and math.isfinite(tol)):
         raise InputError(f"`tol` must be a positive number, got {tol!r}")
+    if tol < MIN_TOL:
+        raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
     max_iter = settings["max_iter"]
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
         raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")

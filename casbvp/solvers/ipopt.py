@@ -45,7 +45,9 @@ def ipopt(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose:
     options = {"ipopt.print_level": 5 if verbose else 0, "print_time": False, "ipopt.sb": "yes",
                "ipopt.max_iter": int(max_iter),
                "ipopt.hessian_approximation": "exact" if least_squares else "limited-memory",
-               "error_on_fail": False}
+               "error_on_fail": False,
+               # NaN in a trial point is part of IPOPT's line search (it backs off); the outcome is reported.
+               "show_eval_warnings": False}
     backend = {"tol": tol * 1e-2, "constr_viol_tol": tol * 1e-2}
     backend.update(dict(ipopt_options or {}))
     for key, value in backend.items():

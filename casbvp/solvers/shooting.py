@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..integrators import make_flow
 
 MAX_DEFAULT_SEGMENTS = 2000
+MAX_SEGMENTS = 100_000
 
 
 def default_segments(bvp) -> int:
@@ -48,13 +49,15 @@ class Transcription:
             segments = default_segments(bvp)
         if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 1:
             raise InputError(f"`segments` must be a positive integer, got {segments!r}")
+        if segments > MAX_SEGMENTS:
+            raise InputError(f"`segments` must be at most {MAX_SEGMENTS}, got {segments}")
         self.M = M = int(segments)
         self.t_nodes = np.linspace(bvp.a, bvp.b, M + 1)
         self.unknown_index = bvp._unknown_index
         self.n_unknowns = len(self.unknown_index)
         n_p = len(model.param_names)
         self.q_base = np.concatenate([bvp.param_vector, bvp.input_vector])
-        omega, _ = bvp.horizon_rates() if step is None and integrator != "cvodes" else (1.0, 0.0)
+        omega, _ = bvp.horizon_rates() if integrator != "cvodes" else (1.0, 0.0)
         self.flow, self.step_note = make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
                                               sens_index=self.unknown_index, omega_max=omega)
         self.jit_note = None
