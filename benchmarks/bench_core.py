@@ -26,6 +26,8 @@ Matched accuracy: each method gets its own best settings that reach an error <= 
 
 Timings (time.perf_counter, medians):
 
+* casbvp runs pass ``estimate_error=False`` (the a-posteriori error estimate costs one more sweep at
+  half the step, and solve_bvp computes none); a supplementary line times it switched on.
 * casbvp, warm: one ``casbvp.solve(..., jit=True)`` first compiles the flow map to C and fills the
   on-disk cache; then the median of 5 full ``casbvp.solve`` calls (building the transcription,
   generating the code to look up the cached library and loading it, Newton, verification).  The
@@ -143,8 +145,10 @@ def stats_of(sol) -> dict:
 
 
 # -- casbvp -------------------------------------------------------------------------------------------
-def casbvp_solve(segments: int, step: float, jit: bool):
-    return casbvp.solve(bvp, segments=segments, step=step, jit=jit)
+def casbvp_solve(segments: int, step: float, jit: bool, estimate_error: bool = False):
+    # The headline runs skip casbvp's a-posteriori error estimate (an extra sweep at half the
+    # step): the peer computes none either.  It is measured separately below.
+    return casbvp.solve(bvp, segments=segments, step=step, jit=jit, estimate_error=estimate_error)
 
 
 def choose_step() -> tuple[float, list[dict]]:
@@ -184,11 +188,11 @@ def choose_segments(step: float) -> tuple[int, list[dict]]:
     return min(good, key=lambda trial: trial["warm_jit_median_seconds"])["segments"], trials
 
 
-def measure_casbvp(segments: int, step: float, jit: bool) -> dict:
+def measure_casbvp(segments: int, step: float, jit: bool, estimate_error: bool = False) -> dict:
     first_started = time.perf_counter()
-    first = casbvp_solve(segments, step, jit)  # warm-up; with jit it compiles unless already cached
+    first = casbvp_solve(segments, step, jit, estimate_error)  # warm-up; with jit it compiles unless cached
     first_seconds = time.perf_counter() - first_started
-    seconds, times, sol = median_time(lambda: casbvp_solve(segments, step, jit), CASBVP_REPEATS)
+    seconds, times, sol = median_time(lambda: casbvp_solve(segments, step, jit, estimate_error), CASBVP_REPEATS)
     return {
         "jit": jit,
         "segments": segments,
@@ -339,6 +343,7 @@ def main() -> int:
     print(f"  chosen: M = {segments}, h = {step:g} s")
     jit_run = measure_casbvp(segments, step, jit=True)
     nojit_run = measure_casbvp(segments, step, jit=False)
+    estimate_run = measure_casbvp(segments, step, jit=True, estimate_error=True)
 
     print("\n[scipy] solve_bvp, initial meshes of a few hundred to a few thousand nodes")
     scipy_best, scipy_timed, scipy_trials = measure_scipy(SCIPY_MESHES)
@@ -359,7 +364,8 @@ def main() -> int:
     print("\n" + "=" * 113)
     print(f"{'method':44s} {'settings':28s} {'error':>10s} {'median time':>12s} {'min time':>12s}")
     print("-" * 113)
-    for run, label in ((jit_run, "casbvp newton/rk4, jit (warm cache)"), (nojit_run, "casbvp newton/rk4, no jit")):
+    for run, label in ((jit_run, "casbvp newton/rk4, jit (warm cache)"), (nojit_run, "casbvp newton/rk4, no jit"),
+                       (estimate_run, "casbvp jit + error estimate (suppl.)")):
         print(f"{label:44s} {f'M={segments}, h={step:g} s':28s} {run['error']:10.3e} {ms(run['median_seconds']):>12s} "
               f"{ms(run['min_seconds']):>12s}")
     for entry, label in ((scipy_best, "scipy solve_bvp"), (scipy_large, "scipy solve_bvp (large initial mesh, suppl.)")):
@@ -412,6 +418,7 @@ def main() -> int:
             "segment_search": segment_trials,
             "jit": jit_run,
             "no_jit": nojit_run,
+            "jit_with_error_estimate": estimate_run,
             "repeats": CASBVP_REPEATS,
         },
         "scipy": {

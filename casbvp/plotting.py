@@ -47,7 +47,7 @@ def plot_xt(solution, path=None, *, t=None):
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.2 + 1.8 * len(panels)), sharex=True, squeeze=False)
     for ax, (x_name, _) in zip(axes[:, 0], panels):
         i = model.states.index(x_name)
-        ax.plot(t, y[i], lw=0.9, color="tab:blue", label=x_name)
+        ax.plot(t, y[i], lw=0.9, color="tab:blue", label="trajectory")
         if solution.method != "simulate":
             ax.plot(solution.t_nodes, solution.y_nodes[i], ".", ms=3, color="tab:red", label="shooting nodes")
         ax.set_ylabel(model.state_label(x_name))
