@@ -27,7 +27,9 @@ def _parser() -> argparse.ArgumentParser:
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
-    solve.add_argument("--method", choices=["newton", "ipopt"], help="solver (default: the file's, else newton)")
+    from .solvers import METHODS
+
+    solve.add_argument("--method", choices=list(METHODS), help="solver (default: the file's, else newton)")
     solve.add_argument("--segments", type=int, help="number of shooting segments (default: from the linearization)")
     solve.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"], help="flow map of each segment (default rk4)")
     solve.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")

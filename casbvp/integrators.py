@@ -391,7 +391,7 @@ def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, 
     if total > MAX_TOTAL_STEPS:
         raise InputError(f"`step` {used:.3g} s over {t_nodes[-1] - t_nodes[0]:g} s means {total:.2e} steps in all; "
                          f"at most {MAX_TOTAL_STEPS:.0e} are allowed (give a larger step)")
-    if omega_max * used > 2.5:
+    if integrator == "rk4" and omega_max * used > 2.5:
         # RK4's stability region reaches 2.83 along the imaginary axis.
         stability = f"h·ω_max = {omega_max * used:.2g} is beyond RK4's stability limit (about 2.8): use a smaller step"
         note = f"{note}; {stability}" if note else stability

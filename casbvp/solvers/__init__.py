@@ -11,6 +11,7 @@ from ..errors import InputError, SolveError
 from ..problem import BVP
 from ..solution import Solution, Status
 from .ipopt import ipopt
+from .kalnins import kalnins_lestingi
 from .newton import newton
 from .shooting import Transcription, conditioning, default_segments, discretization_error, factorize, simulate_nodes, verify
 
@@ -18,7 +19,7 @@ from .shooting import Transcription, conditioning, default_segments, discretizat
 MIN_TOL = 1e-15
 
 # Names used by the CLI and problem files -> implementations.
-METHODS = {"newton": newton, "ipopt": ipopt}
+METHODS = {"newton": newton, "ipopt": ipopt, "kalnins-lestingi": kalnins_lestingi}
 
 _SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "step": None, "rtol": None,
                    "atol": None, "tol": 1e-9, "max_iter": 50, "guess": None, "jit": False}
@@ -37,7 +38,9 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     Parameters
     ----------
     bvp : BVP
-    method : {"newton", "ipopt"}
+    method : {"newton", "ipopt", "kalnins-lestingi"}
+        Globalized Newton on the shooting system; IPOPT on the same residual; or the thesis's
+        multi-segment method (its own RK4 and elimination, an independent reference).
     segments : int, optional
         Number of shooting segments M.
     integrator : {"rk4", "cvodes", "collocation"}

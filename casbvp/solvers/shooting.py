@@ -57,7 +57,15 @@ class Transcription:
         self.n_unknowns = len(self.unknown_index)
         n_p = len(model.param_names)
         self.q_base = np.concatenate([bvp.param_vector, bvp.input_vector])
-        omega, _ = bvp.horizon_rates() if integrator != "cvodes" else (1.0, 0.0)
+        if integrator == "cvodes":
+            omega = 1.0
+        elif step is None:
+            omega, _ = bvp.horizon_rates()
+        else:
+            try:  # only for the note on RK4's stability limit: a given step needs no linearization
+                omega, _ = bvp.horizon_rates()
+            except InputError:
+                omega = 0.0
         self.flow, self.step_note = make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
                                               sens_index=self.unknown_index, omega_max=omega)
         self.jit_note = None
@@ -258,7 +266,8 @@ def discretization_error(tr: Transcription, z: np.ndarray, lu) -> dict:
     The solution satisfies the discrete system r_h(z) = 0.  With a flow map about 16x more accurate
     (see ``integrators.refined``), r_fine(z) is nearly the exact residual at z, and one linearized
     correction dz = J^-1 r_fine(z) estimates the node error.  Reported relative to each state's
-    largest |value| over the nodes (the project's error measure); ``max`` is the largest over states.
+    largest |value| over the nodes (the project's error measure; at least 1e-6 of the largest
+    state's), and ``max`` is the largest over states.
     """
     from ..integrators import refined
 
@@ -273,7 +282,10 @@ def discretization_error(tr: Transcription, z: np.ndarray, lu) -> dict:
     r_fine = np.concatenate([defects.T.reshape(-1), np.zeros(tr.n_rows_bc)])
     dz = lu.solve(r_fine)
     dY, _ = tr.unpack(dz)
-    scale = np.maximum(np.abs(Y).max(axis=1), np.finfo(float).tiny)
+    # A state that is (nearly) zero at every node -- with few segments that happens -- is measured
+    # against a millionth of the largest state instead of its own vanishing size.
+    scale = np.abs(Y).max(axis=1)
+    scale = np.maximum(scale, max(1e-6 * float(scale.max()), np.finfo(float).tiny))
     per_state = np.abs(dY).max(axis=1) / scale
     value = float(per_state.max()) if np.all(np.isfinite(per_state)) else math.inf
     return {"max": value, "per_state": per_state, "reference": fine.describe()}
