@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -35,10 +36,17 @@ def compile_functions(names: list[str], build, stem: str, identity: str) -> tupl
     only when it is not in the cache.  Raises ``RuntimeError`` when no compiler is usable.
     """
     started = time.perf_counter()
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if compiler is None:
+    try:
+        return _compile(names, build, stem, identity, started)
+    except OSError as err:  # no compiler binary, an unwritable cache folder, ...
+        raise RuntimeError(f"{err.__class__.__name__}: {err}") from None
+
+
+def _compile(names, build, stem, identity, started):
+    compiler = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or ""]
+    if not compiler[0]:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
-    key = hashlib.sha256("\n".join([ca.__version__, compiler, *CFLAGS, stem, identity]).encode()).hexdigest()[:24]
+    key = hashlib.sha256("\n".join([ca.__version__, *compiler, *CFLAGS, stem, identity]).encode()).hexdigest()[:24]
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     library = directory / f"{stem}_{key}.so"
@@ -52,10 +60,11 @@ def compile_functions(names: list[str], build, stem: str, identity: str) -> tupl
             c_file = Path(work) / f"{stem}.c"
             c_file.write_text(source)
             built = Path(work) / f"{stem}.so"
-            result = subprocess.run([compiler, *CFLAGS, str(c_file), "-o", str(built), "-lm"],
-                                    capture_output=True, text=True)
+            result = subprocess.run([*compiler, *CFLAGS, str(c_file), "-o", str(built), "-lm"],
+                                    capture_output=True, text=True, check=False)
             if result.returncode != 0:
-                raise RuntimeError(f"C compilation failed: {result.stderr.strip().splitlines()[-1:]}")
+                last = (result.stderr.strip().splitlines() or ["(no message)"])[-1]
+                raise RuntimeError(f"C compilation failed: {last}")
             # Rename is atomic: a concurrent run sees either no library or a complete one.
             os.replace(built, library)
     compiled = [ca.external(name, str(library)) for name in names]

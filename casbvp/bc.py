@@ -185,6 +185,9 @@ class NonlinearBC:
             symbols[f"{s}_a"] = ya[i]
             symbols[f"{s}_b"] = yb[i]
         for i, s in enumerate(params):
+            if s in symbols:
+                raise InputError(f"parameter {s!r} has the name of a boundary value of a state; rename it "
+                                 "to use string conditions")
             symbols[s] = p[i]
         return ca.vertcat(*[parse_expression(text, symbols, where=f"bc.g[{j}]") for j, text in enumerate(self.g)])
 

@@ -41,6 +41,13 @@ def _selection(n_q: int, index) -> ca.DM:
     return ca.DM(selection)
 
 
+def _nan_on_failure(evaluate, shape):
+    try:
+        return evaluate()
+    except RuntimeError:
+        return np.full(shape, np.nan)
+
+
 def _renamed(function: ca.Function, name: str) -> ca.Function:
     # A stable, descriptive name: it becomes the C symbol when the function is compiled.
     inputs = function.mx_in()
@@ -184,7 +191,10 @@ class RK4Flow(FlowMap):
 
     def _code_identity(self) -> str:
         """Everything the generated code depends on (the expressions, step, counts, this file)."""
-        return "|".join([self.name, str(self._y_fixed), repr(self.h), str(self.steps_per_segment), str(self.n_segments),
+        # serialize() is exact: printing the expression rounds its constants to ~6 digits, and two
+        # models differing in the 7th digit would share one compiled library.
+        step = ca.Function("rk4_step_identity", [self._y, self._t, self._q], [self._y_fixed])
+        return "|".join([self.name, step.serialize(), repr(self.h), str(self.steps_per_segment), str(self.n_segments),
                          str(self.sens_index), str(self.n_q), _SOURCE_DIGEST])
 
     def jit(self) -> None:
@@ -228,8 +238,13 @@ class RK4Flow(FlowMap):
         t = np.asarray(t, dtype=float)
         segments = self.segment_of(t)
         out = np.empty((self.n, t.size))
-        for i in np.unique(segments):
-            mask = segments == i
+        # Group the times by segment once (sorting), so the work is one pass over the segments
+        # touched plus one over the times, not their product.
+        order = np.argsort(segments, kind="stable")
+        touched, starts = np.unique(segments[order], return_index=True)
+        bounds = np.append(starts, order.size)
+        for i, lo, hi in zip(touched, bounds[:-1], bounds[1:]):
+            mask = order[lo:hi]
             t_i = self.t_nodes[i]
             grid = np.array(self._trajectory(np.append(Y_nodes[:, i], t_i), q))[: self.n]
             grid = np.hstack([Y_nodes[:, i : i + 1], grid])
@@ -289,6 +304,20 @@ class _CasadiIntegratorFlow(FlowMap):
         self._partial = ca.Function(f"{self.plugin}_partial", [y0, t0m, dtm, qm], [partial])
         self.build_seconds = time.perf_counter() - started
 
+    # CVODES and the collocation rootfinder raise when they give up (too many steps, a failed
+    # Newton solve); for the shooting methods that is a non-finite flow, like an RK4 blow-up.
+    def propagate(self, Y0, q):
+        return _nan_on_failure(lambda: super(_CasadiIntegratorFlow, self).propagate(Y0, q), (self.n, self.n_segments))
+
+    def propagate_one(self, y0, segment, q):
+        return _nan_on_failure(lambda: super(_CasadiIntegratorFlow, self).propagate_one(y0, segment, q), (self.n,))
+
+    def sensitivities(self, Y0, q):
+        try:
+            return super().sensitivities(Y0, q)
+        except RuntimeError:
+            return np.full((self.n, self.n_segments), np.nan), np.full((self.n, self.n_sens, self.n_segments), np.nan)
+
     def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         segments = self.segment_of(t)
@@ -297,8 +326,9 @@ class _CasadiIntegratorFlow(FlowMap):
         need = span > 0
         if np.any(need):
             partial = self._partial.map(int(need.sum()))
-            out[:, need] = np.array(partial(Y_nodes[:, segments[need]], self.t_nodes[segments[need]][None, :],
-                                            span[need][None, :], q))
+            out[:, need] = _nan_on_failure(lambda: np.array(partial(
+                Y_nodes[:, segments[need]], self.t_nodes[segments[need]][None, :], span[need][None, :], q)),
+                (self.n, int(need.sum())))
         return out
 
 
@@ -360,8 +390,9 @@ def choose_step(omega_max: float, H: float, step: float | None) -> tuple[int, fl
         wanted = min(wanted, H)
         count = max(1, math.ceil(H / wanted - 1e-9))
         return count, H / count, None
-    if not step > 0 or not math.isfinite(step):
-        raise InputError(f"`step` must be a positive number of seconds, got {step}")
+    if isinstance(step, bool) or not isinstance(step, (int, float, np.integer, np.floating)) or not step > 0 \
+            or not math.isfinite(step):
+        raise InputError(f"`step` must be a positive number of seconds, got {step!r}")
     count = max(1, round(H / step))
     used = H / count
     note = None

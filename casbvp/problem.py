@@ -63,7 +63,10 @@ class BVP:
         for name, guess in unknowns.items():
             if name not in model.param_names:
                 raise InputError(f"unknown parameter {name!r} to solve for; expected one of: {', '.join(model.param_names)}")
+            if params and name in params:
+                raise InputError(f"{name!r} is given both as a parameter value and as an unknown; give it once")
             p[model.param_names.index(name)] = _finite_float(guess, f"first guess of unknown {name!r}")
+            model._check_positive(name, p[model.param_names.index(name)])
             index.append(model.param_names.index(name))
 
         u = np.zeros(len(model.inputs))

@@ -64,7 +64,8 @@ class Solution:
     residuals : dict
         ``continuity`` (max scaled defect per segment), ``conditions`` (scaled, per row), ``max``.
     conditioning : float
-        Estimate of ||(W J D)^-1||_1 at the returned point (see ARCHITECTURE: Verification).
+        Estimate of ||(W J D)^-1||_inf at the returned point: how much the largest scaled residual
+        is amplified into the largest relative error of the node states.
     stats : dict
         Iterations, evaluations, build/compile/solve seconds, integrator settings, Newton log.
     """
@@ -123,9 +124,13 @@ class Solution:
     def __call__(self, t) -> np.ndarray:
         """States at times ``t``, re-integrated from the preceding node; shape (n_states, len(t))."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        if t.size and (t.min() < self.a - 1e-12 * max(1.0, abs(self.a)) or t.max() > self.b + 1e-12 * max(1.0, abs(self.b))):
-            from .errors import InputError
+        from .errors import InputError
 
+        if t.ndim != 1:
+            raise InputError(f"times must be a 1-D array, got shape {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise InputError("times must be finite")
+        if t.size and (t.min() < self.a - 1e-12 * max(1.0, abs(self.a)) or t.max() > self.b + 1e-12 * max(1.0, abs(self.b))):
             raise InputError(f"times must lie in [{self.a:g}, {self.b:g}], got [{t.min():g}, {t.max():g}]")
         return self._flow.dense(self.y_nodes, self._q, np.clip(t, self.a, self.b))
 
@@ -152,9 +157,9 @@ class Solution:
             "status": self.status.value,
             "message": self.message,
             "method": self.method,
-            "y_a": dict(zip(self.states, map(float, self.y_a))),
-            "y_b": dict(zip(self.states, map(float, self.y_b))),
-            "unknowns": {k: float(v) for k, v in self.unknowns.items()},
+            "y_a": dict(zip(self.states, map(_json_float, self.y_a))),
+            "y_b": dict(zip(self.states, map(_json_float, self.y_b))),
+            "unknowns": {k: _json_float(v) for k, v in self.unknowns.items()},
             "max_residual": _json_float(self.max_residual),
             "tol": self.tol,
             "conditioning": _json_float(self.conditioning),

@@ -135,3 +135,45 @@ def test_python_api_validation_messages():
     with pytest.raises(casbvp.InputError, match="unknown integrator 'euler'"):
         casbvp.solve(casbvp.BVP(model, (0, 1), casbvp.LinearBC.from_values(model, {"x1": 0, "x2": 0}, {"v1": 0, "v2": 0})),
                      integrator="euler")
+
+
+@pytest.mark.parametrize("call, fragment", [
+    (lambda bvp: casbvp.solve(bvp, guess=float("nan")), "guess contains NaN or Inf"),
+    (lambda bvp: casbvp.solve(bvp, guess={"x1": 1.0}), "guess must be"),
+    (lambda bvp: casbvp.solve(bvp, guess=("simulate",)), "('simulate', free_values)"),
+    (lambda bvp: casbvp.solve(bvp, objective="least-squares"), "unknown option(s) ['objective'] for method 'newton'"),
+    (lambda bvp: casbvp.solve(bvp, step="0.1"), "`step` must be a positive number"),
+    (lambda bvp: casbvp.solve(bvp, rtol=-1.0), "`rtol` must be a positive number"),
+    (lambda bvp: casbvp.solve(bvp, tol=True), "`tol` must be a positive number"),
+    (lambda bvp: casbvp.solve(bvp, jit="no"), "`jit` must be True or False"),
+    (lambda bvp: casbvp.solve(bvp, segments=10**6), "`segments` must be at most"),
+])
+def test_solve_keyword_validation(call, fragment):
+    bvp = casbvp.load("table4-set1-fdv")
+    with pytest.raises(casbvp.InputError) as err:
+        call(bvp)
+    assert fragment in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("expr, fragment", [
+    ("10**400*x", "cannot evaluate"), ("1/0 + x", "cannot evaluate"), ("(-8)**0.5*x", "finite real number"),
+    ("1e999*x", "finite real number"), ("-" * 20000 + "x", "at most 10000"),
+])
+def test_expressions_that_cannot_be_numbers(expr, fragment):
+    with pytest.raises(casbvp.ExpressionError, match=fragment.replace("(", r"\(")):
+        casbvp.Model(["x", "v"], {"x": "v", "v": expr})
+
+
+def test_other_model_and_condition_checks():
+    with pytest.raises(casbvp.InputError, match="mass numbers"):
+        casbvp.chain([1.0, 1.0], [1.0, 1.0], inputs=["a"])
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x"}, {"x_b": 7.0})
+    with pytest.raises(casbvp.InputError, match="'x_b' has the name of a boundary value"):
+        casbvp.BVP(model, (0, 1), casbvp.NonlinearBC(["x_a", "x_b"]))
+    chain = casbvp.chain([1.0], [1.0])
+    bc = casbvp.LinearBC.from_values(chain, {"x1": 0.0, "v1": 1.0}, {"x1": 1.0}, extra_rows=1)
+    with pytest.raises(casbvp.InputError, match="'m\\[1\\]' must be positive"):
+        casbvp.BVP(chain, (0, 1), bc, unknowns={"m[1]": -1.0})
+    sol = casbvp.solve(casbvp.load("table4-set1-fdv"), segments=10)
+    with pytest.raises(casbvp.InputError, match="finite"):
+        sol([float("nan")])

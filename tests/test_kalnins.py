@@ -286,3 +286,16 @@ def test_sweep_without_the_buffer_interface_gives_the_same_result():
     slow._trigger = None
     for a, b in zip(fast(Y0, q), slow(Y0, q)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("conditions", [["x_a - 0.1", "v_a", "x_b - 0.5*gamma"], ["x_a - 0.5*gamma", "v_a", "x_b - 0.2"]],
+                         ids=["parameter-in-a-row-at-b", "parameter-in-a-row-at-a"])
+@pytest.mark.parametrize("elimination", ["separated", "condensed"])
+def test_unknown_parameter_in_separated_conditions(conditions, elimination):
+    # The unknown's column must stay with the end its row belongs to, or the separated
+    # elimination converges to a point that violates the conditions.
+    model = casbvp.duffing(delta=0.2, alpha=1.0, beta=0.5, gamma=0.3, omega=1.2)
+    bvp = casbvp.BVP(model, (0.0, 3.0), casbvp.NonlinearBC(conditions), unknowns={"gamma": 0.1})
+    reference = casbvp.solve(bvp, segments=6, step=0.01)
+    sol = casbvp.solve(bvp, "kalnins-lestingi", segments=6, step=0.01, elimination=elimination)
+    assert sol.unknowns["gamma"] == pytest.approx(reference.unknowns["gamma"], abs=1e-10)

@@ -114,3 +114,25 @@ def test_step_that_does_not_divide_the_segment_is_reported():
     sol = casbvp.solve(bvp, segments=10, step=0.03)
     assert sol.stats["step"] == pytest.approx(10.0 / 333)
     assert "does not divide" in sol.message
+
+
+def test_jit_cache_tells_apart_constants_that_differ_in_the_seventh_digit():
+    def bvp(c):
+        model = casbvp.Model(["x", "v"], {"x": "v", "v": f"-x + {c} - 1000000"})
+        return casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC.from_values(model, {"x": 0.0}, {"x": 0.0}))
+    for c in ("1000000.1", "1000000.4"):
+        compiled = casbvp.solve(bvp(c), segments=4, step=0.01, jit=True)
+        plain = casbvp.solve(bvp(c), segments=4, step=0.01)
+        assert compiled.stats["compiled"]  # a new library for each constant
+        np.testing.assert_allclose(compiled.y_a, plain.y_a, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("integrator", ["cvodes", "collocation"])
+def test_integrator_failure_is_a_status_not_an_exception(integrator):
+    # x' = x^2 from x(0) = 1 blows up at t = 1: CVODES gives up, the collocation Newton fails.
+    model = casbvp.Model(["x"], {"x": "x^2"})
+    bvp = casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC([[1.0]], [[0.0]], [1.0]))
+    sol = casbvp.solve(bvp, integrator=integrator, segments=1, step=0.01, max_iter=5, throw=False)
+    assert not sol.success
+    ivp = casbvp.simulate(model, [1.0], (0.0, 2.0), integrator=integrator, segments=1, step=0.01)
+    assert not ivp.success and ivp.status is casbvp.Status.NON_FINITE

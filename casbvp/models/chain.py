@@ -92,7 +92,10 @@ def chain(
     elif inputs is False or inputs is None:
         actuated = []
     else:
-        actuated = [int(i) for i in inputs]
+        actuated = list(inputs)
+        wrong = [i for i in actuated if isinstance(i, bool) or not isinstance(i, (int, np.integer))]
+        if wrong:
+            raise InputError(f"`inputs` must be mass numbers (integers 1..{n_dof}), got {wrong}")
         bad = [i for i in actuated if not 1 <= i <= n_dof]
         if bad:
             raise InputError(f"`inputs` must name masses 1..{n_dof}, got {bad}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import io
+import math
 import tokenize
 from collections.abc import Mapping
 
@@ -33,6 +34,7 @@ FUNCTIONS = {
     "min": ca.fmin,
     "max": ca.fmax,
 }
+MAX_LENGTH = 10_000
 _ARITY = {name: 2 if name in ("min", "max") else 1 for name in FUNCTIONS}
 
 _BINARY = {
@@ -51,8 +53,9 @@ def _caret_to_power(text: str) -> str:
         tokens = list(tokenize.generate_tokens(io.StringIO(text).readline))
     except (tokenize.TokenError, IndentationError, SyntaxError):
         return text  # ast.parse reports the error with its position
+    # Line starts as tokenize sees lines ('\n' only; str.splitlines also splits on \f, \x85, ...).
     line_starts = [0]
-    for line in text.splitlines(keepends=True):
+    for line in io.StringIO(text):
         line_starts.append(line_starts[-1] + len(line))
     carets = [line_starts[tok.start[0] - 1] + tok.start[1] for tok in tokens
               if tok.type == tokenize.OP and tok.string == "^"]
@@ -83,9 +86,13 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
     stripped = text.strip()
     if not stripped:
         raise ExpressionError(f"{where} is empty; expected an expression such as 'v' or '-k*x'")
+    if len(stripped) > MAX_LENGTH:
+        raise ExpressionError(f"{where}: expression of {len(stripped)} characters; at most {MAX_LENGTH} are accepted")
     source = _caret_to_power(stripped)
     try:
         tree = ast.parse(source, mode="eval")
+    except (RecursionError, MemoryError):
+        raise ExpressionError(f"{where}: expression nested too deeply") from None
     except SyntaxError as err:
         near = f" near {source[err.offset - 1:]!r}" if err.offset else ""
         raise ExpressionError(f"{where}: cannot parse {stripped!r}{near}") from None
@@ -96,7 +103,7 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
         if isinstance(node, ast.Constant):
             if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
                 raise ExpressionError(f"{where}: {_token(node, source)!r} is not a number")
-            return float(node.value)
+            return _finite(float(node.value), node)
         if isinstance(node, ast.Name):
             if node.id in symbols:
                 return symbols[node.id]
@@ -105,7 +112,7 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
             allowed = ", ".join(sorted(symbols))
             raise ExpressionError(f"{where}: unknown name {node.id!r}; expected one of: {allowed}")
         if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
-            return _BINARY[type(node.op)](walk(node.left), walk(node.right))
+            return _finite(_BINARY[type(node.op)](walk(node.left), walk(node.right)), node)
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
             operand = walk(node.operand)
             return -operand if isinstance(node.op, ast.USub) else operand
@@ -123,4 +130,13 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
             return FUNCTIONS[name](*[walk(arg) for arg in node.args])
         raise ExpressionError(f"{where}: {_token(node, source)!r} is not allowed in an expression")
 
-    return walk(tree)
+    def _finite(value, node):
+        # Constant folding of numbers happens here, in Python: it must stay real and finite.
+        if isinstance(value, complex) or (isinstance(value, float) and not math.isfinite(value)):
+            raise ExpressionError(f"{where}: {_token(node, source)!r} does not give a finite real number")
+        return value
+
+    try:
+        return walk(tree)
+    except (ArithmeticError, RecursionError, MemoryError) as err:
+        raise ExpressionError(f"{where}: cannot evaluate {stripped[:60]!r}: {err.__class__.__name__}") from None

@@ -158,12 +158,7 @@ class Model:
             y = Symbols(self.states, self.y)
             p = Symbols(self.param_names, self.p)
             u = Symbols(self.inputs, self.u)
-            try:
-                out = rhs(self.t, y, p, u)
-            except TypeError as err:
-                if "positional argument" not in str(err):
-                    raise
-                out = rhs(self.t, y, p)
+            out = rhs(self.t, y, p, u) if _takes_inputs(rhs) else rhs(self.t, y, p)
             parts = list(out) if not isinstance(out, (ca.SX, ca.MX, ca.DM)) else [out[i] for i in range(out.numel())]
         else:
             raise InputError(f"rhs must be a callable or a mapping of state -> expression, got {type(rhs).__name__}")
@@ -226,6 +221,21 @@ class Model:
 
     def __repr__(self):
         return f"Model({self.name!r}, states={list(self.states)}, params={self.defaults})"
+
+
+def _takes_inputs(function) -> bool:
+    """Whether a callable rhs takes (t, y, p, u) rather than (t, y, p); decided once, so an error
+    raised inside user code is never mistaken for the wrong signature."""
+    import inspect
+
+    try:
+        parameters = list(inspect.signature(function).parameters.values())
+    except (TypeError, ValueError):
+        return True
+    if any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in parameters):
+        return True
+    positional = [p for p in parameters if p.kind in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    return len(positional) >= 4
 
 
 def _finite_float(value, what: str) -> float:

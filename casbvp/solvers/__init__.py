@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import math
+import numbers
 import time
 
 import numpy as np
@@ -83,14 +85,22 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     name = settings["method"]
     if name not in METHODS:
         raise InputError(f"unknown method {name!r}; expected one of: {', '.join(METHODS)}")
+    _check_method_options(name, method_options)
     tol = settings["tol"]
-    if not (isinstance(tol, (int, float)) and tol > 0 and math.isfinite(tol)):
+    if not (_is_number(tol) and tol > 0 and math.isfinite(tol)):
         raise InputError(f"`tol` must be a positive number, got {tol!r}")
     if tol < MIN_TOL:
         raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
     max_iter = settings["max_iter"]
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
         raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")
+
+    for key in ("step", "rtol", "atol"):
+        value = settings[key]
+        if value is not None and not (_is_number(value) and value > 0 and math.isfinite(value)):
+            raise InputError(f"`{key}` must be a positive number, got {value!r}")
+    if not isinstance(settings["jit"], (bool, np.bool_)):
+        raise InputError(f"`jit` must be True or False, got {settings['jit']!r}")
 
     tr = Transcription(bvp, segments=settings["segments"], integrator=settings["integrator"], step=settings["step"],
                        rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]))
@@ -106,6 +116,24 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if throw and not solution.success:
         raise SolveError(solution)
     return solution
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+_SHARED = {"tr", "z0", "tol", "max_iter", "verbose"}
+
+
+def _check_method_options(name: str, options: dict) -> None:
+    """Options a method does not take are bad input, said before any work is done."""
+    parameters = inspect.signature(METHODS[name]).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    accepted = [key for key in parameters if key not in _SHARED]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise InputError(f"unknown option(s) {unknown} for method {name!r}; it takes: {', '.join(accepted) or '(none)'}")
 
 
 def _make_solution(tr, result, method, tol, started, build_done, solve_done, estimate_error=True) -> Solution:

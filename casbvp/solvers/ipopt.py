@@ -142,7 +142,9 @@ def _residual_function(tr, compiled: bool = True):
         return [ca.Function(name, [z, q], [r]),
                 ca.Function(f"jac_{name}", [z, q, out], [J, ca.MX(tr.size, q.numel())])]
 
-    identity = "|".join([tr.flow._code_identity(), "nlp", tr._bc.serialize(), str(tr.unknown_index)])
+    # The node times are constants of this code (the flow's own code takes them as an input).
+    identity = "|".join([tr.flow._code_identity(), "nlp", tr._bc.serialize(), str(tr.unknown_index),
+                         repr(tr.t_nodes[0]), repr(tr.t_nodes[-1])])
     (function,), report = compile_functions([name], build, "casbvp_nlp", identity)
     return function, report
 

@@ -302,7 +302,7 @@ class _Sweep:
 # -- the conditions ---------------------------------------------------------------------------------
 class _Conditions:
     """Linearized conditions in the augmented state w = (y, p_unknown):
-    ``Abar w_0 + Bbar w_M = rhs`` (the p columns of the rows are put in Abar)."""
+    ``Abar w_0 + Bbar w_M = rhs`` (the p columns of rows at b are put in Bbar, of the others in Abar)."""
 
     def __init__(self, bvp, unknown_index):
         self.n = bvp.model.n_states
@@ -339,8 +339,11 @@ class _Conditions:
             g, ga, gb, gp = (np.array(x, dtype=float) for x in self._g(ya, yb, q[: self.n_p]))
             g = g.reshape(-1)
             gp = gp.reshape(g.size, nu)
-        Abar = np.hstack([ga, gp])
-        Bbar = np.hstack([gb, np.zeros((g.size, nu))])
+        # p is constant along the interval, so its columns may sit with either end: rows that
+        # involve y(b) keep them with B (the separated elimination solves those rows at b).
+        at_b = self.pattern_b.any(axis=1)[:, None]
+        Abar = np.hstack([ga, np.where(at_b, 0.0, gp)])
+        Bbar = np.hstack([gb, np.where(at_b, gp, 0.0)])
         rhs = Abar @ w_a + Bbar @ w_b - g
         return g, Abar, Bbar, rhs
 

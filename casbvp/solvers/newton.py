@@ -54,6 +54,8 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
         if not np.all(np.isfinite(scaled)) or not np.all(np.isfinite(J.data)):
             return NewtonResult(z, Status.NON_FINITE, iteration, "non-finite residual or Jacobian at the current iterate", log)
         res = float(scaled.max())
+        if iteration == max_iter and res <= tol:
+            return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the iteration limit", log, None, J)
         if iteration == max_iter:
             return NewtonResult(z, Status.MAX_ITERATIONS, iteration, f"max scaled residual {res:.3e} after {iteration} iterations", log, lu, J)
         try:

@@ -167,8 +167,12 @@ class Transcription:
         p_unknown = np.array([bvp.unknowns[name] for name in bvp.unknowns], dtype=float)
         if guess is None or (isinstance(guess, str) and guess == "zeros"):
             Y = np.zeros((n, self.M + 1))
-        elif isinstance(guess, str) and guess == "simulate" or (isinstance(guess, tuple) and guess and guess[0] == "simulate"):
+        elif _simulated(guess):
+            if isinstance(guess, tuple) and len(guess) != 2:
+                raise InputError("a simulated guess is 'simulate' or ('simulate', free_values)")
             free = np.zeros(n) if isinstance(guess, str) else _vector(guess[1], n, "simulate guess")
+            if not np.all(np.isfinite(free)):
+                raise InputError("free values of the simulated guess must be finite")
             Y = self.simulated_guess(free, p_unknown)
         elif isinstance(guess, str):
             raise InputError(f"unknown guess {guess!r}; expected 'zeros', 'simulate', a number, an array, a callable or a Solution")
@@ -182,8 +186,13 @@ class Transcription:
                 Y = values
             else:
                 Y = np.column_stack([_vector(guess(ti), n, "guess(t)") for ti in t])
+        elif isinstance(guess, (dict, set)):
+            raise InputError(f"guess must be 'zeros', 'simulate', a number, an array, a callable or a Solution, got {type(guess).__name__}")
         else:
-            array = np.asarray(guess, dtype=float)
+            try:
+                array = np.asarray(guess, dtype=float)
+            except (TypeError, ValueError):
+                raise InputError(f"guess must be 'zeros', 'simulate', a number, an array, a callable or a Solution, got {guess!r}") from None
             if array.ndim == 0:
                 Y = np.full((n, self.M + 1), float(array))
             elif array.shape == (n,):
@@ -194,6 +203,8 @@ class Transcription:
                 raise InputError(f"guess array must have shape ({n},) or ({n}, {self.M + 1}), got {array.shape}")
         if Y.shape != (n, self.M + 1):
             raise InputError(f"guess must give {n} states at {self.M + 1} nodes, got shape {Y.shape}")
+        if not (np.all(np.isfinite(Y)) or _simulated(guess)) or not np.all(np.isfinite(p_unknown)):
+            raise InputError("guess contains NaN or Inf values; expected finite numbers")
         return self.pack(Y, p_unknown)
 
     def simulated_guess(self, free: np.ndarray, p_unknown: np.ndarray) -> np.ndarray:
@@ -209,6 +220,10 @@ class Transcription:
                 # The point closest to `free` that satisfies the conditions at a.
                 y0 = y0 + np.linalg.pinv(A_a) @ (C_a - A_a @ y0)
         return simulate_nodes(self.flow, y0, self.q_of(p_unknown))
+
+
+def _simulated(guess) -> bool:
+    return (isinstance(guess, str) and guess == "simulate") or (isinstance(guess, tuple) and bool(guess) and guess[0] == "simulate")
 
 
 def simulate_nodes(flow, y0: np.ndarray, q: np.ndarray) -> np.ndarray:
