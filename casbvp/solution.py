@@ -71,7 +71,7 @@ class Solution:
     """
 
     def __init__(self, *, model, flow, q, t_nodes, y_nodes, params, unknowns, status, message, method,
-                 residuals, tol, stats, conditioning=math.nan, bvp=None, title=None):
+                 residuals, tol, stats, conditioning=math.nan, bvp=None, title=None, interpolant=None):
         self.model = model
         self.bvp = bvp
         self._flow = flow
@@ -89,6 +89,9 @@ class Solution:
         self.title = title or (bvp.title if bvp is not None else model.name)
         self.success = status in (Status.SOLVED, Status.SIMULATED)
         self.message = message
+        # A method with a continuous solution of its own (scipy's collocation polynomial) is
+        # evaluated by it; shooting methods re-integrate from their nodes.
+        self._interpolant = interpolant
 
     # -- values -------------------------------------------------------------------------------
     @property
@@ -122,7 +125,8 @@ class Solution:
         return float(self.residuals["max"])
 
     def __call__(self, t) -> np.ndarray:
-        """States at times ``t``, re-integrated from the preceding node; shape (n_states, len(t))."""
+        """States at times ``t``, shape (n_states, len(t)): re-integrated from the preceding node with
+        the solve's integrator (for ``method="scipy"``: scipy's own C1 interpolant)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         from .errors import InputError
 
@@ -132,7 +136,10 @@ class Solution:
             raise InputError("times must be finite")
         if t.size and (t.min() < self.a - 1e-12 * max(1.0, abs(self.a)) or t.max() > self.b + 1e-12 * max(1.0, abs(self.b))):
             raise InputError(f"times must lie in [{self.a:g}, {self.b:g}], got [{t.min():g}, {t.max():g}]")
-        return self._flow.dense(self.y_nodes, self._q, np.clip(t, self.a, self.b))
+        t = np.clip(t, self.a, self.b)
+        if self._interpolant is not None:
+            return np.asarray(self._interpolant(t), dtype=float).reshape(self.model.n_states, t.size)
+        return self._flow.dense(self.y_nodes, self._q, t)
 
     def default_times(self) -> np.ndarray:
         return np.linspace(self.a, self.b, max(2001, 20 * (len(self.t_nodes) - 1) + 1))

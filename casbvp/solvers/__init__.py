@@ -15,13 +15,14 @@ from ..solution import Solution, Status
 from .ipopt import ipopt
 from .kalnins import kalnins_lestingi
 from .newton import newton
+from .scipy_bvp import scipy_bvp
 from .shooting import Transcription, conditioning, default_segments, discretization_error, factorize, simulate_nodes, verify
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
 MIN_TOL = 1e-15
 
 # Names used by the CLI and problem files -> implementations.
-METHODS = {"newton": newton, "ipopt": ipopt, "kalnins-lestingi": kalnins_lestingi}
+METHODS = {"newton": newton, "ipopt": ipopt, "kalnins-lestingi": kalnins_lestingi, "scipy": scipy_bvp}
 
 _SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "step": None, "rtol": None,
                    "atol": None, "tol": 1e-9, "max_iter": 50, "guess": None, "jit": False}
@@ -40,9 +41,10 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     Parameters
     ----------
     bvp : BVP
-    method : {"newton", "ipopt", "kalnins-lestingi"}
-        Globalized Newton on the shooting system; IPOPT on the same residual; or the thesis's
-        multi-segment method (its own RK4 and elimination, an independent reference).
+    method : {"newton", "ipopt", "kalnins-lestingi", "scipy"}
+        Globalized Newton on the shooting system; IPOPT on the same residual; the thesis's
+        multi-segment method (its own RK4 and elimination, an independent reference); or
+        ``scipy.integrate.solve_bvp`` (collocation), judged at casbvp's nodes like the others.
     segments : int, optional
         Number of shooting segments M.
     integrator : {"rk4", "cvodes", "collocation"}
@@ -185,7 +187,8 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
         stats["backend"] = result.backend
     return Solution(model=bvp.model, flow=flow, q=tr.q_of(pu), t_nodes=tr.t_nodes, y_nodes=Y, params=params,
                     unknowns=unknowns, status=status, message=message, method=method,
-                    residuals=check, tol=tol, stats=stats, conditioning=cond, bvp=bvp)
+                    residuals=check, tol=tol, stats=stats, conditioning=cond, bvp=bvp,
+                    interpolant=getattr(result, "interpolant", None))
 
 
 def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "rk4", step: float | None = None,
