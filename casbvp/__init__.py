@@ -5,6 +5,7 @@ globalized Newton method or IPOPT, and solutions checked by casbvp's own recompu
 """
 
 from .bc import LinearBC, NonlinearBC
+from .comparison import compare
 from .errors import CasbvpError, ExpressionError, InputError, ProblemFileError, SolveError
 from .io import bundled_problems, load
 from .models import Model, chain, duffing, rayleigh, van_der_pol
@@ -29,6 +30,7 @@ __all__ = [
     "Status",
     "bundled_problems",
     "chain",
+    "compare",
     "duffing",
     "load",
     "rayleigh",

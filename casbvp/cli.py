@@ -23,7 +23,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="casbvp", description="Boundary value problems of nonlinear vibrating systems.",
                      epilog="Exit codes: 0 solved, 1 not solved, 2 bad input. `casbvp COMMAND --help` for details.")
     parser.add_argument("--version", action="version", version=f"casbvp {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="{solve,simulate,list}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
+                                metavar="{solve,simulate,compare,list}")
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
@@ -53,6 +54,21 @@ def _parser() -> argparse.ArgumentParser:
     simulate.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     simulate.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
 
+    compare = sub.add_parser("compare", help="solve a problem with several methods and compare them with a reference",
+                             epilog="Exit codes: 0 every method solved, 1 some did not, 2 bad input.")
+    compare.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
+    from .comparison import DEFAULT_METHODS
+
+    compare.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                         help=f"comma-separated, of: {', '.join(METHODS)} (default {','.join(DEFAULT_METHODS)})")
+    compare.add_argument("--segments", type=int,
+                         help="shooting segments of every run (default: from the linearization)")
+    compare.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"], default="rk4",
+                         help="flow map of every run (default rk4)")
+    compare.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
+    compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
     sub.add_parser("list", help="list the bundled problems with their titles")
     return parser
 
@@ -66,6 +82,8 @@ def main(argv=None) -> int:
             return _list()
         if args.command == "solve":
             return _solve(args)
+        if args.command == "compare":
+            return _compare(args)
         return _simulate(args)
     except InputError as err:
         print(f"casbvp: error: {err}", file=sys.stderr)
@@ -166,6 +184,36 @@ def _simulate(args) -> int:
     solution = simulate(bvp.model, y0, bvp.interval, params={k: v for k, v in bvp.params.items()},
                         inputs=dict(bvp.inputs), **options)
     return _report(solution, args, started)
+
+
+def _compare(args) -> int:
+    from . import load
+    from .comparison import compare, format_table, to_json, write_comparison
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    bvp = load(args.file)
+    methods = [name.strip() for name in args.methods.split(",")]
+    frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step)
+    files = {}
+    if args.out:
+        try:
+            files = write_comparison(frame, args.out)
+        except OSError as err:
+            from .errors import InputError
+
+            raise InputError(f"--out {args.out!r}: cannot write the results ({err.strerror or err})") from None
+    if args.json:
+        summary = to_json(frame)
+        summary["wall_time"] = time.perf_counter() - started
+        summary["files"] = files
+        print(json.dumps(summary))
+    else:
+        print(format_table(frame))
+        print(f"wall time {time.perf_counter() - started:.1f} s")
+        if files:
+            print(f"wrote {', '.join(files.values())}")
+    return 0 if bool(frame["success"].all()) else 1
 
 
 def _report(solution, args, started) -> int:

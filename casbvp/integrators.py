@@ -168,26 +168,43 @@ class RK4Flow(FlowMap):
         def build():
             n, q, y, t = self.n, self._q, self._y, self._t
             S = ca.SX.sym("S", n, self.n_sens)
+            sens_state = ca.vertcat(y, t, ca.vec(S))
             if n <= DENSE_STEP_JACOBIAN_MAX_STATES:
-                # Small systems: the step's Jacobian times S is about 20% cheaper than n directional
-                # derivatives (for a linear model the Jacobian is a constant matrix).
-                step_jacobian = ca.jacobian(self._y_fixed, y)
-                S_next = ca.mtimes(step_jacobian, S)
+                # Small systems: the step's Jacobian times S, inlined as one expression, is about
+                # 20% cheaper than n directional derivatives.
+                S_next = ca.mtimes(ca.jacobian(self._y_fixed, y), S)
                 if self.sens_index:
                     S_next[:, n:] += ca.jtimes(self._y_fixed, q, _selection(self.n_q, self.sens_index))
+                sens_step = ca.Function("rk4_sens_step", [sens_state, q],
+                                        [ca.vertcat(self._y_fixed, t + self.h, ca.vec(S_next))])
             else:
-                # Large chains: forward directional derivatives keep the banded structure; a dense
-                # symbolic step Jacobian grows as n^2 and takes minutes to compile.
-                seed = ca.vertcat(S, ca.horzcat(ca.DM.zeros(self.n_q, n), _selection(self.n_q, self.sens_index)))
-                S_next = ca.jtimes(self._y_fixed, ca.vertcat(y, q), seed)
-            sens_state = ca.vertcat(y, t, ca.vec(S))
-            sens_step = ca.Function("rk4_sens_step", [sens_state, q], [ca.vertcat(self._y_fixed, t + self.h, ca.vec(S_next))])
+                sens_step = self._large_sens_step()
             sens_steps = sens_step.mapaccum("rk4_sens_steps", self.steps_per_segment)
             y0, t0, qm = ca.MX.sym("y0", n), ca.MX.sym("t0"), ca.MX.sym("q", self.n_q)
             start = ca.vertcat(y0, t0, ca.vec(ca.horzcat(ca.DM.eye(n), ca.DM.zeros(n, len(self.sens_index)))))
             last = sens_steps(start, qm)[:, -1]
             return ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
         return self._timed(build)
+
+    def _large_sens_step(self) -> ca.Function:
+        """Sensitivity step for large chains: the step's sparse (banded) Jacobian as its own small
+        function, multiplied into S by CasADi's sparse product at run time.  Inlining that product
+        symbolically (or n directional derivatives) for N = 50 masses generated code that took
+        about 6 minutes to compile; this form compiles in seconds and runs about 5x faster."""
+        n, y, t, q = self.n, self._y, self._t, self._q
+        outputs = [self._y_fixed, ca.jacobian(self._y_fixed, y)]
+        if self.sens_index:
+            outputs.append(ca.jtimes(self._y_fixed, q, _selection(self.n_q, self.sens_index)))
+        parts = ca.Function("rk4_step_parts", [y, t, q], outputs)
+        state = ca.MX.sym("state", n + 1 + n * self.n_sens)
+        qm = ca.MX.sym("q", self.n_q)
+        ym, tm = state[:n], state[n]
+        S = ca.reshape(state[n + 1:], n, self.n_sens)
+        values = parts(ym, tm, qm)
+        S_next = ca.mtimes(values[1], S)
+        if self.sens_index:
+            S_next = ca.horzcat(S_next[:, :n], S_next[:, n:] + values[2])
+        return ca.Function("rk4_sens_step", [state, qm], [ca.vertcat(values[0], tm + self.h, ca.vec(S_next))])
 
     def _code_identity(self) -> str:
         """Everything the generated code depends on (the expressions, step, counts, this file)."""

@@ -74,3 +74,14 @@ def test_dataframe_and_dense_evaluation_agree():
     assert sol(t).shape == (4, 4)
     with pytest.raises(casbvp.InputError, match=r"times must lie in \[0, 100\]"):
         sol([-1.0])
+
+
+def test_file_method_options_serve_their_method(tmp_path, capsys):
+    text = (casbvp.io.resolve("table4-set1-fdv").read_text()
+            + '\n[solver]\nobjective = "least-squares"\nsegments = 20\n').replace('[solver]\nmethod = "newton"\nintegrator = "rk4"\n', "")
+    path = tmp_path / "lsq.toml"
+    path.write_text(text)
+    assert main(["solve", str(path), "--json", "--method", "newton"]) == 0  # IPOPT's key is not newton's
+    capsys.readouterr()
+    assert main(["solve", str(path), "--json", "--method", "ipopt"]) == 0
+    assert json.loads(capsys.readouterr().out)["stats"]["backend"]["objective"] == "least-squares"

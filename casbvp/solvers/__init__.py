@@ -83,11 +83,14 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     extra = {k: v for k, v in file_options.items() if k not in settings}
     settings.update({k: v for k, v in file_options.items() if k in settings})
     settings.update({k: v for k, v in given.items() if v is not None})
-    method_options = {**extra, **method_options}
     name = settings["method"]
     if name not in METHODS:
         raise InputError(f"unknown method {name!r}; expected one of: {', '.join(METHODS)}")
+    # A problem file's method-specific keys (IPOPT's `objective`) serve the method they belong to;
+    # the caller's own keywords are checked strictly.
     _check_method_options(name, method_options)
+    accepted = _accepted_options(name)
+    method_options = {**{k: v for k, v in extra.items() if accepted is None or k in accepted}, **method_options}
     tol = settings["tol"]
     if not (_is_number(tol) and tol > 0 and math.isfinite(tol)):
         raise InputError(f"`tol` must be a positive number, got {tol!r}")
@@ -108,8 +111,12 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                        rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]))
     z0 = tr.initial(settings["guess"])
     build_done = time.perf_counter()
+    lazy_before = tr.flow.build_seconds
     result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, **method_options)
     solve_done = time.perf_counter()
+    # The flow's CasADi graphs are built on first use, inside the method: count that as building.
+    lazy = tr.flow.build_seconds - lazy_before
+    build_done += lazy
     solution = _make_solution(tr, result, name, tol, started, build_done, solve_done, estimate_error)
     if verbose:
         import sys
@@ -127,12 +134,19 @@ def _is_number(value) -> bool:
 _SHARED = {"tr", "z0", "tol", "max_iter", "verbose"}
 
 
-def _check_method_options(name: str, options: dict) -> None:
-    """Options a method does not take are bad input, said before any work is done."""
+def _accepted_options(name: str) -> list[str] | None:
+    """Keyword options of a method (None when it takes any)."""
     parameters = inspect.signature(METHODS[name]).parameters
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return None
+    return [key for key in parameters if key not in _SHARED]
+
+
+def _check_method_options(name: str, options: dict) -> None:
+    """Options a method does not take are bad input, said before any work is done."""
+    accepted = _accepted_options(name)
+    if accepted is None:
         return
-    accepted = [key for key in parameters if key not in _SHARED]
     unknown = sorted(set(options) - set(accepted))
     if unknown:
         raise InputError(f"unknown option(s) {unknown} for method {name!r}; it takes: {', '.join(accepted) or '(none)'}")

@@ -1,0 +1,689 @@
+"""Several methods on one BVP, side by side, judged against one reference trajectory.
+
+Every method solves the same BVP with the same segments, integrator, step and ``tol``; each run's
+trajectory is then compared with a reference computed independently of the methods compared
+(ARCHITECTURE, "Verification"): the same BVP re-solved by ``newton`` with CVODES at
+``rtol = atol = 1e-12``.  With ``isolate=True`` every run (the reference too) happens in a fresh
+Python process of its own, so its peak memory is its own and a crash ends only that run.
+
+Only plain data cross a process boundary: the child is given the problem file's path, the BVP's
+values (interval, parameters, unknowns, inputs) and the solve options; it sends back numbers,
+strings and numpy arrays (its outcome, its node states, and its trajectory sampled on the
+comparison grid).  CasADi objects never leave the process that built them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+DEFAULT_METHODS = ("newton", "ipopt", "kalnins-lestingi", "scipy")
+N_POINTS = 2001
+REFERENCE_TOL = 1e-12  # CVODES rtol and atol of the reference
+COLUMNS = ("method", "success", "status", "message", "segments", "max_residual", "error", "error_estimate",
+           "conditioning", "iterations", "build_seconds", "compile_seconds", "solve_seconds", "wall_seconds",
+           "peak_rss_mb", "isolated")
+# Keywords that compare sets itself and a method's options may not replace.
+_RESERVED = {"bvp", "method", "throw"}
+
+
+class Trajectories:
+    """The sampled trajectories of a comparison, kept in ``frame.attrs["trajectories"]``.
+
+    Attributes
+    ----------
+    t : ndarray, shape (N_POINTS,)
+        The comparison grid, uniform on [a, b].
+    reference : ndarray, shape (n_states, N_POINTS), or None
+        The reference sampled on ``t`` (None when it failed).
+    samples : dict
+        Method name -> its trajectory sampled on ``t`` (None when there was none).
+    states, pairs, labels
+        The model's state names, (position, velocity) pairs and axis labels.
+    title : str
+
+    The arrays are read-only and shared, not copied, when pandas copies ``attrs``.
+    """
+
+    def __init__(self, *, t, reference, samples, states, pairs, labels, title):
+        self.t = _frozen(t)
+        self.reference = None if reference is None else _frozen(reference)
+        self.samples = {name: None if value is None else _frozen(value) for name, value in samples.items()}
+        self.states = tuple(states)
+        self.pairs = tuple(pairs)
+        self.labels = dict(labels)
+        self.title = title
+
+    def __deepcopy__(self, memo):  # read-only data: every frame derived from the comparison shares it
+        return self
+
+    def __repr__(self):
+        has_reference = "yes" if self.reference is not None else "no"
+        return f"Trajectories({len(self.samples)} methods, {self.t.size} points, reference={has_reference})"
+
+
+def _frozen(array) -> np.ndarray:
+    array = np.array(array, dtype=float)
+    array.setflags(write=False)
+    return array
+
+
+def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", step=None, tol=1e-9, isolate=True,
+            reference=None, method_options=None):
+    """Solve one BVP with several methods and measure each against a common reference.
+
+    Parameters
+    ----------
+    bvp : BVP
+    methods : sequence of str
+        Names from :data:`casbvp.METHODS`, each at most once (a single name may be given as a str).
+    segments : int, optional
+        Shooting segments of every run (default: the problem file's, else from the linearization).
+    integrator : {"rk4", "cvodes", "collocation"}
+        Flow map of every run; None takes the problem file's.
+    step : float, optional
+        RK4 step / collocation element length in s (default: from the linearization).
+    tol : float
+        casbvp's success tolerance on every scaled defect and condition row.
+    isolate : bool
+        Run every solve (the reference too) in a Python process of its own and measure that
+        process's peak resident memory.  Needs the problem's file (``bvp.source``, set by
+        :func:`casbvp.load`) and a model and conditions that still match it; otherwise the runs
+        happen in this process, ``peak_rss_mb`` is NaN and ``frame.attrs["notes"]`` says why.
+    reference : Solution, callable or ndarray, optional
+        The trajectory to measure against.  Default: the same BVP re-solved by ``newton`` with
+        ``integrator="cvodes"``, ``rtol = atol = 1e-12`` and as many segments as the most of the
+        runs and of the default (or the problem file's) segment count; it keeps only ``guess``
+        and ``max_iter`` of the file's ``[solver]`` section.  A callable ``t -> y`` (a
+        Solution is one) or an array of shape (n_states, 2001) sampled on the comparison grid
+        (``frame.attrs["trajectories"].reference`` of an earlier comparison) are used as given.
+    method_options : mapping, optional
+        Method name -> extra keyword arguments of :func:`casbvp.solve` for that method only
+        (its backend options, e.g. ``{"scipy": {"scipy_tol": 1e-8}}``, or ``rtol``, ``guess``,
+        even ``segments``, which replace the common ones).  Options must be picklable to run
+        isolated; a method whose options are not runs in this process.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per method, in the order given, with columns
+
+        ``method, success, status, message, segments, max_residual``
+            the Solution's outcome; ``status`` is a :class:`casbvp.Status` value, or
+            ``"error"`` (an exception inside the solve, ``message`` names it) or ``"crashed"``
+            (the isolated process died without an answer: exit code or signal in ``message``).
+        ``error``
+            max over states of ``max_t |y(t) - y_ref(t)| / max_t |y_ref(t)|`` on 2001 uniform
+            points of [a, b] (a state whose reference is identically zero counts absolutely);
+            NaN without a reference or a finite trajectory.  A run that did not solve is
+            measured too (its last iterate): read ``success`` first.
+        ``error_estimate``
+            the run's own estimate of its discretization error (``Solution.error_estimate``).
+        ``conditioning, iterations``
+            as in the Solution.
+        ``build_seconds, compile_seconds, solve_seconds, wall_seconds``
+            the Solution's timings; ``wall_seconds`` includes the residual check and the error
+            estimate, not the process start nor the sampling.
+        ``peak_rss_mb``
+            peak resident memory of the run's own process, in MiB (interpreter and imports
+            included); NaN for runs in this process.
+        ``isolated``
+            whether the run had a process of its own.
+
+        ``frame.attrs`` holds ``title``, ``reference`` (how it was made, ``success``,
+        ``status``, ``message``: why the errors are NaN when it failed), ``abs_errors`` and
+        ``rel_errors`` (method -> {state: max absolute / relative deviation}), ``settings``,
+        ``notes`` and ``trajectories`` (a :class:`Trajectories`, for
+        :func:`casbvp.plotting.plot_comparison`).
+
+    Raises
+    ------
+    InputError
+        An unknown or repeated method name, a bad setting, or a run that rejected its input
+        (the message names the method).
+    """
+    import pandas as pd
+
+    from .problem import BVP
+    from .solvers import METHODS
+
+    if not isinstance(bvp, BVP):
+        raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
+    methods = _check_methods(methods, METHODS)
+    common = _check_settings(segments=segments, integrator=integrator, step=step, tol=tol)
+    per_method = _check_method_options(method_options, methods)
+    if not isinstance(isolate, bool):
+        raise InputError(f"`isolate` must be True or False, got {isolate!r}")
+    times = np.linspace(bvp.a, bvp.b, N_POINTS)
+    given_reference = _given_reference(reference, bvp, times) if reference is not None else None
+
+    notes = []
+    source, reason = _isolation_source(bvp) if isolate else (None, "isolate=False")
+    if source is None:
+        notes.append(f"runs in this process ({reason}); peak_rss_mb is not measured")
+
+    results = {}
+    for name in methods:
+        options = {**common, **per_method.get(name, {})}
+        result = _run(bvp, source, name, options, times, notes)
+        if result.get("input_error"):
+            raise InputError(f"method {name!r}: {result['input_error']}")
+        results[name] = result
+
+    if given_reference is not None:
+        ref_samples, ref_info = given_reference
+    else:
+        ref_samples, ref_info = _reference(bvp, source, results, segments, times, notes)
+
+    rows, abs_errors, rel_errors = [], {}, {}
+    for name in methods:
+        result = results[name]
+        row = {key: result.get(key) for key in COLUMNS}
+        row["method"] = name
+        absolute, relative = _deviation(result.get("samples"), ref_samples, bvp.n_states)
+        abs_errors[name] = dict(zip(bvp.model.states, absolute.tolist()))
+        rel_errors[name] = dict(zip(bvp.model.states, relative.tolist()))
+        row["error"] = float(np.max(relative)) if np.all(np.isfinite(relative)) else math.nan
+        rows.append(row)
+
+    frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    for column in ("segments", "iterations"):
+        frame[column] = frame[column].astype("Int64")
+    for column in ("max_residual", "error", "error_estimate", "conditioning", "build_seconds", "compile_seconds",
+                   "solve_seconds", "wall_seconds", "peak_rss_mb"):
+        frame[column] = frame[column].astype(float)
+    frame["success"] = frame["success"].astype(bool)
+    frame["isolated"] = frame["isolated"].astype(bool)
+    model = bvp.model
+    frame.attrs = {
+        "title": bvp.title,
+        "source": bvp.source,
+        "states": list(model.states),
+        "reference": ref_info,
+        "abs_errors": abs_errors,
+        "rel_errors": rel_errors,
+        "settings": {"methods": list(methods), "segments": segments, "integrator": integrator, "step": step,
+                     "tol": tol, "isolate": isolate, "points": N_POINTS},
+        "notes": notes,
+        "trajectories": Trajectories(t=times, reference=ref_samples,
+                                     samples={name: results[name].get("samples") for name in methods},
+                                     states=model.states, pairs=model.pairs,
+                                     labels={s: model.state_label(s) for s in model.states}, title=bvp.title),
+    }
+    return frame
+
+
+# -- input checks -------------------------------------------------------------------------------------
+def _check_methods(methods, registry) -> tuple[str, ...]:
+    if isinstance(methods, str):
+        methods = (methods,)
+    try:
+        methods = tuple(methods)
+    except TypeError:
+        raise InputError(f"`methods` must be a sequence of method names, got {type(methods).__name__}") from None
+    if not methods:
+        raise InputError(f"`methods` must name at least one method; expected some of: {', '.join(registry)}")
+    for name in methods:
+        if not isinstance(name, str) or name not in registry:
+            raise InputError(f"unknown method {name!r}; expected some of: {', '.join(registry)}")
+    repeated = sorted({name for name in methods if methods.count(name) > 1})
+    if repeated:
+        raise InputError(f"method(s) {', '.join(map(repr, repeated))} given more than once; name each method once")
+    return methods
+
+
+def _check_settings(*, segments, integrator, step, tol) -> dict:
+    """The common settings that can be judged without solving, judged before any run starts."""
+    from .integrators import INTEGRATORS
+    from .solvers import MIN_TOL
+    from .solvers.shooting import MAX_SEGMENTS
+
+    if segments is not None:
+        integral = isinstance(segments, (int, np.integer)) and not isinstance(segments, bool)
+        if not integral or not 1 <= segments <= MAX_SEGMENTS:
+            raise InputError(f"`segments` must be an integer from 1 to {MAX_SEGMENTS}, got {segments!r}")
+        segments = int(segments)
+    if integrator is not None and integrator not in INTEGRATORS:
+        raise InputError(f"unknown integrator {integrator!r}; expected one of: {', '.join(INTEGRATORS)}")
+    if step is not None:
+        if isinstance(step, bool) or not isinstance(step, (int, float)) or not (step > 0 and math.isfinite(step)):
+            raise InputError(f"`step` must be a positive number of seconds, got {step!r}")
+        step = float(step)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (tol > 0 and math.isfinite(tol)):
+        raise InputError(f"`tol` must be a positive number, got {tol!r}")
+    if tol < MIN_TOL:
+        raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
+    return {"segments": segments, "integrator": integrator, "step": step, "tol": float(tol)}
+
+
+def _check_method_options(method_options, methods) -> dict:
+    if method_options is None:
+        return {}
+    if not isinstance(method_options, Mapping):
+        raise InputError("`method_options` must be a mapping of method name -> options, "
+                         f"got {type(method_options).__name__}")
+    out = {}
+    for name, options in method_options.items():
+        if name not in methods:
+            raise InputError(f"`method_options` names {name!r}, which is not compared; compared: {', '.join(methods)}")
+        if not isinstance(options, Mapping):
+            raise InputError(f"`method_options[{name!r}]` must be a mapping of keyword arguments, "
+                             f"got {type(options).__name__}")
+        reserved = sorted(_RESERVED & set(options))
+        if reserved:
+            raise InputError(f"`method_options[{name!r}]` may not set {', '.join(reserved)}: compare sets them")
+        out[name] = dict(options)
+    return out
+
+
+def _given_reference(reference, bvp, times):
+    from .solution import Solution
+
+    info = {"source": "given", "method": getattr(reference, "method", None), "integrator": None, "rtol": None,
+            "atol": None, "segments": None, "success": True, "status": "given",
+            "message": "reference given by the caller", "max_residual": None}
+    if isinstance(reference, Solution):
+        def differs(x, y):
+            return abs(x - y) > 1e-12 * max(1.0, abs(y))
+
+        if differs(reference.a, bvp.a) or differs(reference.b, bvp.b):
+            raise InputError(f"`reference` spans [{reference.a:g}, {reference.b:g}]; "
+                             f"the BVP spans [{bvp.a:g}, {bvp.b:g}]")
+        info.update(integrator=reference.stats.get("integrator"), rtol=reference.stats.get("rtol"),
+                    atol=reference.stats.get("atol"), segments=len(reference.t_nodes) - 1, success=reference.success,
+                    status=reference.status.value, message=reference.message, max_residual=reference.max_residual)
+        if not reference.success:
+            info["message"] = f"the given reference is not a solution ({reference.status.value}): {reference.message}"
+            return None, info
+        samples = reference(times)
+    elif callable(reference):
+        samples = np.asarray(reference(times), dtype=float)
+    else:
+        try:
+            samples = np.array(reference, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError("`reference` must be a Solution, a callable of t or an array, "
+                             f"got {type(reference).__name__}") from None
+    expected = (bvp.n_states, times.size)
+    if samples.shape != expected:
+        raise InputError(f"`reference` must give shape {expected} (states x {times.size} uniform points of [a, b]), "
+                         f"got {samples.shape}")
+    if not np.all(np.isfinite(samples)):
+        info.update(success=False, status="non_finite", message="the given reference has NaN or Inf values")
+        return None, info
+    return samples, info
+
+
+def _isolation_source(bvp):
+    """The problem file a child can load the same BVP from, or (None, why not)."""
+    from .errors import CasbvpError
+    from .io import load
+
+    if not bvp.source:
+        return None, "the BVP has no problem file (built in Python)"
+    try:
+        fresh = load(bvp.source)
+    except CasbvpError as err:
+        return None, f"its problem file cannot be loaded again: {err}"
+    if not _same_model_and_conditions(bvp, fresh):
+        return None, f"the model or conditions differ from those of its problem file {bvp.source}"
+    return bvp.source, None
+
+
+def _same_model_and_conditions(bvp, fresh) -> bool:
+    """Whether ``fresh`` (loaded from the file) has the model and conditions of ``bvp``; the
+    values (interval, parameters, unknowns, inputs) are sent to the child anyway."""
+    from .bc import LinearBC, NonlinearBC
+
+    m, f = bvp.model, fresh.model
+    if (m.states, m.param_names, m.inputs) != (f.states, f.param_names, f.inputs) or str(m.f) != str(f.f):
+        return False
+    if isinstance(bvp.bc, LinearBC) and isinstance(fresh.bc, LinearBC):
+        return all(np.array_equal(getattr(bvp.bc, key), getattr(fresh.bc, key)) for key in ("A", "B", "C"))
+    if isinstance(bvp.bc, NonlinearBC) and isinstance(fresh.bc, NonlinearBC):
+        return not callable(bvp.bc.g) and list(bvp.bc.g) == list(fresh.bc.g)
+    return False
+
+
+# -- runs -----------------------------------------------------------------------------------------------
+def _run(bvp, source, method, options, times, notes) -> dict:
+    """One solve: in a child process when ``source`` is given (and the options can be sent), else here."""
+    if source is not None:
+        request = {"source": source, "values": _values(bvp), "method": method, "options": options, "times": times}
+        try:
+            payload = pickle.dumps(request)
+        except (pickle.PicklingError, TypeError, AttributeError) as err:
+            notes.append(f"{method}: runs in this process (its options cannot be sent to another: {err})")
+        else:
+            return _run_isolated(payload, method)
+    result = run_solve(bvp, method, options, times)
+    result["isolated"] = False
+    result["peak_rss_mb"] = math.nan
+    return result
+
+
+def _values(bvp) -> dict:
+    return {"interval": (bvp.a, bvp.b), "params": dict(bvp.params), "unknowns": dict(bvp.unknowns),
+            "inputs": dict(bvp.inputs), "title": bvp.title, "solver_options": dict(bvp.solver_options)}
+
+
+def _worker_command(request_path: str, result_path: str) -> list[str]:
+    return [sys.executable, "-m", "casbvp._comparison_worker", request_path, result_path]
+
+
+def _run_isolated(payload: bytes, method: str) -> dict:
+    package_root = str(Path(__file__).resolve().parent.parent)
+    env = dict(os.environ)
+    # The child imports this very casbvp, even when it is not installed in the interpreter.
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    with tempfile.TemporaryDirectory(prefix="casbvp-compare-") as work:
+        request_path, result_path = os.path.join(work, "request.pickle"), os.path.join(work, "result.pickle")
+        with open(request_path, "wb") as handle:
+            handle.write(payload)
+        # stdout is captured and dropped: backends (IPOPT) print banners there.
+        done = subprocess.run(_worker_command(request_path, result_path), stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True, env=env, check=False)
+        if os.path.exists(result_path):
+            with open(result_path, "rb") as handle:
+                result = pickle.load(handle)
+            result["isolated"] = True
+            return result
+    if done.returncode < 0:
+        import signal
+
+        try:
+            how = f"was killed by signal {signal.Signals(-done.returncode).name}"
+        except ValueError:
+            how = f"was killed by signal {-done.returncode}"
+    else:
+        how = f"exited with code {done.returncode}"
+    last = next((line.strip() for line in reversed(done.stderr.splitlines()) if line.strip()), "")
+    message = f"the process of this run {how} without an answer" + (f": {last}" if last else "")
+    return _failed_result(method, "crashed", message, isolated=True)
+
+
+def _failed_result(method, status, message, *, isolated) -> dict:
+    return {"method": method, "success": False, "status": status, "message": message, "segments": None,
+            "max_residual": math.nan, "error_estimate": math.nan, "conditioning": math.nan, "iterations": None,
+            "build_seconds": math.nan, "compile_seconds": math.nan, "solve_seconds": math.nan,
+            "wall_seconds": math.nan, "peak_rss_mb": math.nan, "isolated": isolated, "samples": None,
+            "t_nodes": None, "y_nodes": None, "unknowns": {}, "input_error": None}
+
+
+def run_solve(bvp, method, options, times) -> dict:
+    """Solve and reduce the Solution to plain data: outcome, statistics, nodes and ``sol(times)``.
+
+    Used in this process and in the child (:mod:`casbvp._comparison_worker`); an exception in the
+    solve becomes status ``"error"``, bad input is returned as ``input_error``.
+    """
+    from .solvers import solve
+
+    try:
+        sol = solve(bvp, method, throw=False, **options)
+    except InputError as err:
+        result = _failed_result(method, "error", f"bad input: {err}", isolated=False)
+        result["input_error"] = str(err)
+        return result
+    except Exception as err:  # one run's failure must not take the other rows with it
+        return _failed_result(method, "error", f"{type(err).__name__}: {err}", isolated=False)
+    stats = sol.stats
+    result = {
+        "method": method, "success": bool(sol.success), "status": sol.status.value, "message": sol.message,
+        "segments": len(sol.t_nodes) - 1, "max_residual": _float(sol.max_residual),
+        "error_estimate": _float(sol.error_estimate), "conditioning": _float(sol.conditioning),
+        "iterations": int(stats.get("iterations", 0)), "build_seconds": _float(stats.get("build_seconds")),
+        "compile_seconds": _float(stats.get("compile_seconds")), "solve_seconds": _float(stats.get("solve_seconds")),
+        "wall_seconds": _float(stats.get("wall_time")), "t_nodes": np.array(sol.t_nodes),
+        "y_nodes": np.array(sol.y_nodes), "unknowns": {k: float(v) for k, v in sol.unknowns.items()},
+        "samples": None, "input_error": None,
+    }
+    if np.all(np.isfinite(sol.y_nodes)):
+        try:
+            with np.errstate(all="ignore"):  # the last iterate of a failed run may overflow
+                result["samples"] = np.array(sol(times), dtype=float)
+        except Exception as err:  # keep the row; the error column says NaN
+            result["message"] += f" (could not evaluate the trajectory: {type(err).__name__}: {err})"
+    return result
+
+
+def run_request(request: dict) -> dict:
+    """The child's side: rebuild the BVP from its file and values, then :func:`run_solve`."""
+    from .errors import CasbvpError
+    from .io import load
+
+    values = request["values"]
+    try:
+        bvp = load(request["source"]).replace(**values)
+    except CasbvpError as err:
+        return _failed_result(request["method"], "error", f"cannot rebuild the BVP from {request['source']}: {err}",
+                              isolated=True)
+    return run_solve(bvp, request["method"], request["options"], request["times"])
+
+
+def _float(value) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _reference(bvp, source, results, segments, times, notes):
+    """The CVODES reference: newton, rtol = atol = 1e-12, at least as many segments as any run."""
+    from .solvers.shooting import default_segments
+
+    # "Enough" segments: never fewer than the default count (or the file's), which keeps every
+    # segment's sensitivity moderate even when the runs compared use a single segment.
+    counts = [r["segments"] for r in results.values() if r.get("segments")]
+    default = bvp.solver_options.get("segments")
+    if default is None:
+        try:
+            default = default_segments(bvp)
+        except InputError:
+            default = 1
+    count = int(max([default, segments or 1, *counts]))
+    options = {"segments": count, "integrator": "cvodes", "rtol": REFERENCE_TOL, "atol": REFERENCE_TOL,
+               "tol": 1e-9, "step": None}
+    # Independent of the compared methods: of the file's [solver] section only what makes the
+    # problem solvable (its guess, its iteration limit) is kept, no method or backend option.
+    kept = {key: bvp.solver_options[key] for key in ("guess", "max_iter") if key in bvp.solver_options}
+    ref_bvp = bvp.replace(solver_options=kept)
+    result = _run(ref_bvp, source, "newton", options, times, notes)
+    info = {"source": "computed", "method": "newton", "integrator": "cvodes", "rtol": REFERENCE_TOL,
+            "atol": REFERENCE_TOL, "segments": count, "success": bool(result["success"]), "status": result["status"],
+            "message": result["message"], "max_residual": result["max_residual"],
+            "peak_rss_mb": result["peak_rss_mb"], "wall_seconds": result["wall_seconds"]}
+    samples = result.get("samples")
+    if not result["success"]:
+        info["message"] = f"the reference did not solve ({result['status']}): {result['message']}; errors are NaN"
+        return None, info
+    if samples is None or not np.all(np.isfinite(samples)):
+        info.update(success=False,
+                    message="the reference trajectory is not finite on the comparison grid; errors are NaN")
+        return None, info
+    return samples, info
+
+
+def _deviation(samples, reference, n_states: int):
+    """Per state: max |y - y_ref| and that divided by max |y_ref| (NaN where not measurable)."""
+    if (reference is None or samples is None or samples.shape != reference.shape
+            or not np.all(np.isfinite(samples))):
+        return np.full(n_states, math.nan), np.full(n_states, math.nan)
+    absolute = np.max(np.abs(samples - reference), axis=1)
+    scale = np.max(np.abs(reference), axis=1)
+    relative = absolute / np.where(scale > 0, scale, 1.0)
+    return absolute, relative
+
+
+# -- reporting -----------------------------------------------------------------------------------------
+_TABLE = [  # column, header, format
+    ("method", "method", "{}"),
+    ("success", "success", "{}"),
+    ("status", "status", "{}"),
+    ("segments", "segments", "{}"),
+    ("max_residual", "max_residual", "{:.1e}"),
+    ("error", "error", "{:.1e}"),
+    ("error_estimate", "error_estimate", "{:.1e}"),
+    ("conditioning", "conditioning", "{:.3g}"),
+    ("iterations", "iterations", "{}"),
+    ("build_seconds", "build_s", "{:.2f}"),
+    ("compile_seconds", "compile_s", "{:.2f}"),
+    ("solve_seconds", "solve_s", "{:.2f}"),
+    ("peak_rss_mb", "peak_rss_mb", "{:.0f}"),
+]
+
+
+def _cells(frame) -> tuple[list[str], list[list[str]]]:
+    headers = [header for _, header, _ in _TABLE]
+    rows = []
+    for record in frame.to_dict("records"):
+        cells = []
+        for column, _, fmt in _TABLE:
+            value = record[column]
+            if _missing(value):
+                cells.append("n/a")
+            elif isinstance(value, (bool, np.bool_)):
+                cells.append("yes" if value else "no")
+            else:
+                cells.append(fmt.format(value))
+        rows.append(cells)
+    return headers, rows
+
+
+def _missing(value) -> bool:
+    """None, NaN or pandas' NA (an Int64 cell without a value)."""
+    import pandas as pd
+
+    return value is None or (not isinstance(value, str) and bool(pd.isna(value)))
+
+
+def _reference_line(frame) -> str:
+    ref = frame.attrs.get("reference", {})
+    if ref.get("source") == "given":
+        head = "reference: given by the caller"
+    else:
+        head = (f"reference: {ref.get('method')}, {ref.get('integrator')} rtol = atol = {ref.get('rtol'):g}, "
+                f"{ref.get('segments')} segments")
+    if ref.get("success"):
+        residual = ref.get("max_residual")
+        known = residual is not None and math.isfinite(residual)
+        tail = "solved" + (f" (max residual {residual:.1e})" if known else "")
+    else:
+        tail = f"NOT available: {ref.get('message')}"
+    return f"{head}: {tail}"
+
+
+def format_table(frame) -> str:
+    """The comparison as a fixed-width text table, the reference and, per unsolved run, its message."""
+    headers, rows = _cells(frame)
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    left = {0, 2}  # method and status read better left-aligned
+    lines = [frame.attrs.get("title", ""), _reference_line(frame), ""]
+
+    def line(cells):
+        padded = (c.ljust(w) if i in left else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+        return "  ".join(padded).rstrip()
+
+    lines.append(line(headers))
+    lines.extend(line(r) for r in rows)
+    lines.append("error: max over states of max_t |y - y_ref| / max_t |y_ref| on "
+                 f"{frame.attrs.get('settings', {}).get('points', N_POINTS)} points; times in seconds; "
+                 "peak_rss_mb: peak resident memory of the run's own process in MiB")
+    for record in frame.to_dict("records"):
+        if not record["success"]:
+            lines.append(f"{record['method']}: {record['message']}")
+    lines.extend(f"note: {note}" for note in frame.attrs.get("notes", []))
+    return "\n".join(lines)
+
+
+def to_markdown(frame) -> str:
+    """The comparison as a Markdown page: the table, per-state absolute errors and every message."""
+    def escape(text):
+        return str(text).replace("|", "\\|").replace("\n", " ")
+
+    def table(headers, rows):
+        out = ["| " + " | ".join(escape(h) for h in headers) + " |", "|" + "|".join(" --- " for _ in headers) + "|"]
+        out += ["| " + " | ".join(escape(c) for c in r) + " |" for r in rows]
+        return out
+
+    headers, rows = _cells(frame)
+    lines = [f"# {escape(frame.attrs.get('title', 'comparison'))}", "", escape(_reference_line(frame)), ""]
+    lines += table(headers, rows)
+    points = frame.attrs.get("settings", {}).get("points", N_POINTS)
+    lines += ["", (f"`error`: max over states of max_t |y(t) - y_ref(t)| / max_t |y_ref(t)| on {points} uniform "
+                   "points of [a, b]; times in seconds; peak_rss_mb: peak resident memory of the run's own process "
+                   "in MiB."), ""]
+    states = frame.attrs.get("states", [])
+    abs_errors = frame.attrs.get("abs_errors", {})
+    if states:
+        lines += ["## Absolute error per state", ""]
+        body = [[name, *(_fmt_number(abs_errors.get(name, {}).get(s)) for s in states)] for name in frame["method"]]
+        lines += table(["method", *states], body)
+        lines.append("")
+    lines += ["## Messages", ""]
+    lines += [f"- **{escape(r['method'])}**: {escape(r['message'])}" for r in frame.to_dict("records")]
+    for note in frame.attrs.get("notes", []):
+        lines.append(f"- note: {escape(note)}")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt_number(value) -> str:
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.2e}"
+
+
+def to_json(frame) -> dict:
+    """JSON-ready summary: title, reference, settings, notes and one object per method."""
+    from .solution import _jsonable
+
+    methods = []
+    for record in frame.to_dict("records"):
+        entry = {key: (None if _missing(value) else value) for key, value in record.items()}
+        entry["abs_errors"] = frame.attrs.get("abs_errors", {}).get(record["method"], {})
+        entry["rel_errors"] = frame.attrs.get("rel_errors", {}).get(record["method"], {})
+        methods.append(entry)
+    return _jsonable({"title": frame.attrs.get("title"), "source": frame.attrs.get("source"),
+                      "all_solved": bool(frame["success"].all()), "reference": frame.attrs.get("reference"),
+                      "settings": frame.attrs.get("settings"), "notes": frame.attrs.get("notes", []),
+                      "methods": methods})
+
+
+def write_comparison(frame, directory) -> dict:
+    """Write ``comparison.csv``, ``comparison.md`` and ``comparison.png`` into ``directory``.
+
+    The CSV has the frame's columns and one ``abs_error_<state>`` column per state.  Every file is
+    written under a temporary name and renamed into place.  Returns name -> path.
+    """
+    from .plotting import plot_comparison
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    table = frame.copy()
+    abs_errors = frame.attrs.get("abs_errors", {})
+    for state in frame.attrs.get("states", []):
+        table[f"abs_error_{state}"] = [abs_errors.get(name, {}).get(state, math.nan) for name in frame["method"]]
+    paths = {}
+    with tempfile.TemporaryDirectory(dir=directory, prefix=".casbvp-") as work:
+        work = Path(work)
+        table.to_csv(work / "comparison.csv", index=False)
+        (work / "comparison.md").write_text(to_markdown(frame), encoding="utf-8")
+        plot_comparison(frame, work / "comparison.png")
+        for item in sorted(work.iterdir()):
+            os.replace(item, directory / item.name)
+            paths[item.name] = str(directory / item.name)
+    return paths
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process in MiB (NaN where the platform does not say)."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return math.nan
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB on Linux
