@@ -158,8 +158,9 @@ def plot_comparison(frame, path=None):
         else:
             dev.text(0.5, 0.5, "no reference", transform=dev.transAxes, ha="center", va="center", color="0.4")
         ax.set_ylabel(data.labels.get(x_name, x_name))
-        unit = model.units.get(x_name)
-        dev.set_ylabel(f"|{x_name} - {x_name}_ref|" + (f" ({unit})" if unit else ""))
+        # Units follow the state's label ("x1 (m)"), as the left panels show them.
+        unit = data.labels.get(x_name, x_name)[len(x_name):].strip()
+        dev.set_ylabel(f"|{x_name} - {x_name}_ref| {unit}".strip())
         for a in (ax, dev):
             a.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
