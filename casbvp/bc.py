@@ -96,6 +96,16 @@ class LinearBC:
         """Indices of the rows that involve y(a) only (used to start a simulated guess)."""
         return np.where(np.all(self.B == 0.0, axis=1) & np.any(self.A != 0.0, axis=1))[0]
 
+    def state_at_a(self, free: np.ndarray) -> np.ndarray:
+        """The state closest to ``free`` that satisfies the rows involving y(a) only (the start of
+        an IVP through the conditions at a)."""
+        y0 = np.asarray(free, dtype=float).copy()
+        rows = self.rows_at_a()
+        if rows.size:
+            A_a, C_a = self.A[rows], self.C[rows]
+            y0 = y0 + np.linalg.pinv(A_a) @ (C_a - A_a @ y0)
+        return y0
+
     @classmethod
     def from_values(cls, states: Sequence[str] | object, at_a: Mapping[str, float] | None = None,
                     at_b: Mapping[str, float] | None = None, *, extra_rows: int = 0) -> "LinearBC":

@@ -99,12 +99,13 @@ def main(argv=None) -> int:
 
 
 def _list() -> int:
+    from .errors import CasbvpError
     from .io import bundled_problems, load
 
     for name, path in bundled_problems().items():
         try:
             title = load(path).title
-        except Exception as err:  # a broken bundled file is listed, not fatal for the listing
+        except CasbvpError as err:  # a broken bundled file is listed, not fatal for the listing
             title = f"(cannot load: {err})"
         print(f"{name:40s} {title}")
     return 0
@@ -174,15 +175,13 @@ def _simulate(args) -> int:
         except ValueError:
             raise InputError(f"--y0 must be {n} comma-separated numbers, got {args.y0!r}") from None
     else:
-        y0 = np.zeros(n)
-        if isinstance(bvp.bc, LinearBC):
-            rows = bvp.bc.rows_at_a()
-            if rows.size:
-                A_a = bvp.bc.A[rows]
-                y0 = np.linalg.pinv(A_a) @ bvp.bc.C[rows]
-    options = {k: v for k, v in (("integrator", args.integrator), ("step", args.step), ("segments", args.segments)) if v is not None}
+        y0 = bvp.bc.state_at_a(np.zeros(n)) if isinstance(bvp.bc, LinearBC) else np.zeros(n)
+    # The file's [solver] integrator settings apply to its IVP too; flags override them.
+    options = {k: v for k, v in bvp.solver_options.items() if k in ("integrator", "step", "segments", "rtol", "atol")}
+    options.update({k: v for k, v in (("integrator", args.integrator), ("step", args.step), ("segments", args.segments))
+                    if v is not None})
     solution = simulate(bvp.model, y0, bvp.interval, params={k: v for k, v in bvp.params.items()},
-                        inputs=dict(bvp.inputs), **options)
+                        inputs=dict(bvp.inputs), title=f"{bvp.title} (initial value problem)", **options)
     return _report(solution, args, started)
 
 

@@ -92,7 +92,6 @@ def scipy_bvp(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verb
     from scipy.integrate import solve_bvp
 
     bvp = tr.bvp
-    a, b = bvp.a, bvp.b
     scipy_tol = max(tol, 1e-6) if scipy_tol is None else float(scipy_tol)
     if not (scipy_tol > 0 and math.isfinite(scipy_tol)):
         raise InputError(f"`scipy_tol` must be a positive number, got {scipy_tol}")

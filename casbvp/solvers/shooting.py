@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import time
 
-import casadi as ca
 import numpy as np
 
 from ..errors import InputError
@@ -55,7 +54,6 @@ class Transcription:
         self.t_nodes = np.linspace(bvp.a, bvp.b, M + 1)
         self.unknown_index = bvp._unknown_index
         self.n_unknowns = len(self.unknown_index)
-        n_p = len(model.param_names)
         self.q_base = np.concatenate([bvp.param_vector, bvp.input_vector])
         if integrator == "cvodes":
             omega = 1.0
@@ -211,14 +209,8 @@ class Transcription:
         """Node states of the IVP from y(a): the conditions at a, completed by ``free``."""
         from ..bc import LinearBC
 
-        y0 = free.astype(float).copy()
         bc = self.bvp.bc
-        if isinstance(bc, LinearBC):
-            rows = bc.rows_at_a()
-            if rows.size:
-                A_a, C_a = bc.A[rows], bc.C[rows]
-                # The point closest to `free` that satisfies the conditions at a.
-                y0 = y0 + np.linalg.pinv(A_a) @ (C_a - A_a @ y0)
+        y0 = bc.state_at_a(free) if isinstance(bc, LinearBC) else free.astype(float)
         return simulate_nodes(self.flow, y0, self.q_of(p_unknown))
 
 
