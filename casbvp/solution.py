@@ -208,11 +208,19 @@ class Solution:
             for item in sorted(work.iterdir()):
                 os.replace(item, directory / item.name)
                 paths[item.stem] = str(directory / item.name)
+        # A figure an earlier save wrote but this one does not (a model without phase planes)
+        # would otherwise sit beside results it does not belong to.
+        for name in _SAVED_FILES:
+            if Path(name).stem not in paths and (directory / name).exists():
+                (directory / name).unlink()
         return paths
 
     def __repr__(self):
         return (f"Solution(success={self.success}, status={self.status.value}, method={self.method!r}, "
                 f"segments={len(self.t_nodes) - 1}, max_residual={self.max_residual:.3e})")
+
+
+_SAVED_FILES = ("trajectory.csv", "summary.json", "xt.png", "phase.png")
 
 
 def _json_float(value: float):
