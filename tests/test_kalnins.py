@@ -17,7 +17,7 @@ from casbvp import Status
 from casbvp.solvers import METHODS
 from casbvp.solvers.kalnins import _Sweep, kalnins_lestingi
 
-METHODS.setdefault("kalnins-lestingi", kalnins_lestingi)
+assert METHODS["kalnins-lestingi"] is kalnins_lestingi  # registered under the CLI's name
 
 KL = "kalnins-lestingi"
 YA_2DOF = np.array([0.01, 0.70, 0.02, 0.80])            # Table 5 values
