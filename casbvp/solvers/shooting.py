@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
+from collections import OrderedDict
 
 import numpy as np
 
@@ -34,6 +36,37 @@ def default_segments(bvp) -> int:
     if growth > 0:
         limits.append(math.log(10.0) / growth)
     return int(min(MAX_DEFAULT_SEGMENTS, max(1, math.ceil(length / min(limits) - 1e-9))))
+
+
+# Flow maps already built (and compiled) for a model, by everything they depend on: a repeated
+# solve of the same problem -- other conditions, other parameter values, a sweep -- reuses them
+# instead of rebuilding the CasADi graphs and reloading the library.  Weak keys: a model that is
+# no longer used takes its flows with it.
+_FLOWS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_FLOWS_PER_MODEL = 8
+
+
+def _flow_for(model, key, build, jit):
+    """(flow, step note, jit note, compile report of this solve) from the cache or built anew."""
+    cache = _FLOWS.setdefault(model, OrderedDict())
+    if key in cache:
+        cache.move_to_end(key)
+        flow, note, jit_note = cache[key]
+        report = None
+        if flow.compile_report is not None:
+            report = {"compiled": False, "cached": True, "seconds": 0.0, "path": flow.compile_report["path"]}
+        return flow, note, jit_note, report
+    flow, note = build()
+    jit_note = None
+    if jit:
+        try:
+            flow.jit()
+        except RuntimeError as err:
+            jit_note = f"jit not used: {err}"
+    cache[key] = (flow, note, jit_note)
+    while len(cache) > _FLOWS_PER_MODEL:
+        cache.popitem(last=False)
+    return flow, note, jit_note, flow.compile_report
 
 
 class Transcription:
@@ -64,14 +97,10 @@ class Transcription:
                 omega, _ = bvp.horizon_rates()
             except InputError:
                 omega = 0.0
-        self.flow, self.step_note = make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
-                                              sens_index=self.unknown_index, omega_max=omega)
-        self.jit_note = None
-        if jit:
-            try:
-                self.flow.jit()
-            except RuntimeError as err:
-                self.jit_note = f"jit not used: {err}"
+        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit))
+        self.flow, self.step_note, self.jit_note, self.compile_report = _flow_for(
+            model, key, lambda: make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
+                                          sens_index=self.unknown_index, omega_max=omega), jit)
         self._bc = bvp.bc_derivatives()
         self.n_rows_bc = self._bc.size1_out(0)
         self.size = n * (M + 1) + self.n_unknowns
@@ -278,12 +307,15 @@ def discretization_error(tr: Transcription, z: np.ndarray, lu) -> dict:
     """
     from ..integrators import refined
 
-    fine = refined(tr.flow)
-    if getattr(tr.flow, "_jitted", False):
-        try:
-            fine.jit()
-        except RuntimeError:
-            pass
+    fine = getattr(tr.flow, "_refined", None)  # kept with the (cached) flow it refines
+    if fine is None:
+        fine = refined(tr.flow)
+        if getattr(tr.flow, "_jitted", False):
+            try:
+                fine.jit()
+            except RuntimeError:
+                pass
+        tr.flow._refined = fine
     Y, pu = tr.unpack(z)
     defects = fine.propagate(Y[:, :-1], tr.q_of(pu)) - Y[:, 1:]
     r_fine = np.concatenate([defects.T.reshape(-1), np.zeros(tr.n_rows_bc)])
