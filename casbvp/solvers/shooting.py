@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-import weakref
 from collections import OrderedDict
 
 import numpy as np
@@ -40,15 +39,15 @@ def default_segments(bvp) -> int:
 
 # Flow maps already built (and compiled) for a model, by everything they depend on: a repeated
 # solve of the same problem -- other conditions, other parameter values, a sweep -- reuses them
-# instead of rebuilding the CasADi graphs and reloading the library.  Weak keys: a model that is
-# no longer used takes its flows with it.
-_FLOWS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+# instead of rebuilding the CasADi graphs and reloading the library.  The cache lives on the model
+# (a flow refers to its model, so a global weak-keyed map would keep every model alive): a model
+# that is no longer used is collected with its flows.
 _FLOWS_PER_MODEL = 8
 
 
 def _flow_for(model, key, build, jit):
     """(flow, step note, jit note, compile report of this solve) from the cache or built anew."""
-    cache = _FLOWS.setdefault(model, OrderedDict())
+    cache = model.__dict__.setdefault("_flow_cache", OrderedDict())
     if key in cache:
         cache.move_to_end(key)
         flow, note, jit_note = cache[key]
