@@ -75,7 +75,8 @@ REF_TOL = 1e-12      # the ARCHITECTURE reference
 CHECK_TOL = 1e-14    # its check
 RK4_METHODS = ("newton", "ipopt", "kalnins-lestingi")
 JIT_METHODS = ("newton", "ipopt")
-SCIPY_TOLS = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 5e-7, 2e-7, 1e-7, 5e-8, 2e-8, 1e-8, 1e-9)
+SCIPY_TOLS = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 5e-7, 2e-7, 1e-7, 5e-8, 2e-8, 1e-8, 5e-9, 2e-9, 1e-9, 5e-10, 2e-10,
+              1e-10)
 SCIPY_MAX_NODES = 1_000_000
 # Chains: m = 1 kg, k = 100 N/m, c = 0.02 Ns/m, k3 = 100 N/m^3, alpha = beta = 0.01, gamma = 0 on
 # every element / mass; y(a): x_i = 0.05 i/N m, v_i = 0.1 i/N m/s (a ramp).
@@ -224,9 +225,27 @@ def sample(sol, t):
     return values if np.all(np.isfinite(values)) else None
 
 
-def make_reference(p: Problem, *, segments=None, guess=None, check=True) -> None:
-    """The ARCHITECTURE reference (newton, CVODES 1e-12), its check at 1e-14, and the exact solution."""
+def make_reference(p: Problem, *, segments=None, guess=None, check=True, only_check=False) -> None:
+    """The ARCHITECTURE reference (newton, CVODES 1e-12), its check at 1e-14, and the exact solution.
+
+    ``only_check``: the 1e-14 solve alone is the reference (large chains, where the 1e-12 one has been
+    shown too inaccurate on the smaller ones and both would cost minutes).
+    """
     segments = segments or max(default_segments(p.bvp), 20)
+    if only_check:
+        started = time.perf_counter()
+        r14 = casbvp.solve(p.bvp, "newton", integrator="cvodes", rtol=CHECK_TOL, atol=CHECK_TOL, segments=segments,
+                           guess=guess, throw=False, estimate_error=False)
+        seconds = time.perf_counter() - started
+        p.reference = sample(r14, p.t) if r14.success else None
+        p.reference_info = {"segments": segments, "status_1e-12": "not computed", "status_1e-14": r14.status.value,
+                            "seconds_1e-14": seconds, "iterations_1e-14": r14.stats["iterations"],
+                            "conditioning": r14.conditioning, "ref12_vs_ref14": math.nan,
+                            "guess": "zeros" if guess is None else "RK4 newton solution",
+                            "reference": "cvodes 1e-14 (only)" if p.reference is not None else "none (reference failed)"}
+        log(f"  reference {p.key}: cvodes 1e-14 only, {r14.status.value} in {seconds:.1f} s, M = {segments}, "
+            f"cond {r14.conditioning:.2e}")
+        return
     started = time.perf_counter()
     r12 = casbvp.solve(p.bvp, "newton", integrator="cvodes", rtol=REF_TOL, atol=REF_TOL, segments=segments,
                        guess=guess, throw=False, estimate_error=False)
@@ -321,7 +340,9 @@ def time_rk4(p: Problem, method, M, K, jit, repeats, slow_after=math.inf, **extr
     if first_seconds > slow_after:
         seconds, times, sol = first_seconds, [first_seconds], first
     else:
-        seconds, times, sol = median_run(lambda: solve_rk4(p.bvp, method, M, K, jit, **extra), repeats)
+        # Calls of a second or more: one warm call is enough (and keeps the suite's run time in bounds).
+        warm = repeats if first_seconds - float(first.stats.get("compile_seconds", 0.0)) < 0.7 else 1
+        seconds, times, sol = median_run(lambda: solve_rk4(p.bvp, method, M, K, jit, **extra), warm)
     row = run_summary(sol, seconds, times, p, first, first_seconds)
     row["warm_repeats"] = 0 if first_seconds > slow_after else len(times)
     row.update({"method": method, "jit": jit, "step": p.T / K, "steps": K,
@@ -441,7 +462,11 @@ def measure_rk4_methods(p: Problem, K: int, seg_wanted, repeats, rows_out, trial
                 fastest = min(fastest, row["wall_median_s"])
             if row["wall_median_s"] > 10 * fastest:
                 break  # the cost grows with M from here on: larger counts are not tried
+        # Solved, and as accurate as the others (on an ill-conditioned problem `solved` can be far off).
         good = [v for v in variants if v[0]["success"]]
+        if good:
+            best_error = min(v[0]["error"] for v in good)
+            good = [v for v in good if v[0]["error"] <= 2 * best_error + 1e-300]
         row, sol = min(good or variants, key=lambda v: v[0]["wall_median_s"])
         row = dict(row, problem=p.key, segment_candidates=" ".join(map(str, candidates)))
         if method == "newton" and sol.success:
@@ -544,18 +569,26 @@ def scipy_meshes(p: Problem, densities) -> list[int]:
 
 def tune_scipy(p: Problem, densities, repeats, trials_out, target=TARGET, tols=SCIPY_TOLS,
                max_seconds=60.0) -> dict | None:
-    """Per initial mesh the loosest tol reaching the target (direct solve_bvp), timed; the fastest mesh."""
+    """Per initial mesh the loosest tol reaching the target (direct solve_bvp), timed; the fastest mesh.
+
+    When no mesh reaches the target, the setting with the smallest error is timed and returned with
+    ``reached=False``.
+    """
     direct = DirectScipy(p)
-    timed = []
+    timed, unreached = [], []
     spent_start = time.perf_counter()
+    start = 0
     for nodes in scipy_meshes(p, densities):
-        history = []
-        for tol in tols:
+        history = []   # (error, final nodes, tol)
+        reached = False
+        # A finer initial mesh needs at most the tol the previous one needed: start three rungs looser.
+        for index, tol in enumerate(tols[start:], start=start):
             started = time.perf_counter()
             res = direct(nodes, tol)
             seconds = time.perf_counter() - started
             err = rel_error(res.sol(p.t), p.reference) if res.sol is not None else math.inf
-            history.append((err, int(res.x.size)))
+            if res.status == 0:
+                history.append((err, int(res.x.size), tol))
             trials_out.append({"problem": p.key, "what": "scipy", "method": "scipy-direct", "initial_nodes": nodes,
                                "scipy_tol": tol, "status": int(res.status), "final_nodes": int(res.x.size),
                                "error": err, "seconds": seconds})
@@ -566,27 +599,28 @@ def tune_scipy(p: Problem, densities, repeats, trials_out, target=TARGET, tols=S
                 timed.append({"initial_nodes": nodes, "scipy_tol": tol, "direct_median_s": med,
                               "direct_min_s": min(times), "final_nodes": int(res.x.size), "niter": int(res.niter),
                               "error": rel_error(res.sol(p.t), p.reference), "reached": True})
+                start = max(0, index - 3)
+                reached = True
                 break
             # A floor: the mesh doubled over the last three tolerances but the error did not halve (the
             # reference's own accuracy, or rounding).
             floor = False
             if len(history) >= 4:
-                e_old, n_old = history[-4]
-                floor = history[-1][1] >= 2 * n_old and min(e for e, _ in history[-3:]) > 0.5 * e_old
+                e_old, n_old, _ = history[-4]
+                floor = history[-1][1] >= 2 * n_old and min(e for e, _, _ in history[-3:]) > 0.5 * e_old
             if floor or res.status != 0 or seconds > max_seconds / 4:
-                best_err, best_nodes = min(history)
-                timed.append({"initial_nodes": nodes, "scipy_tol": tols[[e for e, _ in history].index(best_err)],
-                              "reached": False, "error": best_err, "final_nodes": best_nodes})
                 break
+        if not reached and history:
+            err, final, tol = min(history)
+            unreached.append({"initial_nodes": nodes, "scipy_tol": tol, "error": err, "final_nodes": final,
+                              "reached": False})
         if time.perf_counter() - spent_start > max_seconds:
             break
-    good = [t for t in timed if t["reached"]]
-    if good:
-        return min(good, key=lambda t: t["direct_median_s"])
-    if not timed:
+    if timed:
+        return min(timed, key=lambda t: t["direct_median_s"])
+    if not unreached:
         return None
-    best = min(timed, key=lambda t: t["error"])
-    # Best reachable: time it as it is.
+    best = min(unreached, key=lambda t: t["error"])
     med, times, res = median_run(lambda: direct(best["initial_nodes"], best["scipy_tol"]), repeats)
     best.update({"direct_median_s": med, "direct_min_s": min(times), "final_nodes": int(res.x.size),
                  "niter": int(res.niter), "error": rel_error(res.sol(p.t), p.reference)})
@@ -702,6 +736,14 @@ def child_main(spec: dict) -> None:
 
 
 def run_child(spec: dict, limit: float) -> dict:
+    result = _run_child(spec, limit)
+    for key in ("jit", "initial_nodes", "scipy_tol", "segments"):
+        if key in spec and result.get(key) is None:
+            result[key] = spec[key]
+    return result
+
+
+def _run_child(spec: dict, limit: float) -> dict:
     command = [sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)]
     started = time.perf_counter()
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
@@ -854,11 +896,9 @@ class Suite:
                 self.one_segment_study(p, result["K"])
 
     def horizon_segments(self, T):
-        """Segment candidates growing with the horizon (the same segment lengths as at 100 s, and longer)."""
-        base = (10, 50, 200) if self.quick else (10, 20, 50, 100, 200, 400)
-        scale = max(1, round(T / 100))
-        wanted = sorted({max(1, int(M * scale)) for M in base} | set(base))
-        return tuple(M for M in wanted if T / M >= 0.05)
+        """Segment candidates with the same segment lengths at every horizon: 10, 5, 2, 1, 0.5, 0.25 s."""
+        lengths = (10.0, 2.0, 0.5) if self.quick else (10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
+        return tuple(sorted({max(1, round(T / length)) for length in lengths}))
 
     # -- one-segment failure on the bundled divergence problem -------------------------------------------
     def section_divergence(self):
@@ -941,7 +981,7 @@ class Suite:
             # The reference, started from the newton solution.
             guess_path = self.work / f"{p.key}-guess.npy"
             guess = np.load(guess_path) if guess_path.exists() else None
-            make_reference(p, segments=CHAIN_REF_SEGMENTS, guess=guess, check=N <= 10 and not self.quick)
+            make_reference(p, segments=CHAIN_REF_SEGMENTS, guess=guess, check=not self.quick, only_check=N >= 20)
             self.references.append({"problem": p.key, "label": p.label, **p.reference_info, "omega_max": p.omega,
                                     "growth": p.growth})
             for result in results:
