@@ -1,0 +1,475 @@
+"""Periodic orbits as BVPs: ``y(0) = y(T)`` with the period T unknown.
+
+Time is scaled to τ = t/T ∈ [0, 1], so the model becomes ``dy/dτ = T·f(Tτ, y, p, u)`` with T as
+one more (unknown) parameter, and the orbit is an ordinary BVP for the same multiple-shooting
+solvers: n periodicity rows plus one phase condition that removes the orbit's freedom of time
+shift.  Floquet multipliers come from the segments' sensitivity matrices at the converged orbit
+(see :mod:`casbvp.stability`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import casadi as ca
+import numpy as np
+
+from .bc import LinearBC
+from .errors import InputError, SolveError
+from .models.ode import Model
+from .problem import BVP
+from .solution import Solution
+from .stability import Verdict, floquet_multipliers, orbit_verdict
+
+# At least this many segments around an orbit: the monodromy matrix is then a product of
+# moderate factors, and a Newton step sees the orbit's shape, not only its ends.
+MIN_ORBIT_SEGMENTS = 20
+
+
+def time_scaled(model: Model) -> Model:
+    """``dy/dτ = T·f(T·τ, y, p, u)`` with T the last parameter (named ``period``), built once per model."""
+    scaled = model.__dict__.get("_time_scaled")
+    if scaled is not None:
+        return scaled
+    name = period_name(model)
+    n_p = len(model.param_names)
+
+    def rhs(t, y, p, u):
+        T = p[name]
+        return T * model.rhs_function(T * t, y.vector, p.vector[:n_p], u.vector)
+
+    scaled = Model(model.states, rhs, {**model.defaults, name: 1.0}, model.inputs, name=f"{model.name}_periodic",
+                   pairs=model.pairs, aliases=model.aliases, units=model.units, positive=(*model.positive, name))
+    model.__dict__["_time_scaled"] = scaled
+    return scaled
+
+
+def period_name(model: Model) -> str:
+    name = "period"
+    while name in model.param_names or name in model.inputs or name in model.states:
+        name += "_"
+    return name
+
+
+def is_autonomous(model: Model) -> bool:
+    return not bool(ca.depends_on(model.f, model.t))
+
+
+class PeriodicSolution(Solution):
+    """A periodic orbit: a :class:`Solution` in physical time ``t ∈ [0, T]`` with
+
+    Attributes
+    ----------
+    period : float
+        T in seconds.
+    amplitude : dict
+        Largest |state| over the orbit, keyed by state name.
+    multipliers : ndarray of complex
+        Floquet multipliers by decreasing modulus (the trivial one included).
+    log_multipliers : ndarray
+        ``log|λ|`` of each, exact even where |λ| underflows.
+    trivial_multiplier : complex
+        The multiplier of the flow direction, 1 in exact arithmetic: an accuracy check.
+    stability : str
+        "stable", "unstable" or "inconclusive"; ``stability_reason`` says why.
+    liouville : dict
+        ``sum_log``: Σ log|λ|; ``trace_integral``: ∫₀ᵀ tr ∂f/∂y dt along the orbit (Liouville's
+        formula says they are equal); ``difference``.
+    """
+
+    def __call__(self, t) -> np.ndarray:
+        """States at times ``t`` (s); any t, by periodicity."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.ndim != 1:
+            raise InputError(f"times must be a 1-D array, got shape {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise InputError("times must be finite")
+        tau = np.mod(t, self.period) / self.period
+        tau[np.isclose(t, self.period, rtol=1e-14, atol=0.0)] = 1.0
+        return self._flow.dense(self.y_nodes, self._q, tau)
+
+    def summary(self) -> dict:
+        out = super().summary()
+        out.update({
+            "period": self.period,
+            "amplitude": {k: float(v) for k, v in self.amplitude.items()},
+            "multipliers": [[float(v.real), float(v.imag)] for v in self.multipliers],
+            "log_abs_multipliers": [float(v) for v in self.log_multipliers],
+            "trivial_multiplier": [float(self.trivial_multiplier.real), float(self.trivial_multiplier.imag)],
+            "stability": self.stability,
+            "stability_reason": self.stability_reason,
+            "liouville": {k: (float(v) if v is not None else None) for k, v in self.liouville.items()},
+        })
+        return out
+
+    def __repr__(self):
+        return (f"PeriodicSolution(success={self.success}, period={self.period:.10g}, stability={self.stability}, "
+                f"segments={len(self.t_nodes) - 1}, max_residual={self.max_residual:.3e})")
+
+
+def periodic(model: Model, *, guess=None, params=None, inputs=None, period: float | None = None, phase="poincare",
+             segments: int | None = None, integrator: str = "rk4", step: float | None = None, rtol=None, atol=None,
+             method: str = "newton", tol: float = 1e-9, max_iter: int = 50, jit: bool = False, throw: bool = True,
+             verbose: int = 0, transient: float | None = None, estimate_error: bool = True) -> PeriodicSolution:
+    """A periodic orbit of ``model``, its period, amplitude and Floquet multipliers.
+
+    Parameters
+    ----------
+    model : Model
+    guess : None, state vector, PeriodicSolution, or (callable of t, period)
+        None or a state vector: simulate from it (default: 0.1 in every state), drop the transient
+        and take the period from successive crossings; a previous orbit; or a function of time over
+        one period with its period.
+    period : float, optional
+        First guess of T for an autonomous model; the (fixed) forcing period for a model that
+        depends on t, whose periodic response then needs no phase condition.
+    phase : "poincare" or {state: value}
+        ``"poincare"``: y(0) lies on the plane through the guess's start orthogonal to the flow
+        there; ``{"v1": 0.0}``: that state has that value at t = 0 (a point condition).
+    segments, integrator, step, rtol, atol, method, tol, max_iter, jit, verbose
+        As in :func:`casbvp.solve`; ``step`` in seconds of physical time.
+    transient : float, optional
+        Length of simulation (s) before the period is measured; by default chosen until the
+        oscillation settles.
+
+    Returns
+    -------
+    PeriodicSolution
+    """
+    from .solvers import solve
+
+    started = time.perf_counter()
+    if not isinstance(model, Model):
+        raise InputError(f"`model` must be a casbvp Model, got {type(model).__name__}")
+    autonomous = is_autonomous(model)
+    if not autonomous and period is None:
+        raise InputError("the model depends on t: give `period`, the forcing period (s)")
+    if period is not None and not (isinstance(period, (int, float)) and not isinstance(period, bool)
+                                   and math.isfinite(period) and period > 0):
+        raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
+    p = model.param_values(params)
+    u = _inputs(model, inputs)
+    shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient)
+    if not autonomous:
+        T0 = float(period)
+    scaled = time_scaled(model)
+    name = period_name(model)
+    n = model.n_states
+    bc, phase_note = _conditions(model, shape, T0, phase, p, u, autonomous)
+    base = dict(zip(model.param_names, p.tolist()))
+    if autonomous:
+        bvp = BVP(scaled, (0.0, 1.0), bc, params=base, unknowns={name: T0}, inputs=inputs,
+                  title=f"{model.name}: periodic orbit")
+    else:
+        bvp = BVP(scaled, (0.0, 1.0), bc, params={**base, name: T0}, inputs=inputs,
+                  title=f"{model.name}: periodic response, forcing period {T0:g} s")
+    if segments is None:
+        from .solvers.shooting import default_segments
+
+        segments = max(MIN_ORBIT_SEGMENTS, default_segments(bvp))
+    step_tau = None
+    if step is not None:
+        # A whole number of steps per segment, near the requested physical step at the first-guess period.
+        per_segment = max(1, round(1.0 / (segments * float(step) / T0)))
+        step_tau = 1.0 / (segments * per_segment)
+    tau = np.linspace(0.0, 1.0, segments + 1)
+    Y0 = shape(tau)
+    inner = solve(bvp, method, segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
+                  max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose, estimate_error=estimate_error)
+    solution = _finish(model, inner, name, autonomous, phase_note, started)
+    if throw and not solution.success:
+        raise SolveError(solution)
+    return solution
+
+
+def _inputs(model, inputs) -> np.ndarray:
+    u = np.zeros(len(model.inputs))
+    for key, value in (inputs or {}).items():
+        if key not in model.inputs:
+            raise InputError(f"unknown input {key!r}; expected one of: {', '.join(model.inputs) or '(none)'}")
+        u[model.inputs.index(key)] = float(value)
+    return u
+
+
+def _conditions(model, shape, T, phase, p, u, autonomous):
+    """Periodicity rows, plus the phase row for an autonomous model."""
+    n = model.n_states
+    eye = np.eye(n)
+    if not autonomous:
+        return LinearBC(eye, -eye, np.zeros(n)), None
+    y_start = shape(np.zeros(1))[:, 0]
+    if isinstance(phase, str) and phase == "poincare":
+        direction = np.array(model.rhs_function(0.0, y_start, p, u)).reshape(-1)
+        size = float(np.linalg.norm(direction))
+        if not (size > 0 and math.isfinite(size)):
+            raise InputError("the guess starts at an equilibrium (f = 0): no Poincaré plane; give another guess")
+        row = direction / size
+        note = "phase: Poincaré plane through the guess's start, orthogonal to the flow"
+        value = float(row @ y_start)
+    elif isinstance(phase, dict) and len(phase) == 1:
+        (state, value), = phase.items()
+        k = model.state_index(state)
+        row = eye[k]
+        value = float(value)
+        note = f"phase: {model.states[k]}(0) = {value:g}"
+    else:
+        raise InputError(f"`phase` must be 'poincare' or {{state: value}} (one state), got {phase!r}")
+    A = np.vstack([eye, row[None, :]])
+    B = np.vstack([-eye, np.zeros((1, n))])
+    C = np.append(np.zeros(n), value)
+    return LinearBC(A, B, C), note
+
+
+def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, started) -> PeriodicSolution:
+    T = float(inner.unknowns[name]) if autonomous else float(inner.params[name])
+    solution = PeriodicSolution.__new__(PeriodicSolution)
+    solution.__dict__.update(inner.__dict__)
+    solution.model = model
+    solution.period = T
+    solution.t_nodes = inner.t_nodes * T
+    solution.params = {k: v for k, v in inner.params.items() if k != name}
+    solution.unknowns = {"period": T} if autonomous else {}
+    solution.title = inner.title
+    stats = dict(inner.stats)
+    if phase_note:
+        stats["phase"] = phase_note
+    values = np.full(model.n_states, np.nan + 0j)
+    logs = np.full(model.n_states, np.nan)
+    trivial, verdict = -1, Verdict("inconclusive", "the orbit was not found")
+    liouville = {"sum_log": None, "trace_integral": None, "difference": None}
+    amplitude = {s: math.nan for s in model.states}
+    if inner.success:
+        Y = inner.y_nodes
+        _, S = inner._flow.sensitivities(Y[:, :-1], inner._q)
+        multipliers = floquet_multipliers(S[:, : model.n_states, :])
+        values, logs = multipliers.values, multipliers.log_abs
+        trivial, verdict = orbit_verdict(multipliers)
+        if not autonomous:
+            trivial = -1
+            verdict = _forced_verdict(values)
+        trace = _trace_integral(model, solution)
+        liouville = {"sum_log": float(np.sum(logs)), "trace_integral": trace, "difference": float(np.sum(logs) - trace)}
+        amplitude = _amplitudes(solution)
+        stats["multiplier_sweeps"] = multipliers.sweeps
+        stats["multipliers_converged"] = multipliers.converged
+    solution.multipliers = values
+    solution.log_multipliers = logs
+    solution.trivial_multiplier = values[trivial] if trivial >= 0 else complex("nan")
+    solution.stability = verdict.verdict
+    solution.stability_reason = verdict.reason
+    solution.liouville = liouville
+    solution.amplitude = amplitude
+    stats["wall_time"] = time.perf_counter() - started
+    solution.stats = stats
+    if inner.success:
+        solution.message += f"; period {T:.10g} s, {verdict.verdict} ({verdict.reason})"
+    return solution
+
+
+def _forced_verdict(values: np.ndarray) -> Verdict:
+    largest = float(np.max(np.abs(values)))
+    if largest < 1.0 - 1e-9:
+        return Verdict("stable", f"every multiplier has modulus ≤ {largest:.6g} < 1")
+    if largest > 1.0 + 1e-9:
+        return Verdict("unstable", f"a multiplier has modulus {largest:.6g} > 1")
+    return Verdict("inconclusive", f"the largest multiplier has modulus {largest:.9g}, on the unit circle")
+
+
+def _trace_integral(model, solution) -> float:
+    """∫₀ᵀ tr ∂f/∂y dt along the orbit: each segment integrated from its node, tightly and
+    independently of the solve's integrator (DOP853, rtol = atol = 1e-12)."""
+    from scipy.integrate import solve_ivp
+
+    n, n_p = model.n_states, len(model.param_names)
+    trace = ca.trace(ca.jacobian(model.f, model.y))
+    function = ca.Function("trace_rhs", [model.t, model.y, model.p, model.u], [ca.vertcat(model.f, trace)])
+    # The orbit's parameter vector is the time-scaled model's: the model's, the period, the inputs.
+    q = solution._q
+    p_values, u_values = q[:n_p], q[n_p + 1:]
+
+    def rhs(time_, state):
+        return np.array(function(time_, state[:n], p_values, u_values)).reshape(-1)
+
+    total = 0.0
+    nodes = solution.t_nodes
+    for i in range(len(nodes) - 1):
+        start = np.append(solution.y_nodes[:, i], 0.0)
+        result = solve_ivp(rhs, (nodes[i], nodes[i + 1]), start, method="DOP853", rtol=1e-12, atol=1e-12)
+        if not result.success:
+            return math.nan
+        total += float(result.y[n, -1])
+    return total
+
+
+def _amplitudes(solution) -> dict:
+    """Largest |state| over one period: the largest sample of a fine grid, refined by Brent's
+    method on the re-integrated trajectory (the maximum of a smooth function: the sampling error,
+    quadratic in the grid spacing, is removed)."""
+    from scipy.optimize import minimize_scalar
+
+    T = solution.period
+    t = np.linspace(0.0, T, max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
+    values = np.abs(solution(t))
+    out = {}
+    dt = t[1] - t[0]
+    for k, state in enumerate(solution.states):
+        j = int(np.argmax(values[k]))
+        best = float(values[k, j])
+        result = minimize_scalar(lambda s: -abs(float(solution(np.array([s]))[k, 0])),
+                                 bracket=(t[j] - dt, t[j], t[j] + dt), tol=1e-12)
+        if result.success and -result.fun >= best:
+            best = float(-result.fun)
+        out[state] = best
+    return out
+
+
+# -- guesses -------------------------------------------------------------------------------------
+def _orbit_guess(model, guess, p, u, period, phase, transient):
+    """(shape(τ) -> (n, len(τ)) node states on τ ∈ [0, 1], period guess)."""
+    n = model.n_states
+    if isinstance(guess, PeriodicSolution):
+        T = float(period or guess.period)
+        start = _phase_start(guess, guess.period, phase)
+        return (lambda tau: guess(start + np.asarray(tau) * guess.period)), T
+    if isinstance(guess, tuple) and len(guess) == 2 and callable(guess[0]):
+        function, T = guess
+        if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
+            raise InputError(f"the guess's period must be a positive number, got {T!r}")
+
+        def shape(tau):
+            values = np.asarray(function(np.asarray(tau) * T), dtype=float)
+            if values.shape != (n, np.size(tau)):
+                raise InputError(f"guess function must return shape ({n}, len(t)), got {values.shape}")
+            return values
+        return shape, float(period or T)
+    if guess is None:
+        y0 = np.full(n, 0.1)
+    else:
+        try:
+            y0 = np.asarray(guess, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError("`guess` must be None, a state vector, a PeriodicSolution or (function, period), "
+                             f"got {type(guess).__name__}") from None
+        if y0.shape != (n,) or not np.all(np.isfinite(y0)):
+            raise InputError(f"a start state for the simulated guess must have {n} finite entries, got {np.size(y0)}")
+    if period is not None and not is_autonomous(model):
+        return _forced_guess(model, y0, p, u, float(period), transient)
+    dense, t_start, T = simulated_orbit(model, y0, p, u, transient=transient, phase=phase)
+    return (lambda tau: dense(t_start + np.asarray(tau) * T)), float(period or T)
+
+
+def _phase_start(orbit, T, phase):
+    """Time on a known orbit where the point phase condition holds (0 for the Poincaré plane)."""
+    if not isinstance(phase, dict):
+        return 0.0
+    (state, value), = phase.items()
+    k = orbit.model.state_index(state)
+    t = np.linspace(0.0, T, 4001)
+    x = orbit(t)[k] - value
+    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    if up.size == 0:
+        raise InputError(f"the phase condition {state} = {value:g} is never met on the guess orbit "
+                         f"(its range is [{x.min() + value:.4g}, {x.max() + value:.4g}])")
+    j = up[0]
+    return float(t[j] - x[j] * (t[j + 1] - t[j]) / (x[j + 1] - x[j]))
+
+
+def _ivp_functions(model, p, u):
+    f = ca.Function("ivp_rhs", [model.t, model.y], [model.rhs_function(model.t, model.y, p, u)])
+    jac = ca.Function("ivp_jacobian", [model.t, model.y], [ca.jacobian(model.rhs_function(model.t, model.y, p, u), model.y)])
+    return (lambda t, y: np.array(f(t, y)).reshape(-1)), (lambda t, y: np.array(jac(t, y)))
+
+
+def _time_scale(model, y0, p, u) -> float:
+    """A time scale of the dynamics: one period of the fastest linearized oscillation at y0."""
+    try:
+        eig = np.linalg.eigvals(model.jacobian(0.0, y0, p, u))
+    except np.linalg.LinAlgError:
+        return 1.0
+    size = float(np.max(np.abs(eig))) if eig.size else 0.0
+    return 2 * math.pi / size if size > 0 and math.isfinite(size) else 1.0
+
+
+def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_multiple: float = 5000.0):
+    """Simulate from y0 until the motion repeats; (dense(t), start time, period).
+
+    The state with the largest range over the last stretch defines the crossings (upward through
+    the middle of its range, or through the phase condition's value); the period is the spacing
+    of the last crossings, accepted when three successive spacings and the ranges agree to 1e-6.
+    """
+    from scipy.integrate import solve_ivp
+
+    rhs, jac = _ivp_functions(model, p, u)
+    scale = _time_scale(model, y0, p, u)
+    length = float(transient) if transient is not None else 50.0 * scale
+    limit = max(length, max_scale_multiple * scale) if transient is None else length * 1.0001
+    t0, y = 0.0, np.asarray(y0, dtype=float)
+    while True:
+        result = solve_ivp(rhs, (t0, t0 + length), y, method="LSODA", jac=jac, rtol=1e-10, atol=1e-12,
+                           dense_output=True)
+        if not result.success or not np.all(np.isfinite(result.y)):
+            raise InputError(f"the simulation for the orbit guess failed at t = {result.t[-1]:.4g} s "
+                             f"({result.message}); give a guess closer to the orbit")
+        found = _crossings(result, phase, model)
+        if found is not None:
+            return found
+        end = result.y[:, -1]
+        if float(np.max(np.abs(end))) > 1e8 * (1.0 + float(np.max(np.abs(y0)))):
+            raise InputError(f"no periodic orbit found by simulation: the motion from {list(np.round(y0, 6))} grows "
+                             f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s)")
+        if t0 + length >= limit:
+            spread = float(np.ptp(result.y[:, result.t >= result.t[-1] - length / 2], axis=1).max())
+            what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
+            raise InputError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
+                             f"{list(np.round(y0, 6))} {what}; give a start state near the orbit or a guess")
+        t0, y = result.t[-1], end
+        length *= 2.0
+
+
+def _crossings(result, phase, model):
+    t, Y = result.t, result.y
+    keep = t >= t[0] + 0.5 * (t[-1] - t[0])
+    ranges = np.ptp(Y[:, keep], axis=1)
+    if isinstance(phase, dict):
+        (state, value), = phase.items()
+        k = model.state_index(state)
+        level = float(value)
+        if not (Y[k, keep].min() < level < Y[k, keep].max()):
+            return None
+    else:
+        k = int(np.argmax(ranges))
+        level = 0.5 * (Y[k, keep].max() + Y[k, keep].min())
+    if ranges[k] <= 1e-10 * (1.0 + np.max(np.abs(Y[:, -1]))):
+        return None
+    tt = np.linspace(t[keep][0], t[-1], max(20000, 20 * int(keep.sum())))
+    x = result.sol(tt)[k] - level
+    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    if up.size < 5:
+        return None
+    from scipy.optimize import brentq
+
+    times = np.array([brentq(lambda s: result.sol(s)[k] - level, tt[j], tt[j + 1], xtol=1e-13) for j in up[-5:]])
+    spacing = np.diff(times)
+    if np.ptp(spacing[-3:]) > 1e-6 * spacing[-1]:
+        return None
+    T = float(spacing[-1])
+    # The ranges over the last two periods must agree too (a slowly growing envelope has steady crossings).
+    last = result.sol(np.linspace(times[-3], times[-2], 2000))
+    previous = result.sol(np.linspace(times[-2], times[-1], 2000))
+    if np.max(np.abs(np.ptp(last, axis=1) - np.ptp(previous, axis=1))) > 1e-6 * (1.0 + np.max(np.ptp(last, axis=1))):
+        return None
+    return result.sol, float(times[-2]), T
+
+
+def _forced_guess(model, y0, p, u, T, transient):
+    """The response to a forcing of period T after a transient: the state after it, sampled over
+    one forcing period."""
+    from scipy.integrate import solve_ivp
+
+    rhs, jac = _ivp_functions(model, p, u)
+    settle = T * math.ceil((transient if transient is not None else 50.0 * T) / T)
+    result = solve_ivp(rhs, (0.0, settle + T), y0, method="LSODA", jac=jac, rtol=1e-10, atol=1e-12, dense_output=True)
+    if not result.success or not np.all(np.isfinite(result.y)):
+        raise InputError(f"the simulation for the orbit guess failed ({result.message}); give a guess")
+    return (lambda tau: result.sol(settle + np.asarray(tau) * T)), T
