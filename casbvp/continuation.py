@@ -1,0 +1,777 @@
+"""Continuation of equilibria, periodic orbits and BVP solutions in one parameter.
+
+One engine for every family: the unknowns ``x`` end with the continuation parameter λ, the
+family supplies ``F(x)`` (one row fewer than unknowns) and its sparse Jacobian, and the engine
+follows ``F(x) = 0`` by
+
+* pseudo-arclength (Keller): tangent predictor, Newton corrector on ``[F(x); τᵀW(x - x_pred)]``,
+  so folds (turning points) are passed: the tangent's λ-component changes sign there;
+* natural parameter: λ fixed at each step, which stops at a fold.
+
+Step-size control halves a failed step and lengthens an easy one.  Events: folds (sign change of
+dλ/ds), branch points (sign change of the augmented Jacobian's determinant without a fold),
+Hopf points of equilibria (a complex pair crossing the imaginary axis, located by the Illinois
+method along the branch to a tenth of a nano-unit in the real part), and reaching the target.
+The branch is a pandas DataFrame, one row per point; it can be resumed from its last point.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .bc import LinearBC, NonlinearBC
+from .errors import InputError
+from .models.ode import Model
+from .problem import BVP
+
+
+# -- parameters -----------------------------------------------------------------------------------
+HOMOTOPIES = ("homotopy:bc", "homotopy:nonlinear")
+
+
+def _param_index(model: Model, name: str) -> int:
+    if name not in model.param_names:
+        raise InputError(f"unknown parameter {name!r} to continue in; expected one of: "
+                         f"{', '.join(model.param_names) or '(none)'}" + (", or " + ", ".join(HOMOTOPIES)))
+    return model.param_names.index(name)
+
+
+def homotopy_model(model: Model, kind: str) -> Model:
+    """The model with one more parameter ``homotopy`` (s):
+
+    * ``"bc"``: the same right-hand side (s only scales the conditions' values);
+    * ``"nonlinear"``: ``f(0) + J₀·y + s·(f(y) - f(0) - J₀·y)`` with J₀ the Jacobian at y = 0 — the
+      linear problem at s = 0, the model at s = 1 (for a chain: k3, c3 and gamma scaled by s).
+    """
+    key = f"_homotopy_{kind}"
+    cached = model.__dict__.get(key)
+    if cached is not None:
+        return cached
+    name = "homotopy"
+    while name in model.param_names or name in model.states or name in model.inputs:
+        name += "_"
+    n_p = len(model.param_names)
+    zero = ca.DM.zeros(model.n_states)
+
+    def rhs(t, y, p, u):
+        s = p[name]
+        base = p.vector[:n_p]
+        f = model.rhs_function(t, y.vector, base, u.vector)
+        if kind == "bc":
+            return f
+        f0 = model.rhs_function(t, zero, base, u.vector)
+        J0 = ca.substitute(ca.jacobian(model.rhs_function(t, y.vector, base, u.vector), y.vector), y.vector, zero)
+        linear = f0 + ca.mtimes(J0, y.vector)
+        return linear + s * (f - linear)
+
+    wrapped = Model(model.states, rhs, {**model.defaults, name: 1.0}, model.inputs, name=f"{model.name}_{kind}_homotopy",
+                    pairs=model.pairs, aliases=model.aliases, units=model.units, positive=model.positive)
+    model.__dict__[key] = wrapped
+    return wrapped
+
+
+# -- the engine -------------------------------------------------------------------------------------
+@dataclass
+class _Point:
+    x: np.ndarray
+    tangent: np.ndarray
+    ds: float
+    det_sign: float
+
+
+@dataclass
+class Settings:
+    to: float
+    ds: float
+    ds_min: float
+    ds_max: float
+    max_steps: int
+    arclength: bool
+    tol: float
+    max_corrector: int = 8
+    progress: bool = False
+
+
+def _det_sign(lu) -> float:
+    """Sign of det of the matrix factorized by scipy's splu (P_r A P_c = L U, L unit lower)."""
+    diag = lu.U.diagonal()
+    sign = float(np.prod(np.sign(diag)))
+    return sign * _parity(lu.perm_r) * _parity(lu.perm_c)
+
+
+def _parity(perm: np.ndarray) -> float:
+    perm = np.asarray(perm)
+    seen = np.zeros(perm.size, dtype=bool)
+    sign = 1.0
+    for i in range(perm.size):
+        if seen[i]:
+            continue
+        j, length = i, 0
+        while not seen[j]:
+            seen[j] = True
+            j = perm[j]
+            length += 1
+        if length % 2 == 0:
+            sign = -sign
+    return sign
+
+
+def _augmented(J, row):
+    from scipy.sparse import csr_matrix, vstack
+
+    return vstack([J, csr_matrix(row.reshape(1, -1))]).tocsc()
+
+
+class Engine:
+    """Pseudo-arclength / natural continuation of ``family`` (see the module docstring)."""
+
+    def __init__(self, family, settings: Settings):
+        self.family = family
+        self.s = settings
+
+    def weights(self, x) -> np.ndarray:
+        """Squared inverse scales of the inner product: the states count as their RMS, λ as itself."""
+        d = self.family.variable_scale(x)
+        w = 1.0 / d ** 2
+        w[:-1] /= max(1, x.size - 1)
+        return w
+
+    def tangent(self, x, previous=None, direction: float = 1.0):
+        from scipy.sparse.linalg import splu
+
+        _, J = self.family.jacobian(x)
+        if previous is None:
+            row = np.zeros(x.size)
+            row[-1] = 1.0
+            rhs_last = direction
+        else:
+            row = previous * self.weights(x)
+            rhs_last = 1.0
+        try:
+            lu = splu(_augmented(J, row))
+        except RuntimeError:
+            return None, 0.0
+        b = np.zeros(x.size)
+        b[-1] = rhs_last
+        t = lu.solve(b)
+        norm = math.sqrt(float(np.sum(self.weights(x) * t * t)))
+        if not (norm > 0 and math.isfinite(norm)):
+            return None, 0.0
+        t /= norm
+        # The determinant's sign of [J; τᵀ] itself (not of the system used to find τ).
+        try:
+            sign = _det_sign(splu(_augmented(J, t * self.weights(x))))
+        except RuntimeError:
+            sign = 0.0
+        return t, sign
+
+    def correct(self, x_pred, tangent, natural: bool):
+        """Newton on [F; constraint] from the prediction; the converged x or None."""
+        from scipy.sparse.linalg import splu
+
+        x = x_pred.copy()
+        w = self.weights(x_pred)
+        previous = math.inf
+        for iteration in range(self.s.max_corrector):
+            F, J = self.family.jacobian(x)
+            if not (np.all(np.isfinite(F)) and np.all(np.isfinite(J.data))):
+                return None, iteration
+            size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
+            if natural:
+                row = np.zeros(x.size)
+                row[-1] = 1.0
+                constraint = x[-1] - x_pred[-1]
+            else:
+                row = tangent * w
+                constraint = float(row @ (x - x_pred))
+            if size <= self.s.tol and abs(constraint) <= 1e-12 * (1.0 + abs(x[-1])) and iteration > 0:
+                return x, iteration
+            if iteration > 1 and size > 0.5 * previous:
+                return None, iteration  # not contracting: the step is too long
+            previous = size
+            try:
+                lu = splu(_augmented(J, row))
+            except RuntimeError:
+                return None, iteration
+            dx = -lu.solve(np.append(F, constraint))
+            if not np.all(np.isfinite(dx)):
+                return None, iteration
+            x = x + dx
+            scaled_step = float(np.max(np.abs(dx) / self.family.variable_scale(x)))
+            if scaled_step <= 1e-13:
+                F = self.family.residual(x)
+                size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
+                return (x, iteration + 1) if size <= self.s.tol else (None, iteration + 1)
+        F = self.family.residual(x)
+        size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
+        return (x, self.s.max_corrector) if np.isfinite(size) and size <= self.s.tol else (None, self.s.max_corrector)
+
+    def run(self, x0, tangent0=None, ds0=None, on_point=None, start_index: int = 0):
+        """Follow the branch from the solved point x0; calls ``on_point(index, x, info)``.
+
+        Returns the list of events (dicts) and the reason the run stopped.
+        """
+        s = self.s
+        direction = 1.0 if s.to >= x0[-1] else -1.0
+        if tangent0 is None:
+            tangent0, sign0 = self.tangent(x0, direction=direction)
+        else:
+            _, sign0 = self.tangent(x0, previous=tangent0)
+        if tangent0 is None:
+            return [], "the Jacobian at the starting point is singular: no tangent"
+        if tangent0[-1] * direction < 0 and start_index == 0:
+            tangent0 = -tangent0
+        current = _Point(x0, tangent0, ds0 or s.ds, sign0)
+        events = []
+        index = start_index
+        info = self.family.describe(x0)
+        tests = self.family.tests(x0)
+        if on_point:
+            on_point(index, current, {**info, "ds": current.ds, "corrector_iterations": 0})
+        stop = f"{s.max_steps} steps made (max_steps)"
+        for _ in range(s.max_steps):
+            ds = current.ds
+            if s.arclength:
+                x_pred = current.x + ds * current.tangent
+            elif abs(current.tangent[-1]) > 1e-12:
+                x_pred = current.x + current.tangent * (ds * direction / current.tangent[-1])
+            else:
+                x_pred = None  # at a fold: no step in λ exists
+            target_crossed = False
+            if x_pred is not None and (x_pred[-1] - s.to) * direction > 0:
+                # Land on the target exactly: a natural step there.
+                x_pred = current.x + current.tangent * ((s.to - current.x[-1]) / current.tangent[-1]) \
+                    if abs(current.tangent[-1]) > 1e-12 else x_pred
+                target_crossed = True
+            x_new, iterations = (None, 0) if x_pred is None else self.correct(
+                x_pred, current.tangent, natural=(not s.arclength) or target_crossed)
+            if x_new is None:
+                if ds * 0.5 < s.ds_min:
+                    where = f"{self.family.name} = {current.x[-1]:.8g}"
+                    stop = (f"the corrector failed with the smallest step ({s.ds_min:g}) at {where}"
+                            + ("; natural continuation cannot pass a fold: use arclength" if not s.arclength else ""))
+                    events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
+                                   "detail": stop})
+                    break
+                current.ds = ds * 0.5
+                continue
+            t_new, sign_new = self.tangent(x_new, previous=current.tangent)
+            if t_new is None:
+                stop = f"singular Jacobian at {self.family.name} = {x_new[-1]:.8g}"
+                events.append({"kind": "stopped", "index": index + 1, self.family.name: float(x_new[-1]), "detail": stop})
+                break
+            tests_new = self.family.tests(x_new)
+            index += 1
+            grow = 1.5 if iterations <= 3 else (1.0 if iterations <= 5 else 0.7)
+            new = _Point(x_new, t_new, min(s.ds_max, ds * grow), sign_new)
+            found = self._events(current, new, tests, tests_new, index)
+            events.extend(found)
+            info = self.family.describe(x_new)
+            info.update(ds=ds, corrector_iterations=iterations,
+                        event=",".join(e["kind"] for e in found if e["index"] == index) or "")
+            if on_point:
+                on_point(index, new, info)
+            if s.progress:
+                print(f"continuation {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
+                      f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
+            current, tests = new, tests_new
+            if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
+                events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
+                               "detail": f"{self.family.name} = {s.to:g} reached"})
+                stop = "target reached"
+                break
+        self.last = current
+        return events, stop
+
+    def _events(self, old: _Point, new: _Point, tests_old, tests_new, index):
+        events = []
+        name = self.family.name
+        fold = old.tangent[-1] * new.tangent[-1] < 0
+        if fold:
+            # Turning point: dλ/ds changes sign; λ there from the secant of the two tangents' λ-parts.
+            w = old.tangent[-1] / (old.tangent[-1] - new.tangent[-1])
+            value = (1 - w) * old.x[-1] + w * new.x[-1]
+            events.append({"kind": "fold", "index": index, name: float(value),
+                           "detail": f"fold (turning point) between {name} = {old.x[-1]:.8g} and {new.x[-1]:.8g}: "
+                                     "the branch turns back"})
+        if old.det_sign * new.det_sign < 0 and not fold:
+            events.append({"kind": "branch_point", "index": index, name: float(new.x[-1]),
+                           "detail": f"possible branch point between {name} = {old.x[-1]:.8g} and {new.x[-1]:.8g}: "
+                                     "the augmented Jacobian's determinant changed sign without a fold "
+                                     "(another branch crosses this one)"})
+        for key, value_old in tests_old.items():
+            value_new = tests_new.get(key)
+            if value_new is None or not (np.isfinite(value_old) and np.isfinite(value_new)):
+                continue
+            if value_old * value_new < 0:
+                located = self.family.locate(self, key, old, new, value_old, value_new)
+                located["index"] = index
+                events.append(located)
+        return events
+
+    def locate(self, key, old: _Point, new: _Point, value_old, value_new, tol=1e-13, max_iter=60):
+        """Zero of test function ``key`` between two points: the Illinois variant of regula falsi in
+        the arclength c from ``old`` along its tangent, each trial corrected back onto the branch
+        (on the plane ``τᵀW(x - x_old - c·τ) = 0``)."""
+        a, b = 0.0, float(np.sqrt(np.sum(self.weights(old.x) * (new.x - old.x) ** 2)))
+        fa, fb = value_old, value_new
+        best = new.x
+        side = 0
+        for _ in range(max_iter):
+            c = (a * fb - b * fa) / (fb - fa)
+            x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
+            if x_c is None:
+                break
+            fc = self.family.tests(x_c)[key]
+            best = x_c
+            if abs(fc) <= tol or abs(b - a) <= 1e-15 * max(1.0, abs(b)):
+                break
+            if fc * fb > 0:
+                b, fb = c, fc
+                if side == -1:
+                    fa *= 0.5
+                side = -1
+            else:
+                a, fa = c, fc
+                if side == 1:
+                    fb *= 0.5
+                side = 1
+        return best
+
+
+# -- families ---------------------------------------------------------------------------------------
+class EquilibriumFamily:
+    """x = (y, λ), F = f(t0, y, p(λ), u)."""
+
+    kind = "equilibrium"
+
+    def __init__(self, model: Model, param: str, params=None, inputs=None):
+        self.model = model
+        self.name = param
+        self.k = _param_index(model, param)
+        self.p = model.param_values(params)
+        from .stability import _input_vector
+
+        self.u = _input_vector(model, inputs)
+        y, p = model.y, model.p
+        f = model.rhs_function(0.0, y, p, ca.DM(self.u))
+        self._F = ca.Function("equilibrium_family", [y, p], [f, ca.jacobian(f, y), ca.jacobian(f, p)[:, self.k]])
+
+    def _p(self, lam):
+        p = self.p.copy()
+        p[self.k] = lam
+        return p
+
+    def residual(self, x):
+        return np.array(self._F(x[:-1], self._p(x[-1]))[0]).reshape(-1)
+
+    def jacobian(self, x):
+        from scipy.sparse import csc_matrix
+
+        f, jy, jp = self._F(x[:-1], self._p(x[-1]))
+        return np.array(f).reshape(-1), csc_matrix(np.hstack([np.array(jy), np.array(jp)]))
+
+    def row_weights(self, x):
+        return np.full(x.size - 1, 1.0)
+
+    def variable_scale(self, x):
+        return 1.0 + np.abs(x)
+
+    def eigenvalues(self, x):
+        J = np.array(self._F(x[:-1], self._p(x[-1]))[1])
+        eig = np.linalg.eigvals(J)
+        return eig[np.lexsort((-eig.imag, -eig.real))]
+
+    def tests(self, x):
+        eig = self.eigenvalues(x)
+        scale = max(1.0, float(np.max(np.abs(eig))))
+        pairs = eig[np.abs(eig.imag) > 1e-8 * scale]
+        out = {}
+        if pairs.size:
+            out["hopf"] = float(np.max(pairs.real))
+        return out
+
+    def locate(self, engine, key, old, new, value_old, value_new):
+        x = engine.locate(key, old, new, value_old, value_new)
+        eig = self.eigenvalues(x)
+        scale = max(1.0, float(np.max(np.abs(eig))))
+        pairs = eig[np.abs(eig.imag) > 1e-8 * scale]
+        j = int(np.argmax(pairs.real))
+        omega = float(abs(pairs[j].imag))
+        J = np.array(self._F(x[:-1], self._p(x[-1]))[1])
+        lam, V = np.linalg.eig(J)
+        v = V[:, int(np.argmin(np.abs(lam - complex(pairs[j].real, omega))))]
+        return {"kind": "hopf", self.name: float(x[-1]), "y": x[:-1].tolist(), "omega": omega,
+                "period": 2 * math.pi / omega, "real_part": float(pairs[j].real),
+                "eigenvector": [[float(c.real), float(c.imag)] for c in v],
+                "detail": f"Hopf point at {self.name} = {x[-1]:.10g}: eigenvalues ±{omega:.6g}i cross the imaginary "
+                          f"axis (period of the born oscillation ≈ {2 * math.pi / omega:.6g} s)"}
+
+    def describe(self, x):
+        from .stability import eigen_verdict
+
+        eig = self.eigenvalues(x)
+        verdict = eigen_verdict(eig)
+        row = {self.name: float(x[-1])}
+        row.update({state: float(v) for state, v in zip(self.model.states, x[:-1])})
+        row.update(max_real=float(np.max(eig.real)), eigenvalues=" ".join(f"{v.real:.6g}{v.imag:+.6g}j" for v in eig),
+                   stability=verdict.verdict, residual=float(np.max(np.abs(self.residual(x)))))
+        return row
+
+    def accept(self, x):
+        return None
+
+
+class _ShootingFamily:
+    """Shared part of the BVP and periodic families: a Transcription whose last unknown is λ and
+    whose last condition row (a placeholder ``λ - λ₀``) is dropped -- the engine's own row
+    (arclength or natural) takes its place."""
+
+    def _build(self, bvp):
+        from .solvers.shooting import Transcription
+
+        self.tr = Transcription(bvp, segments=self.segments, integrator=self.integrator, step=self.step,
+                                rtol=self.rtol, atol=self.atol, jit=self.jit)
+
+    def residual(self, x):
+        return self.tr.residual(x)[:-1]
+
+    def jacobian(self, x):
+        r, J = self.tr.residual_and_jacobian(x)
+        self._last_jacobian = (x.tobytes(), J)
+        return r[:-1], J[:-1, :]
+
+    def row_weights(self, x):
+        return self.tr.weights(x)[:-1]
+
+    def variable_scale(self, x):
+        return 1.0 + np.abs(x)
+
+    def tests(self, x):
+        return {}
+
+
+def _with_placeholder(bc, model: Model, param: str, value: float, scale_values: bool = False) -> NonlinearBC:
+    """The conditions of ``bc`` (values scaled by the homotopy parameter if asked) plus ``param - value``."""
+    states, names = model.states, model.param_names
+
+    def g(ya, yb, p):
+        base = bc.residual(ya.vector, yb.vector, p.vector, (states, names))
+        if scale_values:
+            if isinstance(bc, LinearBC):
+                base = base + (1 - p[param]) * ca.DM(bc.C)
+            else:
+                zero = ca.DM.zeros(len(states))
+                base = base - (1 - p[param]) * bc.residual(zero, zero, p.vector, (states, names))
+        return ca.vertcat(base, p[param] - value)
+
+    return NonlinearBC(g)
+
+
+class BVPFamily(_ShootingFamily):
+    """Solutions of a BVP as a model parameter, the conditions' values (``homotopy:bc``: C → s·C)
+    or the nonlinear terms (``homotopy:nonlinear``) change."""
+
+    kind = "bvp"
+
+    def __init__(self, bvp: BVP, param: str, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None,
+                 jit=False, start_value=None):
+        self.bvp, self.name = bvp, param
+        self.segments, self.integrator, self.step, self.rtol, self.atol, self.jit = \
+            segments, integrator, step, rtol, atol, jit
+        model = bvp.model
+        params = dict(bvp.params)
+        for unknown in bvp.unknowns:
+            params.pop(unknown, None)
+        if param in HOMOTOPIES:
+            kind = param.split(":")[1]
+            model = homotopy_model(model, kind)
+            lam_name = model.param_names[-1]
+            value = 0.0 if start_value is None else float(start_value)
+            bc = _with_placeholder(bvp.bc, model, lam_name, value, scale_values=(kind == "bc"))
+        else:
+            _param_index(model, param)
+            if param in bvp.unknowns:
+                raise InputError(f"{param!r} is an unknown of the BVP; continue in another parameter")
+            lam_name = param
+            value = float(params.pop(param)) if start_value is None else float(start_value)
+            params.pop(param, None)
+            bc = _with_placeholder(bvp.bc, model, lam_name, value)
+        self.lam_name = lam_name
+        self.start_value = value
+        unknowns = {**dict(bvp.unknowns), lam_name: value}
+        self.family_bvp = BVP(model, (bvp.a, bvp.b), bc, params=params, unknowns=unknowns, inputs=dict(bvp.inputs),
+                              title=f"{bvp.title} (continuation in {param})")
+        self._build(self.family_bvp)
+
+    def initial(self, guess):
+        return self.tr.initial(guess)
+
+    def describe(self, x):
+        Y, pu = self.tr.unpack(x)
+        row = {self.name: float(x[-1])}
+        states = self.bvp.model.states
+        row.update({f"{s}(a)": float(v) for s, v in zip(states, Y[:, 0])})
+        row.update({f"{s}(b)": float(v) for s, v in zip(states, Y[:, -1])})
+        row.update({name: float(v) for name, v in zip(self.bvp.unknowns, pu[:-1])})
+        row["max_abs_state"] = float(np.max(np.abs(Y)))
+        row["residual"] = float(np.max(np.abs(self.residual(x) * self.row_weights(x))))
+        return row
+
+    def accept(self, x):
+        return None
+
+
+class PeriodicFamily(_ShootingFamily):
+    """Periodic orbits as a model parameter changes: x = (nodes, T, λ); the Poincaré phase
+    condition is renewed at every accepted point (the plane through the last orbit's start,
+    orthogonal to the flow there), which keeps consecutive orbits in phase."""
+
+    kind = "periodic"
+
+    def __init__(self, model: Model, param: str, y_nodes, period, params, inputs=None, *, segments,
+                 integrator="rk4", step=None, rtol=None, atol=None, jit=False):
+        from .periodic import period_name, time_scaled
+
+        self.model, self.name = model, param
+        self.k = _param_index(model, param)
+        self.scaled = time_scaled(model)
+        self.T_name = period_name(model)
+        self.params = {k: v for k, v in dict(params).items() if k != param}
+        self.inputs = dict(inputs or {})
+        self.segments, self.integrator, self.step, self.rtol, self.atol, self.jit = \
+            segments, integrator, step, rtol, atol, jit
+        self.value0 = float(dict(params)[param])
+        self._set_plane(np.asarray(y_nodes)[:, 0], float(period), self.value0)
+
+    def _set_plane(self, y0, T, lam):
+        p = self.scaled.param_values({**self.params, self.name: lam, self.T_name: T})
+        u = np.array([self.inputs.get(name, 0.0) for name in self.model.inputs])
+        direction = np.array(self.scaled.rhs_function(0.0, y0, p, u)).reshape(-1)
+        direction /= max(float(np.linalg.norm(direction)), 1e-300)
+        self.plane = (direction, float(direction @ y0))
+        n = self.model.n_states
+        eye = np.eye(n)
+        states, names = self.scaled.states, self.scaled.param_names
+        row, value, lam_name = self.plane[0], self.plane[1], self.name
+
+        def g(ya, yb, p_):
+            return ca.vertcat(ya.vector - yb.vector, ca.dot(ca.DM(row), ya.vector) - value, p_[lam_name] - lam)
+
+        del eye, states, names
+        bvp = BVP(self.scaled, (0.0, 1.0), NonlinearBC(g), params=self.params,
+                  unknowns={self.T_name: T, self.name: lam}, inputs=self.inputs,
+                  title=f"{self.model.name}: periodic orbits in {self.name}")
+        self._build(bvp)
+
+    def _blocks(self, x, Y, q):
+        """The segments' sensitivity matrices at x: from the Jacobian the engine has just evaluated
+        there (for the tangent), else from a sweep of their own."""
+        n, M = self.tr.n, self.tr.M
+        last = getattr(self, "_last_jacobian", None)
+        if last is not None and last[0] == x.tobytes():
+            J = last[1].tocsr()
+            return np.stack([J[i * n:(i + 1) * n, i * n:(i + 1) * n].toarray() for i in range(M)], axis=2)
+        _, S = self.tr.flow.sensitivities(Y[:, :-1], q)
+        return S[:, :n, :]
+
+    def accept(self, x):
+        Y, pu = self.tr.unpack(x)
+        self._set_plane(Y[:, 0], float(pu[0]), float(pu[1]))
+
+    def describe(self, x):
+        from .stability import floquet_multipliers, orbit_verdict
+
+        Y, pu = self.tr.unpack(x)
+        q = self.tr.q_of(pu)
+        tau = np.linspace(0.0, 1.0, 20 * self.tr.M + 1)
+        samples = self.tr.flow.dense(Y, q, tau)
+        row = {self.name: float(x[-1]), "period": float(pu[0])}
+        row.update({f"amplitude_{s}": float(v) for s, v in zip(self.model.states, np.max(np.abs(samples), axis=1))})
+        multipliers = floquet_multipliers(self._blocks(x, Y, q))
+        trivial, verdict = orbit_verdict(multipliers)
+        others = np.delete(multipliers.values, trivial)
+        row.update(max_multiplier=float(np.max(np.abs(others))) if others.size else math.nan,
+                   trivial_multiplier=float(abs(multipliers.values[trivial])),
+                   multipliers=" ".join(f"{v.real:.6g}{v.imag:+.6g}j" for v in multipliers.values),
+                   stability=verdict.verdict,
+                   residual=float(np.max(np.abs(self.residual(x) * self.row_weights(x)))))
+        return row
+
+
+# -- the public entry point ---------------------------------------------------------------------------
+def continuation(problem, param: str, *, to: float, guess=None, arclength: bool = True, ds: float | None = None,
+                 ds_min: float | None = None, ds_max: float | None = None, max_steps: int = 200,
+                 segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
+                 params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
+                 resume: bool = False):
+    """Follow a branch of solutions in one parameter from its current value to ``to``.
+
+    Parameters
+    ----------
+    problem : Model, PeriodicSolution or BVP
+        A Model: its equilibria (from ``guess``, default the origin), with Hopf detection; a
+        PeriodicSolution: the orbit's family; a BVP: its solutions.
+    param : str
+        A model parameter (``"mu"``, ``"beta[1]"``); for a BVP also ``"homotopy:bc"`` (the
+        conditions' values C → s·C, s from 0, where y ≡ 0 solves the s = 0 problem) or
+        ``"homotopy:nonlinear"`` (nonlinear terms scaled by s from the linear problem, s = 0).
+    to : float
+        Target value of the parameter.
+    guess
+        Equilibria: a state vector; BVPs: anything :func:`casbvp.solve` takes as a guess for the
+        starting problem (default: solve it from zeros, or y ≡ 0 for a homotopy's s = 0).
+    arclength : bool
+        Pseudo-arclength (passes folds) or natural-parameter steps (stop at a fold).
+    ds, ds_min, ds_max : float
+        Step sizes: in λ for natural continuation, in the scaled arclength otherwise.
+    max_steps : int
+    out : path, optional
+        Directory: ``branch.csv`` and ``branch-state.npz`` (the last point, for ``resume``) are
+        rewritten atomically after every point.
+    resume : bool
+        Continue from ``out``'s last point instead of starting again.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per point (``attrs``: ``events``, ``stop``, ``kind``, ``param``).
+    """
+    import pandas as pd
+
+    from .periodic import PeriodicSolution
+
+    started = time.perf_counter()
+    if not isinstance(param, str):
+        raise InputError(f"`param` must be a parameter name, got {param!r}")
+    if isinstance(to, bool) or not isinstance(to, (int, float, np.floating)) or not math.isfinite(to):
+        raise InputError(f"`to` must be a finite number, got {to!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise InputError(f"`max_steps` must be a positive integer, got {max_steps!r}")
+    if resume and out is None:
+        raise InputError("`resume` needs `out`, the directory of the branch to resume")
+    family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step, rtol=rtol,
+                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit)
+    span = abs(float(to) - float(x0[-1]))
+    if ds is None:
+        ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
+    settings = Settings(to=float(to), ds=float(ds), ds_min=float(ds_min if ds_min is not None else ds * 1e-6),
+                        ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
+                        arclength=bool(arclength), tol=tol, progress=progress)
+    engine = Engine(family, settings)
+    rows = []
+    tangent0 = ds0 = None
+    start_index = 0
+    out_dir = Path(out) if out is not None else None
+    if resume:
+        rows, x0, tangent0, ds0, start_index = _load_state(out_dir, family, x0)
+        family.accept(x0)
+
+    def on_point(index, point, info):
+        if index == start_index and resume:
+            return
+        family.accept(point.x)
+        rows.append({"point": index, **info})
+        if out_dir is not None:
+            _save_state(out_dir, rows, point, index)
+
+    events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index)
+    frame = pd.DataFrame(rows)
+    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started)
+    if out_dir is not None:
+        _write_events(out_dir, frame)
+    return frame
+
+
+def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit):
+    from .periodic import PeriodicSolution
+    from .stability import equilibrium
+
+    if isinstance(problem, PeriodicSolution):
+        if param not in problem.params:
+            raise InputError(f"unknown parameter {param!r} to continue in; expected one of: {', '.join(problem.params)}")
+        flow = problem._flow
+        integ = integrator or flow.name
+        if integ == "rk4" and step is None and getattr(flow, "name", "") == "rk4":
+            step_tau = flow.h
+        else:
+            step_tau = None if step is None else float(step) / problem.period
+        family = PeriodicFamily(problem.model, param, problem.y_nodes, problem.period, problem.params,
+                                dict(problem.bvp.inputs) if problem.bvp is not None else None,
+                                segments=segments or len(problem.t_nodes) - 1, integrator=integ, step=step_tau,
+                                rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit)
+        x0 = family.tr.pack(problem.y_nodes, np.array([problem.period, problem.params[param]]))
+        return family, x0
+    if isinstance(problem, Model):
+        eq = equilibrium(problem, params=params, inputs=inputs, guess=guess)
+        family = EquilibriumFamily(problem, param, params=params, inputs=inputs)
+        return family, np.append(eq.y, family.p[family.k])
+    if isinstance(problem, BVP):
+        from .solvers import solve
+
+        options = dict(problem.solver_options)
+        family = BVPFamily(problem, param, segments=segments or options.get("segments"),
+                           integrator=integrator or options.get("integrator", "rk4"), step=step or options.get("step"),
+                           rtol=rtol or options.get("rtol"), atol=atol or options.get("atol"), jit=jit)
+        # The starting point, solved as a BVP of its own (λ fixed by the placeholder row).
+        start = family.family_bvp
+        first = solve(start, "newton", segments=family.tr.M, integrator=family.integrator, step=family.step,
+                      rtol=family.rtol, atol=family.atol, tol=tol, guess=guess, throw=False, estimate_error=False)
+        if not first.success:
+            raise InputError(f"the starting problem ({param} = {family.start_value:g}) was not solved: {first.message}")
+        x0 = family.tr.pack(first.y_nodes, np.array(list(first.unknowns.values())))
+        return family, x0
+    raise InputError(f"`problem` must be a Model, a PeriodicSolution or a BVP, got {type(problem).__name__}")
+
+
+def _save_state(directory: Path, rows, point: _Point, index: int) -> None:
+    import pandas as pd
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, write in (("branch.csv", lambda path: pd.DataFrame(rows).to_csv(path, index=False)),
+                        ("branch-state.npz", lambda path: np.savez(path, x=point.x, tangent=point.tangent,
+                                                                   ds=point.ds, index=index))):
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=Path(name).suffix)
+        os.close(fd)
+        try:
+            write(tmp)
+            os.replace(tmp, directory / name)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def _load_state(directory: Path, family, x0):
+    import pandas as pd
+
+    state_path, csv_path = directory / "branch-state.npz", directory / "branch.csv"
+    if not (state_path.exists() and csv_path.exists()):
+        raise InputError(f"nothing to resume in {directory}: expected branch.csv and branch-state.npz there")
+    data = np.load(state_path)
+    x = np.asarray(data["x"], dtype=float)
+    if x.shape != x0.shape:
+        raise InputError(f"the saved branch in {directory} has {x.size} unknowns; this problem has {x0.size} "
+                         "(other segments or another problem): start afresh without resume")
+    rows = pd.read_csv(csv_path).to_dict("records")
+    return rows, x, np.asarray(data["tangent"], dtype=float), float(data["ds"]), int(data["index"])
+
+
+def _write_events(directory: Path, frame) -> None:
+    import json
+
+    directory.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"events": frame.attrs["events"], "stop": frame.attrs["stop"], "param": frame.attrs["param"],
+                       "kind": frame.attrs["kind"]}, indent=2)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".events.", suffix=".json")
+    with os.fdopen(fd, "w") as handle:
+        handle.write(text + "\n")
+    os.replace(tmp, directory / "events.json")
