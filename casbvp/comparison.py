@@ -429,7 +429,7 @@ def run_solve(bvp, method, options, times) -> dict:
     from .solvers import solve
 
     try:
-        sol = solve(bvp, method, throw=False, **options)
+        sol = solve(bvp, method, throw=False, **{"fallback": None, **options})
     except InputError as err:
         result = _failed_result(method, "error", f"bad input: {err}", isolated=False)
         result["input_error"] = str(err)

@@ -99,6 +99,7 @@ class Settings:
     tol: float
     max_corrector: int = 8
     progress: bool = False
+    deadline: float | None = None
 
 
 def _det_sign(lu) -> float:
@@ -239,6 +240,10 @@ class Engine:
             on_point(index, current, {**info, "ds": current.ds, "corrector_iterations": 0})
         stop = f"{s.max_steps} steps made (max_steps)"
         for _ in range(s.max_steps):
+            if s.deadline is not None and time.perf_counter() > s.deadline:
+                stop = f"time budget used up at {self.family.name} = {current.x[-1]:.8g}"
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
+                break
             ds = current.ds
             if s.arclength:
                 x_pred = current.x + ds * current.tangent
@@ -542,7 +547,7 @@ class PeriodicFamily(_ShootingFamily):
                  integrator="rk4", step=None, rtol=None, atol=None, jit=False):
         from .periodic import period_name, time_scaled
 
-        self.model, self.name = model, param
+        self.model, self.name, self.lam_name = model, param, param
         self.k = _param_index(model, param)
         self.scaled = time_scaled(model)
         self.T_name = period_name(model)
@@ -576,13 +581,13 @@ class PeriodicFamily(_ShootingFamily):
     def _blocks(self, x, Y, q):
         """The segments' sensitivity matrices at x: from the Jacobian the engine has just evaluated
         there (for the tangent), else from a sweep of their own."""
-        n, M = self.tr.n, self.tr.M
+        from .solvers.shooting import segment_blocks
+
         last = getattr(self, "_last_jacobian", None)
         if last is not None and last[0] == x.tobytes():
-            J = last[1].tocsr()
-            return np.stack([J[i * n:(i + 1) * n, i * n:(i + 1) * n].toarray() for i in range(M)], axis=2)
+            return segment_blocks(self.tr, last[1])
         _, S = self.tr.flow.sensitivities(Y[:, :-1], q)
-        return S[:, :n, :]
+        return S[:, : self.tr.n, :]
 
     def accept(self, x):
         Y, pu = self.tr.unpack(x)
@@ -613,7 +618,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  ds_min: float | None = None, ds_max: float | None = None, max_steps: int = 200,
                  segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
-                 resume: bool = False):
+                 resume: bool = False, deadline: float | None = None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -640,6 +645,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         rewritten atomically after every point.
     resume : bool
         Continue from ``out``'s last point instead of starting again.
+    deadline : float, optional
+        ``time.perf_counter()`` value after which no new step is started.
 
     Returns
     -------
@@ -666,7 +673,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
     settings = Settings(to=float(to), ds=float(ds), ds_min=float(ds_min if ds_min is not None else ds * 1e-6),
                         ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
-                        arclength=bool(arclength), tol=tol, progress=progress)
+                        arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline)
     engine = Engine(family, settings)
     rows = []
     tangent0 = ds0 = None
@@ -687,6 +694,10 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index)
     frame = pd.DataFrame(rows)
     frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started)
+    if hasattr(family, "tr"):
+        Y, pu = family.tr.unpack(engine.last.x)
+        names = list(family.tr.bvp.unknowns)
+        frame.attrs.update(last_nodes=Y, last_unknowns={k: float(v) for k, v in zip(names, pu) if k != family.lam_name})
     if out_dir is not None:
         _write_events(out_dir, frame)
     return frame
@@ -725,7 +736,8 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
         # The starting point, solved as a BVP of its own (λ fixed by the placeholder row).
         start = family.family_bvp
         first = solve(start, "newton", segments=family.tr.M, integrator=family.integrator, step=family.step,
-                      rtol=family.rtol, atol=family.atol, tol=tol, guess=guess, throw=False, estimate_error=False)
+                      rtol=family.rtol, atol=family.atol, tol=tol, guess=guess, throw=False, estimate_error=False,
+                      fallback=None)
         if not first.success:
             raise InputError(f"the starting problem ({param} = {family.start_value:g}) was not solved: {first.message}")
         x0 = family.tr.pack(first.y_nodes, np.array(list(first.unknowns.values())))

@@ -176,7 +176,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     tau = np.linspace(0.0, 1.0, segments + 1)
     Y0 = shape(tau)
     inner = solve(bvp, method, segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
-                  max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose, estimate_error=estimate_error)
+                  max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose, estimate_error=estimate_error,
+                  fallback=None)
     solution = _finish(model, inner, name, autonomous, phase_note, started)
     if throw and not solution.success:
         raise SolveError(solution)
@@ -473,3 +474,80 @@ def _forced_guess(model, y0, p, u, T, transient):
     if not result.success or not np.all(np.isfinite(result.y)):
         raise InputError(f"the simulation for the orbit guess failed ({result.message}); give a guess")
     return (lambda tau: result.sol(settle + np.asarray(tau) * T)), T
+
+
+def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None, amplitude: float | None = None,
+               segments: int | None = None, integrator: str = "rk4", step: float | None = None, rtol=None, atol=None,
+               tol: float = 1e-9, max_iter: int = 50, jit: bool = False, throw: bool = True,
+               verbose: int = 0) -> PeriodicSolution:
+    """The small periodic orbit born at a Hopf point, to start its branch.
+
+    From the Hopf event of an equilibrium continuation (``y``, ``omega``, ``eigenvector`` and the
+    parameter value), the orbit ``y_H + ε·Re(v·e^{iωt})`` is the guess, and the parameter becomes
+    an unknown fixed by the amplitude condition ``⟨y(0) - y_H, Re v⟩ = ε·|Re v|²`` (with the phase
+    plane through y_H orthogonal to Im v): the solve finds on which side of the Hopf point, and
+    how far, the orbit of that amplitude exists -- sub- or supercritical alike.
+
+    Parameters
+    ----------
+    hopf : dict
+        An event of kind ``"hopf"`` from :func:`casbvp.continuation` on a Model.
+    param : str
+        The parameter that was continued.
+    amplitude : float, optional
+        ε, by default 1e-2·(1 + |y_H|).
+    """
+    from .solvers import solve
+
+    started = time.perf_counter()
+    if not (isinstance(hopf, dict) and hopf.get("kind") == "hopf"):
+        raise InputError("`hopf` must be a Hopf event (a dict with kind 'hopf') from casbvp.continuation")
+    if param not in model.param_names:
+        raise InputError(f"unknown parameter {param!r}; expected one of: {', '.join(model.param_names)}")
+    if param not in hopf:
+        raise InputError(f"the Hopf event is not one of parameter {param!r} (it has {[k for k in hopf if '[' in k or k not in ('kind', 'y', 'omega', 'period', 'eigenvector', 'detail', 'index', 'real_part')]})")
+    y_h = np.asarray(hopf["y"], dtype=float)
+    omega = float(hopf["omega"])
+    v = np.array([complex(re, im) for re, im in hopf["eigenvector"]])
+    # Rotate the eigenvector's phase so that Re v ⟂ Im v with |Re v| ≥ |Im v|.
+    a, b = v.real, v.imag
+    phi = 0.5 * math.atan2(-2.0 * float(a @ b), float(a @ a - b @ b))
+    v = v * np.exp(1j * phi)
+    if np.linalg.norm(v.imag) > np.linalg.norm(v.real):
+        v = v * 1j
+    v = v / np.linalg.norm(v.real)
+    eps = float(amplitude) if amplitude is not None else 1e-2 * (1.0 + float(np.linalg.norm(y_h)))
+    if not (math.isfinite(eps) and eps > 0):
+        raise InputError(f"`amplitude` must be a positive number, got {amplitude!r}")
+    T0 = 2 * math.pi / omega
+    base = dict(zip(model.param_names, model.param_values(params).tolist()))
+    base.pop(param)
+    scaled = time_scaled(model)
+    name = period_name(model)
+    states, names = scaled.states, scaled.param_names
+    re_v, im_v = v.real, v.imag / max(float(np.linalg.norm(v.imag)), 1e-300)
+
+    def g(ya, yb, p):
+        offset = ya.vector - ca.DM(y_h)
+        return ca.vertcat(ya.vector - yb.vector, ca.dot(ca.DM(im_v), offset), ca.dot(ca.DM(re_v), offset) - eps)
+
+    del states, names
+    from .bc import NonlinearBC
+
+    bvp = BVP(scaled, (0.0, 1.0), NonlinearBC(g), params=base, unknowns={name: T0, param: float(hopf[param])},
+              inputs=inputs, title=f"{model.name}: periodic orbit from the Hopf point at {param} = {hopf[param]:.6g}")
+    if segments is None:
+        segments = MIN_ORBIT_SEGMENTS
+    step_tau = None
+    if step is not None:
+        per_segment = max(1, round(1.0 / (segments * float(step) / T0)))
+        step_tau = 1.0 / (segments * per_segment)
+    tau = np.linspace(0.0, 1.0, segments + 1)
+    guess = y_h[:, None] + eps * (np.outer(v.real, np.cos(2 * math.pi * tau)) - np.outer(v.imag, np.sin(2 * math.pi * tau)))
+    inner = solve(bvp, "newton", segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
+                  max_iter=max_iter, guess=guess, jit=jit, throw=False, verbose=verbose, fallback=None)
+    solution = _finish(model, inner, name, True, f"phase: plane through the Hopf equilibrium orthogonal to Im v; "
+                       f"amplitude ⟨y(0) - y_H, Re v⟩ = {eps:g}", started)
+    if throw and not solution.success:
+        raise SolveError(solution)
+    return solution

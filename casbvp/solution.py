@@ -63,6 +63,10 @@ class Solution:
         All parameter values, unknowns at their solved values.
     residuals : dict
         ``continuity`` (max scaled defect per segment), ``conditions`` (scaled, per row), ``max``.
+    stats["log10_growth"] : float
+        log10 of the largest singular value of the product of the segments' sensitivity matrices:
+        how much the most amplified perturbation of y(a) grows over [a, b] (an instability and
+        conditioning indicator; also in the JSON summary).
     conditioning : float
         Estimate of ||(W J D)^-1||_inf at the returned point: how much the largest scaled residual
         is amplified into the largest relative error of the node states.
@@ -171,6 +175,7 @@ class Solution:
             "tol": self.tol,
             "conditioning": _json_float(self.conditioning),
             "error_estimate": None if self.error_estimate is None else _json_float(self.error_estimate),
+            "log10_growth": None if self.stats.get("log10_growth") is None else _json_float(self.stats["log10_growth"]),
             "iterations": int(self.stats.get("iterations", 0)),
             "wall_time": float(self.stats.get("wall_time", 0.0)),
             "segments": len(self.t_nodes) - 1,

@@ -37,7 +37,7 @@ def test_throw_raises_solve_error_that_carries_the_last_iterate():
 
 def test_iteration_limit():
     bvp = casbvp.load("table10-set1-comb4-d")
-    sol = casbvp.solve(bvp, segments=1, max_iter=2, throw=False)
+    sol = casbvp.solve(bvp, segments=1, max_iter=2, throw=False, fallback=None)
     assert sol.status is Status.MAX_ITERATIONS and "max_iter" in sol.message
     assert sol.stats["iterations"] == 2
 
@@ -46,7 +46,7 @@ def test_newton_that_cannot_reduce_the_residual():
     # The thesis's damped case with cubic springs over 100 s: from a zero guess on 26 segments,
     # Newton stalls (its solutions have amplitudes of hundreds of m/s; continuation is the remedy).
     bvp = casbvp.load("table10-set1-comb4-d")
-    sol = casbvp.solve(bvp, segments=26, throw=False)
+    sol = casbvp.solve(bvp, segments=26, throw=False, fallback=None)
     assert sol.status is Status.NOT_CONVERGED
     assert "continuation" in sol.message and sol.max_residual > 1e-3
 

@@ -16,7 +16,9 @@ from .ipopt import ipopt
 from .kalnins import kalnins_lestingi
 from .newton import newton
 from .scipy_bvp import scipy_bvp
-from .shooting import Transcription, conditioning, default_segments, discretization_error, factorize, simulate_nodes, verify
+from ..stability import finite_time_growth
+from .shooting import (Transcription, conditioning, default_segments, discretization_error, factorize, segment_blocks,
+                       simulate_nodes, verify)
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
 MIN_TOL = 1e-15
@@ -31,7 +33,8 @@ _SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "s
 def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, integrator: str | None = None,
           step: float | None = None, rtol: float | None = None, atol: float | None = None, tol: float | None = None,
           max_iter: int | None = None, guess=None, jit: bool | None = None, throw: bool = True, verbose: int = 0,
-          estimate_error: bool = True, **method_options) -> Solution:
+          estimate_error: bool = True, fallback: str | None = "auto", fallback_budget: float = 300.0,
+          **method_options) -> Solution:
     """Solve a BVP by multiple shooting.
 
     Keywords left at ``None`` take the BVP's ``solver_options`` (a problem file's ``[solver]``
@@ -66,6 +69,14 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         hold; this says how close their solution is to the ODE's.
     verbose : int
         > 0 prints the iteration log on stderr.
+    fallback : "auto" or None
+        With ``"auto"`` (newton only), when the direct solve fails, try in turn: four times the
+        segments, a simulated guess, pseudo-arclength continuation in the conditions' values from
+        C = 0 (where y ≡ 0 solves that problem), and continuation in the nonlinear terms from the
+        linear problem; each step is recorded in ``stats["fallback"]``, and the result is verified
+        like any other.  ``None``: the direct solve only.
+    fallback_budget : float
+        Seconds the fallback steps may take together.
     **method_options
         Method-specific options, e.g. ``objective``, ``bounds``, ``ipopt_options`` for IPOPT.
 
@@ -107,9 +118,38 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if not isinstance(settings["jit"], (bool, np.bool_)):
         raise InputError(f"`jit` must be True or False, got {settings['jit']!r}")
 
-    tr = Transcription(bvp, segments=settings["segments"], integrator=settings["integrator"], step=settings["step"],
-                       rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]))
-    z0 = tr.initial(settings["guess"])
+    if fallback not in ("auto", None):
+        raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
+    if not (_is_number(fallback_budget) and fallback_budget >= 0 and math.isfinite(fallback_budget)):
+        raise InputError(f"`fallback_budget` must be a non-negative number of seconds, got {fallback_budget!r}")
+    attempt = dict(segments=settings["segments"], integrator=settings["integrator"], step=settings["step"],
+                   rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, max_iter=max_iter,
+                   verbose=verbose, estimate_error=estimate_error, method_options=method_options)
+    solution = _solve_once(bvp, name, settings["guess"], started=started, **attempt)
+    if not solution.success and fallback == "auto" and name == "newton":
+        from ..fallback import run_fallback
+
+        solution = run_fallback(bvp, solution, attempt, settings["guess"], budget=float(fallback_budget),
+                                started=started, solve_once=_solve_once)
+    if verbose:
+        import sys
+
+        print(f"{name}: {solution.status.value}: {solution.message}", file=sys.stderr)
+        growth = solution.stats.get("log10_growth")
+        if growth is not None:
+            print(f"{name}: finite-time growth over [{bvp.a:g}, {bvp.b:g}] s: 1e{growth:.1f} (largest singular value "
+                  "of the segments' sensitivity product)", file=sys.stderr)
+    if throw and not solution.success:
+        raise SolveError(solution)
+    return solution
+
+
+def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, max_iter, verbose,
+                estimate_error, method_options, started=None) -> Solution:
+    """One solve with fixed settings (no fallback)."""
+    started = time.perf_counter() if started is None else started
+    tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
+    z0 = tr.initial(guess)
     build_done = time.perf_counter()
     lazy_before = tr.flow.build_seconds
     result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, **method_options)
@@ -117,14 +157,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     # The flow's CasADi graphs are built on first use, inside the method: count that as building.
     lazy = tr.flow.build_seconds - lazy_before
     build_done += lazy
-    solution = _make_solution(tr, result, name, tol, started, build_done, solve_done, estimate_error)
-    if verbose:
-        import sys
-
-        print(f"{name}: {solution.status.value}: {solution.message}", file=sys.stderr)
-    if throw and not solution.success:
-        raise SolveError(solution)
-    return solution
+    return _make_solution(tr, result, name, tol, started, build_done, solve_done, estimate_error)
 
 
 def _is_number(value) -> bool:
@@ -159,10 +192,13 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
         status = Status.NON_FINITE
     elif status is Status.SOLVED and check["max"] > tol:
         status = Status.RESIDUAL_ABOVE_TOL
-    cond, error = math.inf, None
+    cond, error, growth = math.inf, None, None
     if check["finite"] and np.all(np.isfinite(result.z)):
         # Newton's factors are from its last iterate, which a converged solve barely moved from.
-        lu = result.lu if status is Status.SOLVED and result.lu is not None else factorize(tr, result.z)
+        reuse = status is Status.SOLVED and result.lu is not None and getattr(result, "J", None) is not None
+        lu, J = (result.lu, result.J) if reuse else factorize(tr, result.z, with_jacobian=True)
+        if J is not None:
+            growth = finite_time_growth(segment_blocks(tr, J))
         if lu is not None:
             cond = conditioning(tr, result.z, lu=lu)
             if estimate_error and status is Status.SOLVED:
@@ -195,6 +231,7 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
         **flow.describe(),
         "notes": notes,
         "error_estimate": error["max"] if error else None,
+        "log10_growth": growth,
         "log": result.log,
     }
     if hasattr(result, "backend"):

@@ -282,17 +282,26 @@ def verify(tr: Transcription, z: np.ndarray) -> dict:
     return {"continuity": continuity, "conditions": conditions, "max": maximum, "finite": finite}
 
 
-def factorize(tr: Transcription, z: np.ndarray):
-    """Sparse LU factors of the shooting Jacobian at z, or None when it is singular."""
+def factorize(tr: Transcription, z: np.ndarray, with_jacobian: bool = False):
+    """Sparse LU factors of the shooting Jacobian at z, or None when it is singular (with the
+    Jacobian itself, or None when not finite, if asked)."""
     from scipy.sparse.linalg import splu
 
     _, J = tr.residual_and_jacobian(z)
     if not np.all(np.isfinite(J.data)):
-        return None
+        return (None, None) if with_jacobian else None
     try:
-        return splu(J.tocsc())
+        lu = splu(J.tocsc())
     except RuntimeError:
-        return None
+        lu = None
+    return (lu, J) if with_jacobian else lu
+
+
+def segment_blocks(tr: Transcription, J) -> np.ndarray:
+    """The segments' state sensitivity matrices S_i, shape (n, n, M), read off the shooting Jacobian."""
+    n, M = tr.n, tr.M
+    J = J.tocsr()
+    return np.stack([J[i * n:(i + 1) * n, i * n:(i + 1) * n].toarray() for i in range(M)], axis=2)
 
 
 def discretization_error(tr: Transcription, z: np.ndarray, lu) -> dict:

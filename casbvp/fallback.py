@@ -1,0 +1,137 @@
+"""What :func:`casbvp.solve` tries when the direct Newton solve fails (``fallback="auto"``).
+
+In order, each within what is left of the time budget:
+
+1. four times the segments (shorter segments keep the sensitivities moderate);
+2. a simulated guess (the IVP from y(a) completed by zeros in the free states);
+3. pseudo-arclength continuation in the conditions' values, C → s·C from s = 0 -- valid where
+   y ≡ 0 solves the s = 0 problem: an autonomous model with f(0) = 0 (an equilibrium at the
+   origin, zero inputs);
+4. pseudo-arclength continuation in the nonlinear terms, from the linear problem at s = 0.
+
+A continuation that reaches s = 1 hands its last point to a final direct solve of the original
+BVP, so the result is verified exactly like any other solve.  Every step is recorded.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import casadi as ca
+import numpy as np
+
+from .errors import InputError
+from .solvers.shooting import MAX_SEGMENTS
+
+
+def _applicable_bc_homotopy(bvp) -> str | None:
+    """None when continuation from C = 0 applies, else why not."""
+    model = bvp.model
+    if ca.depends_on(model.f, model.t):
+        return "the model depends on t"
+    f0 = np.array(model.rhs_function(bvp.a, np.zeros(model.n_states), bvp.param_vector, bvp.input_vector)).reshape(-1)
+    if not np.all(np.abs(f0) <= 1e-14):
+        return "y ≡ 0 is not an equilibrium (f(0) ≠ 0): it does not solve the problem with C = 0"
+    return None
+
+
+def _applicable_nonlinear_homotopy(bvp) -> str | None:
+    model = bvp.model
+    if not ca.depends_on(ca.jacobian(model.f, model.y), model.y):
+        return "the model is linear"
+    return None
+
+
+def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: float, solve_once):
+    deadline = time.perf_counter() + budget
+    M = len(first.t_nodes) - 1
+    log = [{"step": "direct", "segments": M, "status": first.status.value,
+            "seconds": round(time.perf_counter() - started, 3)}]
+    verbose = attempt["verbose"]
+
+    def record(step, outcome, t0, **extra):
+        entry = {"step": step, "status": outcome, "seconds": round(time.perf_counter() - t0, 3), **extra}
+        log.append(entry)
+        if verbose:
+            print(f"fallback: {step}: {outcome}" + (f" ({extra['detail']})" if extra.get("detail") else ""),
+                  file=sys.stderr)
+
+    def finish(solution, step):
+        solution.stats["fallback"] = log
+        solution.stats["wall_time"] = time.perf_counter() - started
+        solution.message += f" (direct newton failed: {first.status.value}; solved by the fallback step '{step}')"
+        return solution
+
+    def run(step, segments, guess_):
+        t0 = time.perf_counter()
+        options = {**attempt, "segments": segments}
+        try:
+            solution = solve_once(bvp, "newton", guess_, **options)
+        except InputError as err:
+            record(step, "not applicable", t0, detail=str(err))
+            return None
+        record(step, solution.status.value, t0, segments=segments)
+        return solution if solution.success else None
+
+    steps = []
+    if 4 * M <= MAX_SEGMENTS:
+        steps.append(("more segments", lambda: run("more segments", 4 * M, guess)))
+    if not (isinstance(guess, str) and guess == "simulate"):
+        steps.append(("simulated guess", lambda: run("simulated guess", M, "simulate")))
+    steps.append(("continuation in the conditions' values",
+                  lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, M, deadline,
+                                    record, run, "continuation in the conditions' values")))
+    steps.append(("continuation in the nonlinear terms",
+                  lambda: _continue(bvp, "homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), attempt, M,
+                                    deadline, record, run, "continuation in the nonlinear terms")))
+    for step, action in steps:
+        if time.perf_counter() > deadline:
+            log.append({"step": step, "status": "skipped", "detail": f"time budget of {budget:g} s used up"})
+            continue
+        solution = action()
+        if solution is not None:
+            return finish(solution, step)
+    first.stats["fallback"] = log
+    first.stats["wall_time"] = time.perf_counter() - started
+    tried = "; ".join(f"{e['step']}: {e['status']}" + (f" ({e['detail']})" if e.get("detail") else "") for e in log[1:])
+    first.message += f" [fallback tried -- {tried}; the last iterate of the direct solve is kept]"
+    return first
+
+
+def _continue(bvp, param, not_applicable, attempt, M, deadline, record, run, step):
+    from .continuation import continuation
+
+    t0 = time.perf_counter()
+    if not_applicable:
+        record(step, "not applicable", t0, detail=not_applicable)
+        return None
+    left = deadline - time.perf_counter()
+    try:
+        branch = continuation(bvp, param, to=1.0, segments=M, integrator=attempt["integrator"], step=attempt["step"],
+                              rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
+                              max_steps=2000, ds=0.01, deadline=time.perf_counter() + left)
+    except InputError as err:
+        record(step, "failed", t0, detail=str(err))
+        return None
+    folds = sum(1 for e in branch.attrs["events"] if e["kind"] == "fold")
+    if branch.attrs["stop"] != "target reached":
+        record(step, "failed", t0, detail=f"{branch.attrs['stop']} after {len(branch)} points, {folds} fold(s)",
+               points=len(branch))
+        return None
+    record(step, "branch reached s = 1", t0, points=len(branch), folds=folds)
+    nodes = branch.attrs["last_nodes"]
+    unknowns = branch.attrs["last_unknowns"]
+    guess = _NodeGuess(nodes, unknowns)
+    return run(f"{step}: final solve", M, guess)
+
+
+class _NodeGuess:
+    """A guess that carries node states and unknown parameters (what a Solution gives a solve)."""
+
+    def __init__(self, nodes, unknowns):
+        self.y_nodes = np.asarray(nodes, dtype=float)
+        self.params = dict(unknowns)
+
+    def __call__(self, t):
+        return self.y_nodes
