@@ -6,10 +6,11 @@ globalized Newton method or IPOPT, and solutions checked by casbvp's own recompu
 
 from .bc import LinearBC, NonlinearBC
 from .comparison import compare
-from .errors import CasbvpError, ExpressionError, InputError, ProblemFileError, SolveError
-from .io import bundled_problems, load
+from .errors import CasbvpError, ExpressionError, InputError, NotFoundError, ProblemFileError, SolveError
+from .io import bundled_problems, load, load_system
 from .models import Model, chain, duffing, rayleigh, van_der_pol
-from .periodic import PeriodicSolution, periodic
+from .continuation import continuation
+from .periodic import PeriodicSolution, hopf_orbit, periodic
 from .problem import BVP
 from .solution import Solution, Status
 from .solvers import METHODS, simulate, solve
@@ -27,6 +28,7 @@ __all__ = [
     "METHODS",
     "Model",
     "NonlinearBC",
+    "NotFoundError",
     "PeriodicSolution",
     "ProblemFileError",
     "Solution",
@@ -35,10 +37,13 @@ __all__ = [
     "bundled_problems",
     "chain",
     "compare",
+    "continuation",
     "duffing",
     "equilibrium",
     "floquet_multipliers",
+    "hopf_orbit",
     "load",
+    "load_system",
     "periodic",
     "rayleigh",
     "simulate",

@@ -24,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
                      epilog="Exit codes: 0 solved, 1 not solved, 2 bad input. `casbvp COMMAND --help` for details.")
     parser.add_argument("--version", action="version", version=f"casbvp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
-                                metavar="{solve,simulate,compare,list}")
+                                metavar="{solve,simulate,compare,periodic,stability,continue,list}")
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
@@ -40,6 +40,11 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--max-iter", type=int, dest="max_iter", help="iteration limit (default 50)")
     solve.add_argument("--guess", help="zeros | simulate | a number")
     solve.add_argument("--jit", action="store_true", default=None, help="compile the flow map to C (cached)")
+    solve.add_argument("--no-fallback", action="store_true", dest="no_fallback",
+                       help="direct solve only (by default a failed newton solve tries more segments, a simulated "
+                            "guess and continuation)")
+    solve.add_argument("--fallback-budget", type=float, default=300.0, dest="fallback_budget", metavar="SECONDS",
+                       help="time the fallback steps may take together (default 300 s)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     solve.add_argument("-v", "--verbose", action="count", default=0)
@@ -69,13 +74,59 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
     compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
+    periodic = sub.add_parser("periodic", help="find a periodic orbit (limit cycle), its period and Floquet multipliers")
+    periodic.add_argument("file", help="problem file (its model and parameters; [periodic] options), or a bundled name")
+    periodic.add_argument("--guess", help="comma-separated start state of the simulated guess (default: the file's, "
+                                          "else 0.1 in every state)")
+    periodic.add_argument("--period", type=float, help="first guess of the period (s); for a forced model the forcing period")
+    periodic.add_argument("--phase", help="poincare (default) or STATE=VALUE, e.g. v1=0")
+    periodic.add_argument("--segments", type=int, help="shooting segments around the orbit (default ≥ 20)")
+    periodic.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"], help="default rk4")
+    periodic.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    periodic.add_argument("--rtol", type=float, help="CVODES relative tolerance")
+    periodic.add_argument("--atol", type=float, help="CVODES absolute tolerance")
+    periodic.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                          help="override a parameter, e.g. --param mu=3 (repeatable)")
+    periodic.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png, multipliers.png")
+    periodic.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    periodic.add_argument("-v", "--verbose", action="count", default=0)
+
+    stability = sub.add_parser("stability", help="equilibrium, eigenvalues and the linearized stability verdict")
+    stability.add_argument("file", help="problem file (its model and parameters), or a bundled name")
+    stability.add_argument("--guess", help="comma-separated start of the search for the equilibrium (default: the origin)")
+    stability.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                           help="override a parameter (repeatable)")
+    stability.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+
+    cont = sub.add_parser("continue", help="follow equilibria, periodic orbits or BVP solutions in a parameter",
+                          epilog="Exit codes: 0 the target was reached, 1 the branch stopped before it, 2 bad input.")
+    cont.add_argument("file", help="problem file, or a bundled problem name")
+    cont.add_argument("--param", required=True, help="a model parameter (mu, beta[1]); for BVPs also homotopy:bc or "
+                                                      "homotopy:nonlinear (from 0 to 1)")
+    cont.add_argument("--to", required=True, type=float, help="target value of the parameter")
+    cont.add_argument("--of", choices=["bvp", "equilibrium", "periodic"],
+                      help="what to follow (default: the BVP when the file has [bc], else equilibria)")
+    cont.add_argument("--arclength", action="store_true", default=True,
+                      help="pseudo-arclength steps, which pass folds (the default)")
+    cont.add_argument("--natural", action="store_true", help="natural-parameter steps instead (stop at a fold)")
+    cont.add_argument("--follow-hopf", action="store_true", dest="follow_hopf",
+                      help="with --of equilibrium: start the periodic branch at the first Hopf point and follow it to --to")
+    cont.add_argument("--ds", type=float, help="first step (default: 1/50 of the way)")
+    cont.add_argument("--max-steps", type=int, default=200, dest="max_steps", help="default 200")
+    cont.add_argument("--segments", type=int, help="shooting segments (BVPs, orbits)")
+    cont.add_argument("--step", type=float, help="fixed RK4 step in s (BVPs, orbits)")
+    cont.add_argument("--out", help="directory for branch.csv, events.json, bifurcation.png (and the resume state)")
+    cont.add_argument("--resume", action="store_true", help="continue the branch saved in --out from its last point")
+    cont.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    cont.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
+
     sub.add_parser("list", help="list the bundled problems with their titles")
     return parser
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from .errors import InputError
+    from .errors import InputError, NotFoundError
 
     try:
         if args.command == "list":
@@ -84,10 +135,19 @@ def main(argv=None) -> int:
             return _solve(args)
         if args.command == "compare":
             return _compare(args)
+        if args.command == "periodic":
+            return _periodic(args)
+        if args.command == "stability":
+            return _stability(args)
+        if args.command == "continue":
+            return _continue(args)
         return _simulate(args)
     except InputError as err:
         print(f"casbvp: error: {err}", file=sys.stderr)
         return 2
+    except NotFoundError as err:
+        print(f"casbvp: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("casbvp: interrupted", file=sys.stderr)
         return 130
@@ -100,11 +160,11 @@ def main(argv=None) -> int:
 
 def _list() -> int:
     from .errors import CasbvpError
-    from .io import bundled_problems, load
+    from .io import bundled_problems, load_system
 
     for name, path in bundled_problems().items():
         try:
-            title = load(path).title
+            title = load_system(path).title
         except CasbvpError as err:  # a broken bundled file is listed, not fatal for the listing
             title = f"(cannot load: {err})"
         print(f"{name:40s} {title}")
@@ -154,7 +214,8 @@ def _solve(args) -> int:
     bvp = load(args.file)
     solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
                      rtol=args.rtol, atol=args.atol, tol=args.tol, max_iter=args.max_iter, guess=_guess(args.guess),
-                     jit=args.jit, throw=False, verbose=args.verbose)
+                     jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
+                     fallback_budget=args.fallback_budget)
     return _report(solution, args, started)
 
 
@@ -213,6 +274,168 @@ def _compare(args) -> int:
         if files:
             print(f"wrote {', '.join(files.values())}")
     return 0 if bool(frame["success"].all()) else 1
+
+
+def _vector(text, n, flag):
+    import numpy as np
+
+    from .errors import InputError
+
+    try:
+        values = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise InputError(f"{flag} must be {n} comma-separated numbers, got {text!r}") from None
+    if values.size != n:
+        raise InputError(f"{flag} must have {n} entries (one per state), got {values.size}")
+    return values
+
+
+def _overrides(items, system):
+    from .errors import InputError
+
+    out = dict(system.params)
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise InputError(f"--param must be NAME=VALUE, got {item!r}")
+        name = name.strip()
+        if name not in system.model.param_names:
+            raise InputError(f"unknown parameter {name!r}; expected one of: {', '.join(system.model.param_names)}")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise InputError(f"--param {name} must be a number, got {value!r}") from None
+    return out
+
+
+def _phase(text):
+    from .errors import InputError
+
+    if text is None or text == "poincare":
+        return text
+    name, sep, value = text.partition("=")
+    try:
+        return {name.strip(): float(value)} if sep else None
+    except ValueError:
+        pass
+    raise InputError(f"--phase must be 'poincare' or STATE=VALUE (e.g. v1=0), got {text!r}")
+
+
+def _periodic(args) -> int:
+    from .io import load_system
+    from .periodic import periodic
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    system = load_system(args.file)
+    options = dict(system.periodic)
+    guess = options.pop("guess", None)
+    if args.guess is not None:
+        guess = _vector(args.guess, system.model.n_states, "--guess")
+    for key in ("period", "segments", "integrator", "step", "rtol", "atol"):
+        if getattr(args, key) is not None:
+            options[key] = getattr(args, key)
+    phase = _phase(args.phase)
+    if phase is not None:
+        options["phase"] = phase
+    solution = periodic(system.model, guess=guess, params=_overrides(args.param, system), inputs=system.inputs,
+                        throw=False, verbose=args.verbose, **options)
+    code = _report(solution, args, started)
+    if not args.json and solution.success:
+        print(f"  period {solution.period:.12g} s; {solution.stability}: {solution.stability_reason}")
+        print("  amplitude " + ", ".join(f"{k} {v:.10g}" for k, v in solution.amplitude.items()))
+        print("  multipliers " + ", ".join(_complex(v) for v in solution.multipliers)
+              + f"; trivial one {abs(solution.trivial_multiplier - 1):.1e} from 1")
+        lv = solution.liouville
+        print(f"  Liouville: Σ log|λ| = {lv['sum_log']:.10g}, ∫ tr J dt = {lv['trace_integral']:.10g}")
+    return code
+
+
+def _complex(value) -> str:
+    return f"{value.real:.6g}" if value.imag == 0 else f"{value.real:.6g}{value.imag:+.6g}i"
+
+
+def _stability(args) -> int:
+    from .io import load_system
+    from .stability import equilibrium
+
+    system = load_system(args.file)
+    guess = None if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
+    eq = equilibrium(system.model, params=_overrides(args.param, system), inputs=system.inputs, guess=guess)
+    if args.json:
+        print(json.dumps({"title": system.title, **eq.summary()}))
+    else:
+        print(system.title)
+        print("  equilibrium " + ", ".join(f"{k} = {v:.6g}" for k, v in zip(system.model.states, eq.y))
+              + f" (|f| = {eq.residual:.1e})")
+        print("  eigenvalues " + ", ".join(_complex(v) for v in eq.eigenvalues))
+        print(f"  {eq.verdict}: {eq.reason}")
+    return 0
+
+
+def _continue(args) -> int:
+    from . import continuation
+    from .errors import InputError
+    from .io import load_system
+    from .periodic import hopf_orbit, periodic
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    system = load_system(args.file)
+    what = args.of or ("bvp" if system.bvp is not None else "equilibrium")
+    if what == "bvp" and system.bvp is None:
+        raise InputError(f"{args.file}: --of bvp needs [interval] and [bc] in the file")
+    if args.follow_hopf and what != "equilibrium":
+        raise InputError("--follow-hopf goes with --of equilibrium")
+    options = dict(to=args.to, arclength=not args.natural, ds=args.ds, max_steps=args.max_steps,
+                   progress=not args.quiet, out=args.out, resume=args.resume)
+    branches = []
+    if what == "bvp":
+        branch = continuation(system.bvp, args.param, segments=args.segments, step=args.step, **options)
+    elif what == "equilibrium":
+        branch = continuation(system.model, args.param, params=system.params, inputs=system.inputs, **options)
+    else:
+        settings = {k: v for k, v in system.periodic.items() if k != "guess"}
+        orbit = periodic(system.model, guess=system.periodic.get("guess"), params=system.params, inputs=system.inputs,
+                         **settings)
+        branch = continuation(orbit, args.param, segments=args.segments, **options)
+    branches.append(branch)
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    if args.follow_hopf and not hopf and not args.json:
+        print(f"no Hopf point on the equilibrium branch between {args.param} = {branch[args.param].iloc[0]:g} and "
+              f"{branch[args.param].iloc[-1]:g}: no periodic branch to follow", file=sys.stderr)
+    if args.follow_hopf and hopf:
+        orbit = hopf_orbit(system.model, hopf[0], args.param, params=system.params, inputs=system.inputs)
+        sub = None if args.out is None else f"{args.out}/periodic"
+        start = float(branch[args.param].iloc[0])
+        margin = 0.1 * abs(args.to - start)
+        window = (min(start, args.to) - margin, max(start, args.to) + margin)
+        branches.append(continuation(orbit, args.param, grow=True, window=window,
+                                     **{**options, "out": sub, "resume": False}))
+    files = {}
+    if args.out:
+        from pathlib import Path
+
+        from .plotting import plot_bifurcation
+
+        path = Path(args.out) / "bifurcation.png"
+        plot_bifurcation(branches, path, title=f"{system.title}: {args.param}")
+        files = {"branch": str(Path(args.out) / "branch.csv"), "events": str(Path(args.out) / "events.json"),
+                 "bifurcation": str(path)}
+    reached = branches[0].attrs["stop"] == "target reached"
+    if args.json:
+        print(json.dumps({"title": system.title, "param": args.param, "kind": [b.attrs["kind"] for b in branches],
+                          "points": [len(b) for b in branches], "stop": [b.attrs["stop"] for b in branches],
+                          "events": [b.attrs["events"] for b in branches], "files": files,
+                          "wall_time": time.perf_counter() - started}, default=float))
+    else:
+        for b in branches:
+            print(f"{system.title}: {b.attrs['kind']} branch in {args.param}, {len(b)} points: {b.attrs['stop']}")
+            for event in b.attrs["events"]:
+                print(f"  {event['kind']}: {event['detail']}")
+        if files:
+            print(f"  wrote {', '.join(files.values())}")
+    return 0 if reached else 1
 
 
 def _report(solution, args, started) -> int:

@@ -100,6 +100,7 @@ class Settings:
     max_corrector: int = 8
     progress: bool = False
     deadline: float | None = None
+    window: tuple | None = None
 
 
 def _det_sign(lu) -> float:
@@ -216,7 +217,7 @@ class Engine:
         size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
         return (x, self.s.max_corrector) if np.isfinite(size) and size <= self.s.tol else (None, self.s.max_corrector)
 
-    def run(self, x0, tangent0=None, ds0=None, on_point=None, start_index: int = 0):
+    def run(self, x0, tangent0=None, ds0=None, on_point=None, start_index: int = 0, grow: bool = False):
         """Follow the branch from the solved point x0; calls ``on_point(index, x, info)``.
 
         Returns the list of events (dicts) and the reason the run stopped.
@@ -229,8 +230,14 @@ class Engine:
             _, sign0 = self.tangent(x0, previous=tangent0)
         if tangent0 is None:
             return [], "the Jacobian at the starting point is singular: no tangent"
-        if tangent0[-1] * direction < 0 and start_index == 0:
-            tangent0 = -tangent0
+        if start_index == 0:
+            if grow:
+                # Away from the small orbit (a Hopf start): the direction in which the states spread.
+                flip = float(np.dot(tangent0[:-1], self.family.spread_direction(x0))) < 0
+            else:
+                flip = tangent0[-1] * direction < 0
+            if flip:  # the determinant of [J; τᵀ] changes sign with τ
+                tangent0, sign0 = -tangent0, -sign0
         current = _Point(x0, tangent0, ds0 or s.ds, sign0)
         events = []
         index = start_index
@@ -273,6 +280,11 @@ class Engine:
             if t_new is None:
                 stop = f"singular Jacobian at {self.family.name} = {x_new[-1]:.8g}"
                 events.append({"kind": "stopped", "index": index + 1, self.family.name: float(x_new[-1]), "detail": stop})
+                break
+            if s.window is not None and not (s.window[0] <= x_new[-1] <= s.window[1]):
+                stop = (f"{self.family.name} = {x_new[-1]:.8g} left the window [{s.window[0]:g}, {s.window[1]:g}]: "
+                        "the branch does not reach the target there")
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
                 break
             tests_new = self.family.tests(x_new)
             index += 1
@@ -464,6 +476,12 @@ class _ShootingFamily:
     def tests(self, x):
         return {}
 
+    def spread_direction(self, x):
+        """Direction in which the node states move apart from their mean (an orbit grows)."""
+        Y, pu = self.tr.unpack(x)
+        spread = Y - Y.mean(axis=1, keepdims=True)
+        return np.concatenate([spread.T.reshape(-1), np.zeros(pu.size - 1)])
+
 
 def _with_placeholder(bc, model: Model, param: str, value: float, scale_values: bool = False) -> NonlinearBC:
     """The conditions of ``bc`` (values scaled by the homotopy parameter if asked) plus ``param - value``."""
@@ -618,7 +636,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  ds_min: float | None = None, ds_max: float | None = None, max_steps: int = 200,
                  segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
-                 resume: bool = False, deadline: float | None = None):
+                 resume: bool = False, deadline: float | None = None, grow: bool = False, window=None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -647,6 +665,11 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         Continue from ``out``'s last point instead of starting again.
     deadline : float, optional
         ``time.perf_counter()`` value after which no new step is started.
+    grow : bool
+        Start in the direction in which the solution grows rather than towards ``to`` (for the
+        small orbit born at a Hopf point, which exists on one side only).
+    window : (float, float), optional
+        Stop when the parameter leaves this range.
 
     Returns
     -------
@@ -673,7 +696,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
     settings = Settings(to=float(to), ds=float(ds), ds_min=float(ds_min if ds_min is not None else ds * 1e-6),
                         ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
-                        arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline)
+                        arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
+                        window=None if window is None else (float(min(window)), float(max(window))))
     engine = Engine(family, settings)
     rows = []
     tangent0 = ds0 = None
@@ -691,7 +715,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         if out_dir is not None:
             _save_state(out_dir, rows, point, index)
 
-    events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index)
+    events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index, grow=grow)
     frame = pd.DataFrame(rows)
     frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started)
     if hasattr(family, "tr"):

@@ -25,3 +25,8 @@ class SolveError(CasbvpError):
     def __init__(self, solution):
         self.solution = solution
         super().__init__(f"{solution.status.name}: {solution.message}")
+
+
+class NotFoundError(CasbvpError):
+    """A numerical search found nothing (no equilibrium from the guess, no settled oscillation):
+    not bad input, an outcome -- the message says what was tried."""

@@ -17,7 +17,9 @@ from .models import Model, chain, duffing, rayleigh, van_der_pol
 from .problem import BVP
 
 MODEL_KINDS = ("chain", "ode", "van_der_pol", "rayleigh", "duffing")
-_TOP_KEYS = {"title", "description", "model", "params", "inputs", "interval", "bc", "unknowns", "solver"}
+_TOP_KEYS = {"title", "description", "model", "params", "inputs", "interval", "bc", "unknowns", "solver", "periodic"}
+PERIODIC_KEYS = {"guess": list, "period": float, "phase": (str, dict), "segments": int, "step": float,
+                 "integrator": str, "rtol": float, "atol": float, "transient": float, "method": str}
 _CHAIN_KEYS = {"kind", "m", "k", "k3", "c", "c3", "alpha", "beta", "gamma", "inputs"}
 _ODE_KEYS = {"kind", "states", "rhs", "pairs", "units", "inputs", "name"}
 _NAMED_KEYS = {"van_der_pol": {"kind", "mu"}, "rayleigh": {"kind", "mu"},
@@ -73,17 +75,21 @@ def resolve(path_or_name) -> Path:
     raise ProblemFileError(f"{path_or_name}: no such file or bundled problem (see `casbvp list`){hint}")
 
 
-def load(path) -> BVP:
-    """Read a problem file (or a bundled problem by name) into a validated BVP."""
+def _read(path):
     path = resolve(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise ProblemFileError(f"{path}: cannot read the file ({err.__class__.__name__})") from None
     try:
-        data = tomllib.loads(text)
+        return path, tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ProblemFileError(f"{path}: not valid TOML: {err}") from None
+
+
+def load(path) -> BVP:
+    """Read a problem file (or a bundled problem by name) into a validated BVP."""
+    path, data = _read(path)
     try:
         return from_dict(data, source=str(path))
     except ProblemFileError as err:
@@ -92,12 +98,72 @@ def load(path) -> BVP:
         raise ProblemFileError(f"{path}: {err}") from None
 
 
-def from_dict(data: dict, *, source: str | None = None) -> BVP:
-    """Build a BVP from the parsed contents of a problem file."""
+class System:
+    """What a problem file says about a model, without requiring a BVP: the model with its
+    parameter values and inputs, the ``[periodic]`` options, and the BVP when the file has
+    ``[interval]`` and ``[bc]``."""
+
+    def __init__(self, model, params, inputs, title, periodic, bvp, source):
+        self.model, self.params, self.inputs, self.title = model, params, inputs, title
+        self.periodic, self.bvp, self.source = periodic, bvp, source
+
+
+def load_system(path) -> System:
+    """Read a problem file for :func:`casbvp.periodic`, ``stability`` and equilibrium
+    continuation: ``[interval]`` and ``[bc]`` may be left out."""
+    path, data = _read(path)
+    try:
+        return system_from_dict(data, source=str(path))
+    except InputError as err:
+        raise ProblemFileError(f"{path}: {err}") from None
+
+
+def system_from_dict(data: dict, *, source: str | None = None) -> System:
     _check_keys(data, _TOP_KEYS, "top level")
-    for section in ("model", "interval", "bc"):
-        if section not in data:
-            raise ProblemFileError(f"missing section [{section}]")
+    if "model" not in data:
+        raise ProblemFileError("missing section [model]")
+    model, params, inputs, title = _model_part(data)
+    periodic = _periodic(_section(data, "periodic", {}), model)
+    bvp = from_dict(data, source=source) if ("interval" in data or "bc" in data) else None
+    values = dict(zip(model.param_names, model.param_values(params).tolist()))
+    return System(model, values, inputs, title or (bvp.title if bvp else model.name), periodic, bvp, source)
+
+
+def _periodic(section: dict, model: Model) -> dict:
+    _check_keys(section, set(PERIODIC_KEYS), "[periodic]")
+    out = {}
+    for key, value in section.items():
+        if key == "guess":
+            out[key] = _number_list(value, "periodic.guess")
+            if len(out[key]) != model.n_states:
+                raise ProblemFileError(f"[periodic] `guess` must have {model.n_states} entries (one per state), "
+                                       f"got {len(out[key])}")
+        elif key == "phase":
+            if isinstance(value, str):
+                if value != "poincare":
+                    raise ProblemFileError(f"[periodic] `phase` must be \"poincare\" or a table {{state = value}}, got {value!r}")
+                out[key] = value
+            elif isinstance(value, dict) and len(value) == 1:
+                (state, number), = value.items()
+                model.state_index(state)
+                out[key] = {state: _number(number, f"periodic.phase.{state}")}
+            else:
+                raise ProblemFileError(f"[periodic] `phase` must be \"poincare\" or a table with one state, got {value!r}")
+        elif PERIODIC_KEYS[key] is float:
+            out[key] = _number(value, f"periodic.{key}")
+            if not out[key] > 0:
+                raise ProblemFileError(f"[periodic] `{key}` must be positive, got {value}")
+        elif PERIODIC_KEYS[key] is int:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ProblemFileError(f"[periodic] `{key}` must be a positive integer, got {value!r}")
+            out[key] = value
+        else:
+            out[key] = _typed(value, str, f"periodic.{key}")
+    _check_solver_values({k: v for k, v in out.items() if k in ("integrator", "method")})
+    return out
+
+
+def _model_part(data: dict):
     title = _typed(data.get("title", None), str, "title", optional=True)
     params = {key: _number(value, f"params.{key}") for key, value in _section(data, "params", {}).items()}
     unknowns = {key: _number(value, f"unknowns.{key}") for key, value in _section(data, "unknowns", {}).items()}
@@ -105,6 +171,17 @@ def from_dict(data: dict, *, source: str | None = None) -> BVP:
     if data["model"].get("kind") == "ode":
         params = {}  # a generic ODE declares its parameters in [params]: they are the model's defaults
     inputs = {key: _number(value, f"inputs.{key}") for key, value in _section(data, "inputs", {}).items()}
+    return model, params, inputs, title
+
+
+def from_dict(data: dict, *, source: str | None = None) -> BVP:
+    """Build a BVP from the parsed contents of a problem file."""
+    _check_keys(data, _TOP_KEYS, "top level")
+    for section in ("model", "interval", "bc"):
+        if section not in data:
+            raise ProblemFileError(f"missing section [{section}]")
+    model, params, inputs, title = _model_part(data)
+    unknowns = {key: _number(value, f"unknowns.{key}") for key, value in _section(data, "unknowns", {}).items()}
     interval = _section(data, "interval")
     _check_keys(interval, {"a", "b"}, "[interval]")
     for key in ("a", "b"):

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from .bc import LinearBC
-from .errors import InputError, SolveError
+from .errors import InputError, NotFoundError, SolveError
 from .models.ode import Model
 from .problem import BVP
 from .solution import Solution
@@ -103,6 +103,12 @@ class PeriodicSolution(Solution):
         })
         return out
 
+    def _save_extra(self, work) -> None:
+        if self.success:
+            from .plotting import plot_multipliers
+
+            plot_multipliers(self, work / "multipliers.png")
+
     def __repr__(self):
         return (f"PeriodicSolution(success={self.success}, period={self.period:.10g}, stability={self.stability}, "
                 f"segments={len(self.t_nodes) - 1}, max_residual={self.max_residual:.3e})")
@@ -158,9 +164,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     n = model.n_states
     bc, phase_note = _conditions(model, shape, T0, phase, p, u, autonomous)
     base = dict(zip(model.param_names, p.tolist()))
+    shown = f" ({', '.join(f'{k} = {v:g}' for k, v in base.items())})" if 0 < len(base) <= 3 else ""
     if autonomous:
         bvp = BVP(scaled, (0.0, 1.0), bc, params=base, unknowns={name: T0}, inputs=inputs,
-                  title=f"{model.name}: periodic orbit")
+                  title=f"{model.name}: periodic orbit{shown}")
     else:
         bvp = BVP(scaled, (0.0, 1.0), bc, params={**base, name: T0}, inputs=inputs,
                   title=f"{model.name}: periodic response, forcing period {T0:g} s")
@@ -410,19 +417,19 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
         result = solve_ivp(rhs, (t0, t0 + length), y, method="LSODA", jac=jac, rtol=1e-10, atol=1e-12,
                            dense_output=True)
         if not result.success or not np.all(np.isfinite(result.y)):
-            raise InputError(f"the simulation for the orbit guess failed at t = {result.t[-1]:.4g} s "
+            raise NotFoundError(f"the simulation for the orbit guess failed at t = {result.t[-1]:.4g} s "
                              f"({result.message}); give a guess closer to the orbit")
         found = _crossings(result, phase, model)
         if found is not None:
             return found
         end = result.y[:, -1]
         if float(np.max(np.abs(end))) > 1e8 * (1.0 + float(np.max(np.abs(y0)))):
-            raise InputError(f"no periodic orbit found by simulation: the motion from {list(np.round(y0, 6))} grows "
+            raise NotFoundError(f"no periodic orbit found by simulation: the motion from {list(np.round(y0, 6))} grows "
                              f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s)")
         if t0 + length >= limit:
             spread = float(np.ptp(result.y[:, result.t >= result.t[-1] - length / 2], axis=1).max())
             what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
-            raise InputError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
+            raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
                              f"{list(np.round(y0, 6))} {what}; give a start state near the orbit or a guess")
         t0, y = result.t[-1], end
         length *= 2.0

@@ -175,3 +175,157 @@ def plot_comparison(frame, path=None):
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _finish(fig, path)
+
+
+# -- stability and continuation -------------------------------------------------------------------
+_STYLE = {"stable": "-", "unstable": "--", "inconclusive": ":", "marginal": ":"}
+
+
+def _runs(frame, x_column, y_column):
+    """(stability, x, y) of consecutive points of equal stability.  Where the stability changes,
+    both runs end at the interpolated crossing of the stability margin (largest real part 0 for
+    equilibria, largest non-trivial multiplier modulus 1 for orbits), so the line changes style
+    where the stability does, not at the nearest computed point."""
+    if len(frame) == 0:
+        return
+    labels = list(frame["stability"]) if "stability" in frame else ["stable"] * len(frame)
+    x, y = frame[x_column].to_numpy(float), frame[y_column].to_numpy(float)
+    margin = None
+    if "max_real" in frame:
+        margin = frame["max_real"].to_numpy(float)
+    elif "max_multiplier" in frame:
+        margin = frame["max_multiplier"].to_numpy(float) - 1.0
+    start_x, start_y, start = [], [], 0
+    for i in range(1, len(labels) + 1):
+        if i < len(labels) and labels[i] == labels[start]:
+            continue
+        xs, ys = list(start_x) + list(x[start:i]), list(start_y) + list(y[start:i])
+        start_x, start_y = [], []
+        if i < len(labels):
+            w = 1.0
+            if margin is not None and np.isfinite(margin[i - 1]) and np.isfinite(margin[i]) and margin[i - 1] != margin[i]:
+                w = float(np.clip(margin[i - 1] / (margin[i - 1] - margin[i]), 0.0, 1.0))
+            bx, by = x[i - 1] + w * (x[i] - x[i - 1]), y[i - 1] + w * (y[i] - y[i - 1])
+            xs.append(bx)
+            ys.append(by)
+            start_x, start_y = [bx], [by]
+        yield labels[start], np.array(xs), np.array(ys)
+        start = i
+
+
+def plot_bifurcation(branches, path=None, *, state=None, title=None):
+    """Bifurcation diagram: amplitude (periodic orbits; 0 for equilibria, or the equilibrium's
+    value of ``state``) and period against the parameter; stable solid, unstable dashed; Hopf
+    points (stars), folds (triangles) and branch points (squares) marked.
+
+    ``branches``: one DataFrame from :func:`casbvp.continuation` or a list of them (same parameter).
+    """
+    import pandas as pd
+
+    plt = _pyplot()
+    if isinstance(branches, pd.DataFrame):
+        branches = [branches]
+    param = branches[0].attrs.get("param")
+    periodic = [b for b in branches if b.attrs.get("kind") == "periodic"]
+    fig, axes = plt.subplots(2 if periodic else 1, 1, figsize=(8, 6.5 if periodic else 4), sharex=True, squeeze=False)
+    ax_amp = axes[0, 0]
+    colors = iter(["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"])
+    marked = set()
+
+    def mark(ax, x, y, kind):
+        style = {"hopf": ("*", 13, "tab:orange"), "fold": ("v", 9, "k"), "branch_point": ("s", 8, "tab:gray")}
+        if kind not in style:
+            return
+        marker, size, color = style[kind]
+        ax.plot([x], [y], marker, ms=size, color=color, zorder=5, label=None if kind in marked else kind.replace("_", " "))
+        marked.add(kind)
+
+    for branch in branches:
+        kind = branch.attrs.get("kind")
+        color = next(colors)
+        x = branch[param].to_numpy()
+        if kind == "periodic":
+            states = [c[len("amplitude_"):] for c in branch.columns if c.startswith("amplitude_")]
+            name = state if state in states else states[0]
+            column = f"amplitude_{name}"
+            ylabel = f"amplitude of {name}"
+        elif kind == "equilibrium":
+            states = [c for c in branch.columns if c not in (param, "point", "max_real", "eigenvalues", "stability",
+                                                             "residual", "ds", "corrector_iterations", "event")]
+            column = state if state in states else states[0]
+            ylabel = column
+        else:
+            column = "max_abs_state"
+            ylabel = "max |state| over the nodes"
+        for stability, xs, ys in _runs(branch, param, column):
+            ax_amp.plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4, label=f"{kind}: {stability}")
+        for event in branch.attrs.get("events", []):
+            if event["kind"] in ("hopf", "fold", "branch_point"):
+                value = event.get(param)
+                y = np.interp(value, *(_monotone(x, branch[column].to_numpy(), event.get("index")))) \
+                    if value is not None else None
+                if y is not None:
+                    mark(ax_amp, value, y, event["kind"])
+        if kind == "periodic":
+            for stability, xs, ys in _runs(branch, param, "period"):
+                axes[1, 0].plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4)
+            axes[1, 0].ticklabel_format(axis="y", useOffset=False)
+            axes[1, 0].set_ylabel("period (s)")
+            axes[1, 0].grid(alpha=0.3)
+    ax_amp.set_ylabel(ylabel)
+    ax_amp.grid(alpha=0.3)
+    handles, labels = ax_amp.get_legend_handles_labels()
+    unique = dict(zip(labels, handles))
+    ax_amp.legend(unique.values(), unique.keys(), fontsize=8, loc="best")
+    axes[-1, 0].set_xlabel(param)
+    fig.suptitle(title or f"bifurcation diagram in {param} (solid: stable, dashed: unstable)", fontsize=10)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def _monotone(x, y, index):
+    """The two rows around an event (the branch may turn back, so interpolate locally)."""
+    if index is None or index <= 0 or index >= len(x):
+        order = np.argsort(x)
+        return x[order], y[order]
+    pair = slice(index - 1, index + 1)
+    xs, ys = x[pair], y[pair]
+    order = np.argsort(xs)
+    return xs[order], ys[order]
+
+
+def plot_multipliers(orbit, path=None):
+    """Floquet multipliers in the complex plane with the unit circle (and their log-moduli, which
+    show the ones too small to see)."""
+    plt = _pyplot()
+    fig, (ax, ax_log) = plt.subplots(1, 2, figsize=(9, 4.2))
+    theta = np.linspace(0, 2 * np.pi, 400)
+    ax.plot(np.cos(theta), np.sin(theta), "k-", lw=0.8, label="unit circle")
+    values = np.asarray(orbit.multipliers)
+    ax.plot(values.real, values.imag, "o", color="tab:red", label="multipliers")
+    if np.isfinite(orbit.trivial_multiplier):
+        ax.plot([orbit.trivial_multiplier.real], [orbit.trivial_multiplier.imag], "s", mfc="none", ms=11,
+                color="tab:blue", label="trivial (accuracy check)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("Re λ")
+    ax.set_ylabel("Im λ")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    logs = np.asarray(orbit.log_multipliers) / np.log(10)
+    index = np.arange(1, len(logs) + 1)
+    trivial = np.isclose(values, orbit.trivial_multiplier, rtol=0, atol=1e-12) if np.isfinite(orbit.trivial_multiplier) \
+        else np.zeros(len(values), dtype=bool)
+    ax_log.vlines(index, 0.0, logs, color="tab:gray", lw=1)
+    ax_log.plot(index[~trivial], logs[~trivial], "o", color="tab:red", label="non-trivial")
+    ax_log.plot(index[trivial], logs[trivial], "s", mfc="none", ms=11, color="tab:blue", label="trivial")
+    for i, value, log in zip(index, values, logs):
+        ax_log.annotate(f"|λ| = {abs(value):.3g}", (i, log), textcoords="offset points", xytext=(6, 4), fontsize=8)
+    ax_log.set_xticks(index)
+    ax_log.set_xlim(0.5, len(logs) + 0.9)
+    ax_log.legend(fontsize=8, loc="lower left")
+    ax_log.set_xlabel("multiplier (by decreasing modulus)")
+    ax_log.set_ylabel("log10 |λ|")
+    ax_log.grid(alpha=0.3)
+    fig.suptitle(f"Floquet multipliers: period {orbit.period:.8g} s, {orbit.stability}", fontsize=10)
+    fig.tight_layout()
+    return _finish(fig, path)

@@ -210,6 +210,7 @@ class Solution:
             self.plot(work / "xt.png")
             if self.model.pairs or self.model.n_states >= 2:
                 self.phase_plot(work / "phase.png")
+            self._save_extra(work)
             for item in sorted(work.iterdir()):
                 os.replace(item, directory / item.name)
                 paths[item.stem] = str(directory / item.name)
@@ -220,12 +221,15 @@ class Solution:
                 (directory / name).unlink()
         return paths
 
+    def _save_extra(self, work: Path) -> None:
+        """Figures of a subclass, written with the others (same atomic rename)."""
+
     def __repr__(self):
         return (f"Solution(success={self.success}, status={self.status.value}, method={self.method!r}, "
                 f"segments={len(self.t_nodes) - 1}, max_residual={self.max_residual:.3e})")
 
 
-_SAVED_FILES = ("trajectory.csv", "summary.json", "xt.png", "phase.png")
+_SAVED_FILES = ("trajectory.csv", "summary.json", "xt.png", "phase.png", "multipliers.png")
 
 
 def _json_float(value: float):

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, NotFoundError
 
 # A complex pair's 2x2 block is recognised by a rotation in Q_0ᵀ Q_M this large.
 _BLOCK_THRESHOLD = 1e-7
@@ -275,7 +275,7 @@ def _newton_equilibrium(model, y, p, u, t, tol, max_iter):
         try:
             dy = -np.linalg.solve(J, f)
         except np.linalg.LinAlgError:
-            raise InputError("no equilibrium found: the Jacobian is singular at the current point "
+            raise NotFoundError("no equilibrium found: the Jacobian is singular at the current point "
                              f"{np.array2string(y, precision=4)}; give another guess") from None
         lam = 1.0
         while lam > 1e-8:
@@ -290,7 +290,7 @@ def _newton_equilibrium(model, y, p, u, t, tol, max_iter):
     size = float(np.max(np.abs(f)))
     if size <= tol * (1.0 + float(np.max(np.abs(y)))):
         return y
-    raise InputError(f"no equilibrium found from the guess: |f| = {size:.3e} after {max_iter} Newton steps "
+    raise NotFoundError(f"no equilibrium found from the guess: |f| = {size:.3e} after {max_iter} Newton steps "
                      f"(at {np.array2string(y, precision=4)}); give another guess")
 
 
