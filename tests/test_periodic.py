@@ -1,0 +1,159 @@
+"""Periodic orbits, Floquet multipliers and their checks: published values, Liouville's formula,
+independent long simulations, exact linear responses, and CVODES against RK4."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+import casbvp
+from casbvp.stability import floquet_multipliers
+
+# Van der Pol at mu = 1 (published to 14 digits, e.g. in the limit-cycle literature and AUTO demos).
+VDP1_PERIOD = 6.6632868593231
+VDP1_AMPLITUDE = 2.00861986087484
+
+
+@pytest.fixture(scope="module")
+def vdp1():
+    return casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0}, step=1e-3, segments=40)
+
+
+def test_van_der_pol_period_amplitude_and_multipliers(vdp1):
+    # RK4 with h = 1e-3 s: the discretization error is about h^4 ~ 1e-12 relative.
+    assert vdp1.success
+    assert vdp1.period == pytest.approx(VDP1_PERIOD, rel=1e-11)
+    assert vdp1.amplitude["x"] == pytest.approx(VDP1_AMPLITUDE, rel=1e-10)
+    nontrivial = vdp1.multipliers[1]
+    assert abs(nontrivial) == pytest.approx(8.597e-4, rel=5e-4)
+    assert abs(vdp1.trivial_multiplier - 1.0) < 1e-8
+    assert vdp1.stability == "stable"
+    assert abs(vdp1.liouville["difference"]) < 1e-9
+
+
+def test_cvodes_and_rk4_multipliers_agree(vdp1):
+    # CVODES multi-direction sensitivities have had bugs: the monodromy from CVODES must agree with
+    # the fixed-step one (both at a tight setting; RK4's own error is ~1e-12 here).
+    tight = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0}, guess=vdp1, integrator="cvodes",
+                            rtol=1e-12, atol=1e-12, segments=40)
+    assert tight.period == pytest.approx(vdp1.period, rel=1e-9)
+    assert abs(tight.trivial_multiplier - 1.0) < 1e-8
+    np.testing.assert_allclose(tight.log_multipliers, vdp1.log_multipliers, atol=1e-6)
+
+
+def test_cvodes_and_rk4_complex_multipliers_agree():
+    # A 2-DOF orbit has a complex pair of multipliers: the periodic iteration's 2x2 blocks.
+    model = casbvp.load_system("hopf-2dof").model
+    rk4 = casbvp.periodic(model, guess=[0.5, 0.0, 0.8, 0.0], step=2e-3, segments=40)
+    cv = casbvp.periodic(model, guess=rk4, integrator="cvodes", rtol=1e-12, atol=1e-12, segments=40)
+    assert np.iscomplexobj(rk4.multipliers) and np.any(np.abs(rk4.multipliers.imag) > 1e-3)
+    np.testing.assert_allclose(np.sort_complex(cv.multipliers), np.sort_complex(rk4.multipliers), atol=1e-7)
+    assert abs(rk4.liouville["difference"]) < 1e-8
+
+
+@pytest.mark.parametrize("mu, expected_log10", [(3.0, math.log10(7e-16)), (10.0, math.log10(4e-136))])
+def test_astronomically_small_multipliers(mu, expected_log10):
+    # ~7e-16 (mu = 3) and ~4e-136 (mu = 10): far below what eigvals of the formed product can see.
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": mu}, step=5e-4, segments=100)
+    log10 = orbit.log_multipliers[1] / math.log(10)
+    assert log10 == pytest.approx(expected_log10, abs=0.05)
+    assert abs(orbit.liouville["difference"]) < 1e-6
+    assert abs(orbit.trivial_multiplier - 1.0) < 1e-8
+
+
+def _ivp_orbit(mu: float):
+    """Period and amplitude of van der Pol's limit cycle from a long, tight simulation."""
+    def f(t, y):
+        return [y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]]
+
+    def jac(t, y):
+        return [[0.0, 1.0], [-2 * mu * y[0] * y[1] - 1.0, mu * (1 - y[0] ** 2)]]
+
+    # From (2, 0), next to the cycle; the transient decays like the non-trivial multiplier (≤ 0.53
+    # per period here), so the last of 30 periods are on the cycle to rounding.
+    horizon = 30 * (6.3 + 1.7 * mu)
+    result = solve_ivp(f, (0, horizon), [2.0, 0.0], method="LSODA", jac=jac, rtol=1e-12, atol=1e-12, dense_output=True)
+    t = np.linspace(horizon / 2, horizon, 100001)
+    v = result.sol(t)[1]
+    down = np.nonzero((v[:-1] > 0) & (v[1:] <= 0))[0]  # v = 0 going down: the maximum of x
+    times = np.array([brentq(lambda s: result.sol(s)[1], t[j], t[j + 1], xtol=1e-14) for j in down[-4:]])
+    return float(np.mean(np.diff(times))), float(np.max(result.sol(times)[0]))
+
+
+def test_continuation_in_mu_against_long_simulations():
+    model = casbvp.van_der_pol()
+    start = casbvp.periodic(model, params={"mu": 0.1}, step=2.5e-4, segments=60)
+    branch = casbvp.continuation(start, "mu", to=10.0)
+    assert branch.attrs["stop"] == "target reached"
+    assert branch["mu"].iloc[-1] == pytest.approx(10.0, abs=1e-12)
+    # Liouville on every orbit of the branch (the step grows with T: h ≈ 1e-3 s at mu = 10).
+    assert np.max(np.abs(branch["liouville_difference"])) < 1e-6
+    assert (branch["stability"] == "stable").all()
+    for index in (0, len(branch) // 2, len(branch) - 1):
+        row = branch.iloc[index]
+        period, amplitude = _ivp_orbit(float(row["mu"]))
+        assert row["period"] == pytest.approx(period, rel=1e-7)
+        # The branch's amplitude is the largest of 20 samples per segment (error ~ (2π/1200)² / 2).
+        assert row["amplitude_x"] == pytest.approx(amplitude, rel=5e-5)
+
+
+def test_point_phase_condition_gives_the_same_orbit(vdp1):
+    other = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0}, step=1e-3, segments=40, phase={"v": 0.0})
+    assert other.period == pytest.approx(vdp1.period, rel=1e-11)
+    assert other.y_a[1] == pytest.approx(0.0, abs=1e-12)
+    assert other(np.array([1.234]))[:, 0] is not None
+    # Any time is a time on the orbit (periodicity).
+    np.testing.assert_allclose(other(np.array([0.3 + other.period])), other(np.array([0.3])), atol=1e-9)
+
+
+def test_forced_linear_response_and_its_multipliers_are_exact():
+    # Duffing with a linear spring is the forced damped oscillator x'' + δx' + αx = γ cos ωt: its
+    # periodic response has amplitude γ/√((α - ω²)² + (δω)²) and multipliers exp(λ_i T).
+    delta, alpha, gamma, omega = 0.3, 2.0, 0.5, 1.3
+    model = casbvp.duffing(delta=delta, alpha=alpha, beta=0.0, gamma=gamma, omega=omega)
+    T = 2 * math.pi / omega
+    orbit = casbvp.periodic(model, period=T, step=1e-3, segments=20)
+    assert orbit.success and orbit.period == T
+    exact = gamma / math.hypot(alpha - omega ** 2, delta * omega)
+    assert orbit.amplitude["x"] == pytest.approx(exact, rel=1e-9)
+    eig = np.linalg.eigvals(np.array([[0.0, 1.0], [-alpha, -delta]]))
+    np.testing.assert_allclose(np.sort(np.abs(orbit.multipliers)), np.sort(np.abs(np.exp(eig * T))), rtol=1e-9)
+    assert orbit.stability == "stable"
+
+
+def test_floquet_multipliers_of_a_known_product():
+    rng = np.random.default_rng(3)
+    for spectrum in ([1.0, 1e-100], [2.0, 0.5, 3e-136]):
+        n, M = len(spectrum), 30
+        V = rng.normal(size=(n, n))
+        factor = V @ np.diag(np.array(spectrum) ** (1 / M)) @ np.linalg.inv(V)
+        result = floquet_multipliers(np.stack([factor] * M, axis=2))
+        np.testing.assert_allclose(np.sort(result.log_abs), np.sort(np.log(spectrum)), atol=1e-9)
+        assert result.converged
+
+
+def test_equilibrium_and_its_verdict():
+    eq = casbvp.equilibrium(casbvp.van_der_pol(), params={"mu": 1.0})
+    np.testing.assert_allclose(eq.y, 0.0)
+    assert eq.verdict == "unstable" and eq.max_real == pytest.approx(0.5)
+    damped = casbvp.equilibrium(casbvp.van_der_pol(), params={"mu": -0.5})
+    assert damped.verdict == "stable"
+
+
+def test_periodic_bad_input_and_nothing_found():
+    vdp = casbvp.van_der_pol()
+    with pytest.raises(casbvp.InputError, match="`phase` must be 'poincare'"):
+        casbvp.periodic(vdp, phase="integralish")
+    with pytest.raises(casbvp.InputError, match="2 finite entries"):
+        casbvp.periodic(vdp, guess=[1.0, 2.0, 3.0])
+    with pytest.raises(casbvp.InputError, match="depends on t: give `period`"):
+        casbvp.periodic(casbvp.duffing())
+    with pytest.raises(casbvp.InputError, match="`period` must be a positive number"):
+        casbvp.periodic(vdp, period=-1.0)
+    # A damped oscillator has no limit cycle: the simulated guess says so.
+    with pytest.raises(casbvp.NotFoundError, match="decays to an equilibrium"):
+        casbvp.periodic(vdp, params={"mu": -0.5})
