@@ -36,6 +36,9 @@ from .problem import BVP
 
 # -- parameters -----------------------------------------------------------------------------------
 HOMOTOPIES = ("homotopy:bc", "homotopy:nonlinear")
+# Above this many states the Liouville check of each orbit on a branch (a tight integration of
+# the trace of the Jacobian) costs more than the point itself and is left out.
+LIOUVILLE_MAX_STATES = 20
 
 
 def _param_index(model: Model, name: str) -> int:
@@ -623,6 +626,12 @@ class PeriodicFamily(_ShootingFamily):
         multipliers = floquet_multipliers(self._blocks(x, Y, q))
         trivial, verdict = orbit_verdict(multipliers)
         others = np.delete(multipliers.values, trivial)
+        if self.model.n_states <= LIOUVILLE_MAX_STATES:
+            from .periodic import trace_integral
+
+            n_p = len(self.model.param_names)
+            row["liouville_difference"] = float(np.sum(multipliers.log_abs)) - trace_integral(
+                self.model, self.tr.t_nodes * float(pu[0]), Y, q[:n_p], q[n_p + 1:])
         row.update(max_multiplier=float(np.max(np.abs(others))) if others.size else math.nan,
                    trivial_multiplier=float(abs(multipliers.values[trivial])),
                    multipliers=" ".join(f"{v.real:.6g}{v.imag:+.6g}j" for v in multipliers.values),
@@ -773,7 +782,7 @@ def _save_state(directory: Path, rows, point: _Point, index: int) -> None:
     import pandas as pd
 
     directory.mkdir(parents=True, exist_ok=True)
-    for name, write in (("branch.csv", lambda path: pd.DataFrame(rows).to_csv(path, index=False)),
+    for name, write in (("branch.csv", lambda path: pd.DataFrame(rows).to_csv(path, index=False, float_format="%.17g")),
                         ("branch-state.npz", lambda path: np.savez(path, x=point.x, tangent=point.tangent,
                                                                    ds=point.ds, index=index))):
         fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=Path(name).suffix)
@@ -797,7 +806,7 @@ def _load_state(directory: Path, family, x0):
     if x.shape != x0.shape:
         raise InputError(f"the saved branch in {directory} has {x.size} unknowns; this problem has {x0.size} "
                          "(other segments or another problem): start afresh without resume")
-    rows = pd.read_csv(csv_path).to_dict("records")
+    rows = pd.read_csv(csv_path, float_precision="round_trip").to_dict("records")
     return rows, x, np.asarray(data["tangent"], dtype=float), float(data["ds"]), int(data["index"])
 
 

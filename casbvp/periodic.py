@@ -285,25 +285,28 @@ def _forced_verdict(values: np.ndarray) -> Verdict:
 
 
 def _trace_integral(model, solution) -> float:
-    """∫₀ᵀ tr ∂f/∂y dt along the orbit: each segment integrated from its node, tightly and
+    # The orbit's parameter vector is the time-scaled model's: the model's, the period, the inputs.
+    n_p = len(model.param_names)
+    return trace_integral(model, solution.t_nodes, solution.y_nodes, solution._q[:n_p], solution._q[n_p + 1:])
+
+
+def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:
+    """∫ tr ∂f/∂y dt along the orbit through the nodes (Liouville's formula: it equals the sum
+    of log|λ| of the multipliers): each segment integrated from its node, tightly and
     independently of the solve's integrator (DOP853, rtol = atol = 1e-12)."""
     from scipy.integrate import solve_ivp
 
-    n, n_p = model.n_states, len(model.param_names)
+    n = model.n_states
     trace = ca.trace(ca.jacobian(model.f, model.y))
     function = ca.Function("trace_rhs", [model.t, model.y, model.p, model.u], [ca.vertcat(model.f, trace)])
-    # The orbit's parameter vector is the time-scaled model's: the model's, the period, the inputs.
-    q = solution._q
-    p_values, u_values = q[:n_p], q[n_p + 1:]
 
     def rhs(time_, state):
         return np.array(function(time_, state[:n], p_values, u_values)).reshape(-1)
 
     total = 0.0
-    nodes = solution.t_nodes
-    for i in range(len(nodes) - 1):
-        start = np.append(solution.y_nodes[:, i], 0.0)
-        result = solve_ivp(rhs, (nodes[i], nodes[i + 1]), start, method="DOP853", rtol=1e-12, atol=1e-12)
+    for i in range(len(t_nodes) - 1):
+        start = np.append(y_nodes[:, i], 0.0)
+        result = solve_ivp(rhs, (t_nodes[i], t_nodes[i + 1]), start, method="DOP853", rtol=1e-12, atol=1e-12)
         if not result.success:
             return math.nan
         total += float(result.y[n, -1])

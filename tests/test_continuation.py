@@ -1,0 +1,152 @@
+"""Continuation: Hopf points against the eigenvalue crossing, the periodic branch born there
+against long simulations, folds of a thesis BVP passed by pseudo-arclength, the fallback of
+`solve`, resuming, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+import casbvp
+
+from reference import TABLE10, manufactured, thesis_chain
+
+
+@pytest.fixture(scope="module")
+def hopf_model():
+    return casbvp.load_system("hopf-2dof").model
+
+
+def _largest_real_part(model, beta):
+    p = model.param_values({"beta[1]": beta})
+    return float(np.max(np.linalg.eigvals(model.jacobian(0.0, np.zeros(model.n_states), p)).real))
+
+
+@pytest.fixture(scope="module")
+def equilibria(hopf_model):
+    return casbvp.continuation(hopf_model, "beta[1]", to=0.3, params={"beta[1]": 0.0})
+
+
+def test_hopf_point_equals_the_eigenvalue_crossing(hopf_model, equilibria):
+    hopf = [e for e in equilibria.attrs["events"] if e["kind"] == "hopf"]
+    assert len(hopf) == 1
+    direct = brentq(lambda b: _largest_real_part(hopf_model, b), 0.0, 0.3, xtol=1e-15)
+    assert hopf[0]["beta[1]"] == pytest.approx(direct, abs=1e-9)
+    assert abs(hopf[0]["real_part"]) < 1e-12
+    below = equilibria[equilibria["beta[1]"] < direct]
+    above = equilibria[equilibria["beta[1]"] > direct]
+    assert (below["stability"] == "stable").all() and (above["stability"] == "unstable").all()
+
+
+def _simulated_amplitude(model, beta):
+    """Amplitude of x1 after a long simulation from a small disturbance (independent of the orbit solver)."""
+    sim = casbvp.simulate(model, [0.1, 0.0, 0.0, 0.0], (0.0, 1000.0), params={"beta[1]": beta}, integrator="cvodes",
+                          rtol=1e-10, atol=1e-12, segments=100)
+    t = np.linspace(900.0, 1000.0, 20001)
+    return float(np.max(np.abs(sim(t)[0])))
+
+
+def test_periodic_branch_from_the_hopf_point(hopf_model, equilibria):
+    hopf = [e for e in equilibria.attrs["events"] if e["kind"] == "hopf"][0]
+    orbit = casbvp.hopf_orbit(hopf_model, hopf, "beta[1]", params={"beta[1]": 0.0})
+    # The small orbit lies just past the Hopf point, with the period of the crossing eigenvalues.
+    assert orbit.params["beta[1]"] == pytest.approx(hopf["beta[1]"], abs=1e-4)
+    assert orbit.period == pytest.approx(hopf["period"], rel=1e-3)
+    branch = casbvp.continuation(orbit, "beta[1]", to=0.25, grow=True)
+    assert branch.attrs["stop"] == "target reached"
+    assert not [e for e in branch.attrs["events"] if e["kind"] in ("branch_point", "fold")]
+    assert (branch["stability"] == "stable").all()
+    # Supercritical: the amplitude grows from zero, and the stable orbit is where simulations go.
+    assert np.all(np.diff(branch["amplitude_x1"]) > 0)
+    last = branch.iloc[-1]
+    assert last["amplitude_x1"] == pytest.approx(_simulated_amplitude(hopf_model, 0.25), rel=2e-3)
+
+
+@pytest.fixture(scope="module")
+def comb3_40s():
+    return casbvp.load("table10-set1-comb3-a").replace(interval=(0.0, 40.0))
+
+
+def test_natural_continuation_stops_at_the_fold(comb3_40s):
+    branch = casbvp.continuation(comb3_40s, "homotopy:bc", to=1.0, arclength=False, ds=0.01)
+    assert branch.attrs["stop"].startswith("the corrector failed")
+    assert 0.03 < branch["homotopy:bc"].iloc[-1] < 0.06
+
+
+def test_arclength_passes_the_folds_and_the_bvp_is_then_solved(comb3_40s):
+    branch = casbvp.continuation(comb3_40s, "homotopy:bc", to=1.0, ds=0.01, max_steps=400)
+    folds = [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+    assert branch.attrs["stop"] == "target reached" and len(folds) >= 1
+    assert folds[0]["homotopy:bc"] == pytest.approx(0.047, abs=0.005)
+    guess = casbvp.fallback._NodeGuess(branch.attrs["last_nodes"], branch.attrs["last_unknowns"])
+    sol = casbvp.solve(comb3_40s, segments=branch.attrs["last_nodes"].shape[1] - 1, guess=guess, fallback=None)
+    assert sol.success and sol.stats["iterations"] <= 2
+    np.testing.assert_allclose(sol.y_a[[0, 2]], [0.01, 0.02], atol=1e-12)
+    np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)
+
+
+def test_solve_falls_back_to_continuation_over_the_full_100_s():
+    bvp = casbvp.load("table10-set1-comb3-a")
+    direct = casbvp.solve(bvp, throw=False, fallback=None)
+    assert not direct.success
+    sol = casbvp.solve(bvp)
+    steps = [entry["step"] for entry in sol.stats["fallback"]]
+    assert steps[0] == "direct" and "continuation in the conditions' values" in steps
+    assert sol.success and "fallback" in sol.message
+    cont = [e for e in sol.stats["fallback"] if e["step"] == "continuation in the conditions' values"][0]
+    assert cont["folds"] >= 2
+    np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)
+    # The same answer from the IVP of the solved y(a): a solution, not an artefact of the nodes.
+    ivp = casbvp.simulate(bvp.model, sol.y_a, bvp.interval, params=dict(bvp.params), integrator="cvodes",
+                          rtol=1e-12, atol=1e-12, segments=100)
+    assert ivp.y_b[1] == pytest.approx(0.70, abs=1e-3) and ivp.y_b[3] == pytest.approx(0.80, abs=1e-3)
+
+
+def test_nonlinear_homotopy_reaches_the_manufactured_solution():
+    # Table 10 set 1, combination 4, case d over 50 s with conditions read off the IVP from
+    # (0.01, 0.7, 0.02, 0.8): from the linear problem (s = 0) to the model (s = 1), the branch ends
+    # on the IVP's trajectory (the BVP's exact discrete solution).
+    model = thesis_chain(TABLE10[1], 4, "d")
+    bvp, ivp = manufactured(model, np.array([0.01, 0.7, 0.02, 0.8]), 0.0, 50.0, ["x1", "x2"], step=0.01, segments=10)
+    branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=10, step=0.01)
+    assert branch.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(branch.attrs["last_nodes"], ivp.y_nodes, rtol=0, atol=1e-8)
+
+
+def test_a_homotopy_that_ends_at_another_solution_is_still_verified():
+    # Over 100 s the thesis BVP has several solutions: the nonlinear homotopy folds four times and
+    # ends at one far from the direct one-segment solution.  Both satisfy the conditions.
+    bvp = casbvp.load("table10-set1-comb4-d")
+    direct = casbvp.solve(bvp, segments=1, fallback=None)
+    branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=1, max_steps=400)
+    assert branch.attrs["stop"] == "target reached"
+    guess = casbvp.fallback._NodeGuess(branch.attrs["last_nodes"], {})
+    other = casbvp.solve(bvp, segments=1, guess=guess, fallback=None)
+    assert other.success and np.max(np.abs(other.y_a - direct.y_a)) > 1.0
+    for sol in (direct, other):
+        np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)
+
+
+def test_resume_continues_from_the_last_point(tmp_path, hopf_model):
+    out = tmp_path / "branch"
+    first = casbvp.continuation(hopf_model, "beta[1]", to=0.3, params={"beta[1]": 0.0}, max_steps=3, out=out)
+    assert first.attrs["stop"].startswith("3 steps") and len(first) == 4
+    assert (out / "branch.csv").exists() and (out / "branch-state.npz").exists()
+    whole = casbvp.continuation(hopf_model, "beta[1]", to=0.3, params={"beta[1]": 0.0}, out=out, resume=True)
+    assert whole.attrs["stop"] == "target reached"
+    assert list(whole["point"]) == list(range(len(whole)))
+    np.testing.assert_allclose(whole["beta[1]"].iloc[:4], first["beta[1]"], rtol=0, atol=0)
+    with pytest.raises(casbvp.InputError, match="has 5 unknowns"):
+        casbvp.continuation(casbvp.van_der_pol(), "mu", to=2.0, out=out, resume=True)
+
+
+def test_continuation_bad_input(hopf_model):
+    with pytest.raises(casbvp.InputError, match="unknown parameter 'bogus'"):
+        casbvp.continuation(hopf_model, "bogus", to=1.0)
+    with pytest.raises(casbvp.InputError, match="`to` must be a finite number"):
+        casbvp.continuation(hopf_model, "beta[1]", to=float("nan"))
+    with pytest.raises(casbvp.InputError, match="`resume` needs `out`"):
+        casbvp.continuation(hopf_model, "beta[1]", to=1.0, resume=True)
+    with pytest.raises(casbvp.InputError, match="`fallback` must be 'auto' or None"):
+        casbvp.solve(casbvp.load("table4-set1-fdv"), fallback="always")
