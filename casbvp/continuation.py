@@ -558,18 +558,22 @@ class BVPFamily(_ShootingFamily):
 
 
 class PeriodicFamily(_ShootingFamily):
-    """Periodic orbits as a model parameter changes: x = (nodes, T, λ); the Poincaré phase
-    condition is renewed at every accepted point (the plane through the last orbit's start,
-    orthogonal to the flow there), which keeps consecutive orbits in phase."""
+    """Periodic orbits as a model parameter changes: x = (nodes, T, λ).  The phase condition is
+    renewed against every accepted orbit, which keeps consecutive orbits in phase: the Poincaré
+    plane through its start orthogonal to the flow there, or the integral condition
+    ∫⟨y, ŷ'⟩dτ = 0 with ŷ the accepted orbit (AUTO-07p's and MATCONT's choice)."""
 
     kind = "periodic"
 
     def __init__(self, model: Model, param: str, y_nodes, period, params, inputs=None, *, segments,
-                 integrator="rk4", step=None, rtol=None, atol=None, jit=False):
+                 integrator="rk4", step=None, rtol=None, atol=None, jit=False, phase="poincare"):
         from .periodic import period_name, time_scaled
 
+        if phase not in ("poincare", "integral"):
+            raise InputError(f"`phase` of a periodic branch must be 'poincare' or 'integral', got {phase!r}")
         self.model, self.name, self.lam_name = model, param, param
         self.k = _param_index(model, param)
+        self.phase = phase
         self.scaled = time_scaled(model)
         self.T_name = period_name(model)
         self.params = {k: v for k, v in dict(params).items() if k != param}
@@ -577,50 +581,74 @@ class PeriodicFamily(_ShootingFamily):
         self.segments, self.integrator, self.step, self.rtol, self.atol, self.jit = \
             segments, integrator, step, rtol, atol, jit
         self.value0 = float(dict(params)[param])
-        self._set_plane(np.asarray(y_nodes)[:, 0], float(period), self.value0)
+        Y = np.asarray(y_nodes, dtype=float)
+        if phase == "integral" and Y.shape[0] == model.n_states:
+            Y = np.vstack([Y, np.zeros((1, Y.shape[1]))])
+        self.start_nodes = Y
+        self._set_reference(Y, float(period), self.value0, shape=None)
 
-    def _set_plane(self, y0, T, lam):
-        p = self.scaled.param_values({**self.params, self.name: lam, self.T_name: T})
-        u = np.array([self.inputs.get(name, 0.0) for name in self.model.inputs])
-        direction = np.array(self.scaled.rhs_function(0.0, y0, p, u)).reshape(-1)
-        direction /= max(float(np.linalg.norm(direction)), 1e-300)
-        self.plane = (direction, float(direction @ y0))
+    def _set_reference(self, Y, T, lam, shape):
+        from .periodic import INTEGRAL_PHASE_HARMONICS, _integral_conditions, integral_phase_model, reference_coefficients
+
         n = self.model.n_states
-        eye = np.eye(n)
-        states, names = self.scaled.states, self.scaled.param_names
-        row, value, lam_name = self.plane[0], self.plane[1], self.name
+        p = self.model.param_values({**self.params, self.name: lam})
+        u = np.array([self.inputs.get(name, 0.0) for name in self.model.inputs])
+        lam_name = self.name
+        if self.phase == "integral":
+            model = integral_phase_model(self.model)
+            if shape is None:
+                shape = _node_shape(Y[:n])
+            coefficients = reference_coefficients(self.model, shape, T, p, u)
+            values = {f"phase_coef[{i + 1}]": float(c) for i, c in enumerate(coefficients)}
+            base = _integral_conditions(n)
+            states, names = model.states, model.param_names
 
-        def g(ya, yb, p_):
-            return ca.vertcat(ya.vector - yb.vector, ca.dot(ca.DM(row), ya.vector) - value, p_[lam_name] - lam)
+            def g(ya, yb, p_):
+                return ca.vertcat(base.residual(ya.vector, yb.vector, p_.vector, (states, names)), p_[lam_name] - lam)
+            params = {**self.params, **values}
+        else:
+            model = self.scaled
+            y0 = Y[:n, 0]
+            direction = T * np.array(self.model.rhs_function(0.0, y0, p, u)).reshape(-1)
+            direction /= max(float(np.linalg.norm(direction)), 1e-300)
+            row, value = direction, float(direction @ y0)
 
-        del eye, states, names
-        bvp = BVP(self.scaled, (0.0, 1.0), NonlinearBC(g), params=self.params,
-                  unknowns={self.T_name: T, self.name: lam}, inputs=self.inputs,
-                  title=f"{self.model.name}: periodic orbits in {self.name}")
+            def g(ya, yb, p_):
+                return ca.vertcat(ya.vector - yb.vector, ca.dot(ca.DM(row), ya.vector) - value, p_[lam_name] - lam)
+            params = self.params
+        bvp = BVP(model, (0.0, 1.0), NonlinearBC(g), params=params, unknowns={self.T_name: T, self.name: lam},
+                  inputs=self.inputs, title=f"{self.model.name}: periodic orbits in {self.name}")
         self._build(bvp)
+
+    def accept(self, x):
+        Y, pu = self.tr.unpack(x)
+        shape = None
+        if self.phase == "integral":
+            q = self.tr.q_of(pu)
+            n = self.model.n_states
+            shape = lambda tau: self.tr.flow.dense(Y, q, np.asarray(tau))[:n]  # noqa: E731
+        self._set_reference(Y, float(pu[0]), float(pu[1]), shape)
 
     def _blocks(self, x, Y, q):
         """The segments' sensitivity matrices at x: from the Jacobian the engine has just evaluated
         there (for the tangent), else from a sweep of their own."""
         from .solvers.shooting import segment_blocks
 
+        n = self.model.n_states
         last = getattr(self, "_last_jacobian", None)
         if last is not None and last[0] == x.tobytes():
-            return segment_blocks(self.tr, last[1])
+            return segment_blocks(self.tr, last[1])[:n, :n]
         _, S = self.tr.flow.sensitivities(Y[:, :-1], q)
-        return S[:, : self.tr.n, :]
-
-    def accept(self, x):
-        Y, pu = self.tr.unpack(x)
-        self._set_plane(Y[:, 0], float(pu[0]), float(pu[1]))
+        return S[:n, :n, :]
 
     def describe(self, x):
         from .stability import floquet_multipliers, orbit_verdict
 
         Y, pu = self.tr.unpack(x)
         q = self.tr.q_of(pu)
+        n = self.model.n_states
         tau = np.linspace(0.0, 1.0, 20 * self.tr.M + 1)
-        samples = self.tr.flow.dense(Y, q, tau)
+        samples = self.tr.flow.dense(Y, q, tau)[:n]
         row = {self.name: float(x[-1]), "period": float(pu[0])}
         row.update({f"amplitude_{s}": float(v) for s, v in zip(self.model.states, np.max(np.abs(samples), axis=1))})
         multipliers = floquet_multipliers(self._blocks(x, Y, q))
@@ -629,9 +657,9 @@ class PeriodicFamily(_ShootingFamily):
         if self.model.n_states <= LIOUVILLE_MAX_STATES:
             from .periodic import trace_integral
 
-            n_p = len(self.model.param_names)
+            n_p, n_u = len(self.model.param_names), len(self.model.inputs)
             row["liouville_difference"] = float(np.sum(multipliers.log_abs)) - trace_integral(
-                self.model, self.tr.t_nodes * float(pu[0]), Y, q[:n_p], q[n_p + 1:])
+                self.model, self.tr.t_nodes * float(pu[0]), Y[:n], q[:n_p], q[len(q) - n_u:])
         row.update(max_multiplier=float(np.max(np.abs(others))) if others.size else math.nan,
                    trivial_multiplier=float(abs(multipliers.values[trivial])),
                    multipliers=" ".join(f"{v.real:.6g}{v.imag:+.6g}j" for v in multipliers.values),
@@ -640,12 +668,25 @@ class PeriodicFamily(_ShootingFamily):
         return row
 
 
+def _node_shape(Y):
+    """A periodic interpolant through node states (the last node repeats the first), for a
+    reference orbit known only at its nodes."""
+    from scipy.interpolate import CubicSpline
+
+    tau = np.linspace(0.0, 1.0, Y.shape[1])
+    Y = Y.copy()
+    Y[:, -1] = Y[:, 0]
+    spline = CubicSpline(tau, Y, axis=1, bc_type="periodic")
+    return lambda t: spline(np.mod(np.asarray(t), 1.0))
+
+
 # -- the public entry point ---------------------------------------------------------------------------
 def continuation(problem, param: str, *, to: float, guess=None, arclength: bool = True, ds: float | None = None,
                  ds_min: float | None = None, ds_max: float | None = None, max_steps: int = 200,
                  segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
-                 resume: bool = False, deadline: float | None = None, grow: bool = False, window=None):
+                 resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
+                 phase: str | None = None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -679,6 +720,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         small orbit born at a Hopf point, which exists on one side only).
     window : (float, float), optional
         Stop when the parameter leaves this range.
+    phase : {"poincare", "integral"}, optional
+        Phase condition of a periodic branch, renewed at every point (default: the orbit's own
+        if it was solved with the integral condition, else the Poincaré plane).
 
     Returns
     -------
@@ -699,7 +743,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     if resume and out is None:
         raise InputError("`resume` needs `out`, the directory of the branch to resume")
     family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step, rtol=rtol,
-                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit)
+                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase)
     span = abs(float(to) - float(x0[-1]))
     if ds is None:
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
@@ -736,7 +780,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     return frame
 
 
-def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit):
+def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None):
     from .periodic import PeriodicSolution
     from .stability import equilibrium
 
@@ -749,11 +793,14 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
             step_tau = flow.h
         else:
             step_tau = None if step is None else float(step) / problem.period
+        if phase is None:
+            phase = "integral" if str(problem.stats.get("phase", "")).startswith("phase: integral") else "poincare"
         family = PeriodicFamily(problem.model, param, problem.y_nodes, problem.period, problem.params,
                                 dict(problem.bvp.inputs) if problem.bvp is not None else None,
                                 segments=segments or len(problem.t_nodes) - 1, integrator=integ, step=step_tau,
-                                rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit)
-        x0 = family.tr.pack(problem.y_nodes, np.array([problem.period, problem.params[param]]))
+                                rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit,
+                                phase=phase)
+        x0 = family.tr.pack(family.start_nodes, np.array([problem.period, problem.params[param]]))
         return family, x0
     if isinstance(problem, Model):
         eq = equilibrium(problem, params=params, inputs=inputs, guess=guess)

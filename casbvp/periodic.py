@@ -45,6 +45,70 @@ def time_scaled(model: Model) -> Model:
     return scaled
 
 
+# Harmonics of the reference derivative in the integral phase condition.
+INTEGRAL_PHASE_HARMONICS = 24
+
+
+def integral_phase_model(model: Model, harmonics: int = INTEGRAL_PHASE_HARMONICS) -> Model:
+    """The time-scaled model plus one quadrature state ``w`` with ``dw/dτ = ⟨y(τ), g(τ)⟩``.
+
+    ``g`` is the reference orbit's derivative ŷ'(τ) as a Fourier series of ``harmonics`` terms whose
+    coefficients are parameters (``phase_coef[1..2nK]``), so a new reference changes values, not the
+    model.  ``w(0) = w(1) = 0`` is then the integral phase condition of AUTO-07p and MATCONT,
+    ∫₀¹ ⟨y, ŷ'⟩ dτ = 0 (equivalently ∫⟨y - ŷ, ŷ'⟩ = 0, as ∫⟨ŷ, ŷ'⟩ = 0 for a periodic ŷ),
+    integrated along the orbit by the solve's own integrator.
+    """
+    key = f"_integral_phase_{harmonics}"
+    cached = model.__dict__.get(key)
+    if cached is not None:
+        return cached
+    scaled = time_scaled(model)
+    n, K = model.n_states, int(harmonics)
+    w_name = "phase_integral"
+    while w_name in model.states or w_name in scaled.param_names:
+        w_name += "_"
+    coefficients = {f"phase_coef[{i + 1}]": 0.0 for i in range(2 * n * K)}
+    n_p = len(scaled.param_names)
+
+    def rhs(t, y, p, u):
+        state = y.vector[:n]
+        f = scaled.rhs_function(t, state, p.vector[:n_p], u.vector)
+        c = ca.reshape(p.vector[n_p:], n, 2 * K)
+        # cos/sin of 2πkτ by the angle-addition recurrence: two trig calls instead of 2K.
+        c1, s1 = ca.cos(2 * math.pi * t), ca.sin(2 * math.pi * t)
+        ck, sk = c1, s1
+        g = ca.SX.zeros(n)
+        for k in range(K):
+            g += c[:, 2 * k] * ck + c[:, 2 * k + 1] * sk
+            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+        return ca.vertcat(f, ca.dot(state, g))
+
+    extended = Model((*model.states, w_name), rhs, {**scaled.defaults, **coefficients}, model.inputs,
+                     name=f"{model.name}_periodic_integral", pairs=model.pairs, aliases=model.aliases,
+                     units=model.units, positive=scaled.positive)
+    model.__dict__[key] = extended
+    return extended
+
+
+def reference_coefficients(model: Model, shape, T: float, p, u, harmonics: int = INTEGRAL_PHASE_HARMONICS):
+    """Fourier coefficients of the reference derivative ŷ'(τ) = T·f(ŷ(τ)), scaled to unit RMS, in
+    the layout of :func:`integral_phase_model` (column-major (n, 2K): cos, sin per harmonic)."""
+    n, K = model.n_states, int(harmonics)
+    N = 8 * K
+    tau = np.arange(N) / N
+    Y = shape(tau)
+    F = np.column_stack([T * np.array(model.rhs_function(T * ti, Y[:, j], p, u)).reshape(-1)
+                         for j, ti in enumerate(tau)])
+    rms = float(np.sqrt(np.mean(F ** 2)))
+    if not (rms > 0 and math.isfinite(rms)):
+        raise InputError("the guess orbit does not move (f = 0 along it): no integral phase condition; give another guess")
+    spectrum = np.fft.rfft(F / rms, axis=1) / N
+    C = np.empty((n, 2 * K))
+    C[:, 0::2] = 2 * spectrum[:, 1:K + 1].real
+    C[:, 1::2] = -2 * spectrum[:, 1:K + 1].imag
+    return C.reshape(-1, order="F")
+
+
 def period_name(model: Model) -> str:
     name = "period"
     while name in model.param_names or name in model.inputs or name in model.states:
@@ -87,7 +151,8 @@ class PeriodicSolution(Solution):
             raise InputError("times must be finite")
         tau = np.mod(t, self.period) / self.period
         tau[np.isclose(t, self.period, rtol=1e-14, atol=0.0)] = 1.0
-        return self._flow.dense(self.y_nodes, self._q, tau)
+        nodes = getattr(self, "_dense_nodes", self.y_nodes)
+        return self._flow.dense(nodes, self._q, tau)[: self.model.n_states]
 
     def summary(self) -> dict:
         out = super().summary()
@@ -130,9 +195,11 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     period : float, optional
         First guess of T for an autonomous model; the (fixed) forcing period for a model that
         depends on t, whose periodic response then needs no phase condition.
-    phase : "poincare" or {state: value}
+    phase : "poincare", "integral" or {state: value}
         ``"poincare"``: y(0) lies on the plane through the guess's start orthogonal to the flow
-        there; ``{"v1": 0.0}``: that state has that value at t = 0 (a point condition).
+        there; ``"integral"``: the integral condition of AUTO-07p/MATCONT, ∫⟨y, ŷ'⟩dτ = 0 against
+        the guess ŷ (see :func:`integral_phase_model`); ``{"v1": 0.0}``: that state has that value
+        at t = 0 (a point condition).
     segments, integrator, step, rtol, atol, method, tol, max_iter, jit, verbose
         As in :func:`casbvp.solve`; ``step`` in seconds of physical time.
     transient : float, optional
@@ -162,10 +229,25 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     scaled = time_scaled(model)
     name = period_name(model)
     n = model.n_states
-    bc, phase_note = _conditions(model, shape, T0, phase, p, u, autonomous)
     base = dict(zip(model.param_names, p.tolist()))
     shown = f" ({', '.join(f'{k} = {v:g}' for k, v in base.items())})" if 0 < len(base) <= 3 else ""
-    if autonomous:
+    integral = autonomous and isinstance(phase, str) and phase == "integral"
+    if integral:
+        scaled = integral_phase_model(model)
+        coefficients = reference_coefficients(model, shape, T0, p, u)
+        extra = {f"phase_coef[{i + 1}]": float(c) for i, c in enumerate(coefficients)}
+        bc = _integral_conditions(n)
+        phase_note = (f"phase: integral condition ∫⟨y, ŷ'⟩dτ = 0 against the guess, ŷ' by "
+                      f"{INTEGRAL_PHASE_HARMONICS} harmonics")
+        bvp = BVP(scaled, (0.0, 1.0), bc, params={**base, **extra}, unknowns={name: T0}, inputs=inputs,
+                  title=f"{model.name}: periodic orbit{shown}")
+        guess_shape = shape
+        shape = lambda tau: np.vstack([guess_shape(tau), np.zeros((1, np.size(tau)))])  # noqa: E731
+    else:
+        bc, phase_note = _conditions(model, shape, T0, phase, p, u, autonomous)
+    if integral:
+        pass  # built above
+    elif autonomous:
         bvp = BVP(scaled, (0.0, 1.0), bc, params=base, unknowns={name: T0}, inputs=inputs,
                   title=f"{model.name}: periodic orbit{shown}")
     else:
@@ -200,6 +282,17 @@ def _inputs(model, inputs) -> np.ndarray:
     return u
 
 
+def _integral_conditions(n: int) -> LinearBC:
+    """y(0) = y(1) for the n states, and the quadrature state w(0) = 0, w(1) = 0."""
+    A = np.zeros((n + 2, n + 1))
+    B = np.zeros((n + 2, n + 1))
+    A[:n, :n] = np.eye(n)
+    B[:n, :n] = -np.eye(n)
+    A[n, n] = 1.0
+    B[n + 1, n] = 1.0
+    return LinearBC(A, B, np.zeros(n + 2))
+
+
 def _conditions(model, shape, T, phase, p, u, autonomous):
     """Periodicity rows, plus the phase row for an autonomous model."""
     n = model.n_states
@@ -222,7 +315,7 @@ def _conditions(model, shape, T, phase, p, u, autonomous):
         value = float(value)
         note = f"phase: {model.states[k]}(0) = {value:g}"
     else:
-        raise InputError(f"`phase` must be 'poincare' or {{state: value}} (one state), got {phase!r}")
+        raise InputError(f"`phase` must be 'poincare', 'integral' or {{state: value}} (one state), got {phase!r}")
     A = np.vstack([eye, row[None, :]])
     B = np.vstack([-eye, np.zeros((1, n))])
     C = np.append(np.zeros(n), value)
@@ -236,7 +329,11 @@ def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, sta
     solution.model = model
     solution.period = T
     solution.t_nodes = inner.t_nodes * T
-    solution.params = {k: v for k, v in inner.params.items() if k != name}
+    n = model.n_states
+    # The integral phase condition's quadrature state is the solver's, not the orbit's.
+    solution._dense_nodes = inner.y_nodes
+    solution.y_nodes = inner.y_nodes[:n]
+    solution.params = {k: v for k, v in inner.params.items() if k != name and not k.startswith("phase_coef[")}
     solution.unknowns = {"period": T} if autonomous else {}
     solution.title = inner.title
     stats = dict(inner.stats)
@@ -250,7 +347,7 @@ def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, sta
     if inner.success:
         Y = inner.y_nodes
         _, S = inner._flow.sensitivities(Y[:, :-1], inner._q)
-        multipliers = floquet_multipliers(S[:, : model.n_states, :])
+        multipliers = floquet_multipliers(S[:n, :n, :])
         values, logs = multipliers.values, multipliers.log_abs
         trivial, verdict = orbit_verdict(multipliers)
         if not autonomous:
@@ -286,8 +383,9 @@ def _forced_verdict(values: np.ndarray) -> Verdict:
 
 def _trace_integral(model, solution) -> float:
     # The orbit's parameter vector is the time-scaled model's: the model's, the period, the inputs.
-    n_p = len(model.param_names)
-    return trace_integral(model, solution.t_nodes, solution.y_nodes, solution._q[:n_p], solution._q[n_p + 1:])
+    n_p, n_u = len(model.param_names), len(model.inputs)
+    q = solution._q
+    return trace_integral(model, solution.t_nodes, solution.y_nodes, q[:n_p], q[len(q) - n_u:])
 
 
 def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:

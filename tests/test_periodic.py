@@ -157,3 +157,16 @@ def test_periodic_bad_input_and_nothing_found():
     # A damped oscillator has no limit cycle: the simulated guess says so.
     with pytest.raises(casbvp.NotFoundError, match="decays to an equilibrium"):
         casbvp.periodic(vdp, params={"mu": -0.5})
+
+
+def test_integral_phase_condition_gives_the_same_orbit_and_branch(vdp1):
+    model = casbvp.van_der_pol()
+    orbit = casbvp.periodic(model, params={"mu": 1.0}, step=1e-3, segments=40, phase="integral")
+    assert orbit.period == pytest.approx(vdp1.period, rel=1e-11)
+    assert orbit.amplitude["x"] == pytest.approx(vdp1.amplitude["x"], rel=1e-10)
+    assert orbit.y_nodes.shape == vdp1.y_nodes.shape  # the quadrature state stays inside
+    assert "integral" in orbit.stats["phase"]
+    branch = casbvp.continuation(orbit, "mu", to=2.0)
+    assert branch.attrs["stop"] == "target reached"
+    direct = casbvp.periodic(model, params={"mu": 2.0}, step=1e-3, segments=40)
+    assert branch["period"].iloc[-1] == pytest.approx(direct.period, rel=1e-9)
