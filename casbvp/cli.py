@@ -79,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
     periodic.add_argument("--guess", help="comma-separated start state of the simulated guess (default: the file's, "
                                           "else 0.1 in every state)")
     periodic.add_argument("--period", type=float, help="first guess of the period (s); for a forced model the forcing period")
-    periodic.add_argument("--phase", help="poincare (default) or STATE=VALUE, e.g. v1=0")
+    periodic.add_argument("--phase", help="poincare (default), integral, or STATE=VALUE (e.g. v1=0)")
     periodic.add_argument("--segments", type=int, help="shooting segments around the orbit (default ≥ 20)")
     periodic.add_argument("--integrator", choices=["rk4", "cvodes", "collocation"], help="default rk4")
     periodic.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
@@ -311,14 +311,15 @@ def _overrides(items, system):
 def _phase(text):
     from .errors import InputError
 
-    if text is None or text == "poincare":
+    if text is None or text in ("poincare", "integral"):
         return text
     name, sep, value = text.partition("=")
-    try:
-        return {name.strip(): float(value)} if sep else None
-    except ValueError:
-        pass
-    raise InputError(f"--phase must be 'poincare' or STATE=VALUE (e.g. v1=0), got {text!r}")
+    if sep:
+        try:
+            return {name.strip(): float(value)}
+        except ValueError:
+            pass
+    raise InputError(f"--phase must be 'poincare', 'integral' or STATE=VALUE (e.g. v1=0), got {text!r}")
 
 
 def _periodic(args) -> int:

@@ -284,6 +284,16 @@ class Engine:
                 stop = f"singular Jacobian at {self.family.name} = {x_new[-1]:.8g}"
                 events.append({"kind": "stopped", "index": index + 1, self.family.name: float(x_new[-1]), "detail": stop})
                 break
+            if s.arclength and not target_crossed and not self._close_enough(current, x_new, x_pred, t_new, ds):
+                # The corrector landed far from the prediction or on a turned branch: a step this
+                # long risks jumping to another part of the curve.
+                if ds * 0.5 < s.ds_min:
+                    stop = f"the branch turns too sharply to follow at {self.family.name} = {current.x[-1]:.8g}"
+                    events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
+                                   "detail": stop})
+                    break
+                current.ds = ds * 0.5
+                continue
             if s.window is not None and not (s.window[0] <= x_new[-1] <= s.window[1]):
                 stop = (f"{self.family.name} = {x_new[-1]:.8g} left the window [{s.window[0]:g}, {s.window[1]:g}]: "
                         "the branch does not reach the target there")
@@ -311,6 +321,18 @@ class Engine:
                 break
         self.last = current
         return events, stop
+
+    # Largest turn of the tangent in one step (60°) and largest corrector move (in units of ds): a
+    # guard against jumping across to another part of the curve, loose enough not to crawl
+    # through the sharp turns of long-horizon BVP branches.
+    MIN_TANGENT_COSINE = 0.5
+    MAX_CORRECTION = 1.5
+
+    def _close_enough(self, current: _Point, x_new, x_pred, t_new, ds) -> bool:
+        w = self.weights(current.x)
+        cosine = float(np.sum(w * current.tangent * t_new))
+        moved = math.sqrt(float(np.sum(w * (x_new - x_pred) ** 2)))
+        return cosine >= self.MIN_TANGENT_COSINE and moved <= self.MAX_CORRECTION * ds
 
     def _events(self, old: _Point, new: _Point, tests_old, tests_new, index):
         events = []

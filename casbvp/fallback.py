@@ -2,9 +2,10 @@
 
 In order, each within what is left of the time budget:
 
-1. four times the segments (shorter segments keep the sensitivities moderate);
+1. more segments: four times as many, and at least the default count from the linearization
+   (shorter segments keep the sensitivities moderate);
 2. a simulated guess (the IVP from y(a) completed by zeros in the free states);
-3. pseudo-arclength continuation in the conditions' values, C → s·C from s = 0 -- valid where
+3. pseudo-arclength continuation (on at least the default number of segments) in the conditions' values, C → s·C from s = 0 -- valid where
    y ≡ 0 solves the s = 0 problem: an autonomous model with f(0) = 0 (an equilibrium at the
    origin, zero inputs);
 4. pseudo-arclength continuation in the nonlinear terms, from the linear problem at s = 0.
@@ -22,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
-from .solvers.shooting import MAX_SEGMENTS
+from .solvers.shooting import MAX_SEGMENTS, default_segments
 
 
 def _applicable_bc_homotopy(bvp) -> str | None:
@@ -74,16 +75,22 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
         record(step, solution.status.value, t0, segments=segments)
         return solution if solution.success else None
 
+    try:
+        default = default_segments(bvp)
+    except InputError:
+        default = M
+    more = min(MAX_SEGMENTS, max(4 * M, default))
+    steady = max(M, default)
     steps = []
-    if 4 * M <= MAX_SEGMENTS:
-        steps.append(("more segments", lambda: run("more segments", 4 * M, guess)))
+    if more > M:
+        steps.append(("more segments", lambda: run("more segments", more, guess)))
     if not (isinstance(guess, str) and guess == "simulate"):
         steps.append(("simulated guess", lambda: run("simulated guess", M, "simulate")))
     steps.append(("continuation in the conditions' values",
-                  lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, M, deadline,
+                  lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, steady, deadline,
                                     record, run, "continuation in the conditions' values")))
     steps.append(("continuation in the nonlinear terms",
-                  lambda: _continue(bvp, "homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), attempt, M,
+                  lambda: _continue(bvp, "homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), attempt, steady,
                                     deadline, record, run, "continuation in the nonlinear terms")))
     for step, action in steps:
         if time.perf_counter() > deadline:

@@ -140,8 +140,9 @@ def _periodic(section: dict, model: Model) -> dict:
                                        f"got {len(out[key])}")
         elif key == "phase":
             if isinstance(value, str):
-                if value != "poincare":
-                    raise ProblemFileError(f"[periodic] `phase` must be \"poincare\" or a table {{state = value}}, got {value!r}")
+                if value not in ("poincare", "integral"):
+                    raise ProblemFileError(f"[periodic] `phase` must be \"poincare\", \"integral\" or a table "
+                                           f"{{state = value}}, got {value!r}")
                 out[key] = value
             elif isinstance(value, dict) and len(value) == 1:
                 (state, number), = value.items()

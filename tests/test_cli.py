@@ -28,7 +28,7 @@ def test_solve_json(capsys):
 
 
 def test_not_solved_exits_1(capsys):
-    code = main(["solve", "divergence-2dof", "--segments", "1", "--json"])
+    code = main(["solve", "divergence-2dof", "--segments", "1", "--json", "--no-fallback"])
     summary = json.loads(capsys.readouterr().out)
     assert code == 1 and summary["success"] is False and summary["status"] == "non_finite"
 
@@ -85,3 +85,64 @@ def test_file_method_options_serve_their_method(tmp_path, capsys):
     capsys.readouterr()
     assert main(["solve", str(path), "--json", "--method", "ipopt"]) == 0
     assert json.loads(capsys.readouterr().out)["stats"]["backend"]["objective"] == "least-squares"
+
+
+def test_solve_falls_back_unless_told_not_to(capsys):
+    assert main(["solve", "divergence-2dof", "--segments", "1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["success"] and summary["stats"]["fallback"][1]["step"] == "more segments"
+    assert summary["segments"] == 70  # the default count from the linearization (more than 4 x 1)
+    assert summary["log10_growth"] is not None
+
+
+def test_periodic_command(tmp_path, capsys):
+    out = tmp_path / "orbit"
+    assert main(["periodic", "van-der-pol", "--json", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["period"] == pytest.approx(6.6632868593231, rel=1e-10)
+    assert summary["amplitude"]["x"] == pytest.approx(2.00861986087484, rel=1e-9)
+    assert summary["stability"] == "stable"
+    assert abs(summary["liouville"]["difference"]) < 1e-9
+    assert sorted(p.name for p in out.iterdir()) == ["multipliers.png", "phase.png", "summary.json", "trajectory.csv",
+                                                     "xt.png"]
+    trajectory = pd.read_csv(out / "trajectory.csv")
+    assert trajectory["t"].iloc[-1] == pytest.approx(summary["period"])
+
+
+def test_periodic_command_bad_input_and_nothing_found(capsys):
+    assert main(["periodic", "van-der-pol", "--phase", "v"]) == 2
+    assert "--phase must be" in capsys.readouterr().err
+    assert main(["periodic", "van-der-pol", "--param", "nu=2"]) == 2
+    assert "unknown parameter 'nu'" in capsys.readouterr().err
+    assert main(["periodic", "van-der-pol", "--param", "mu=-0.5"]) == 1
+    assert "no periodic orbit found" in capsys.readouterr().err
+
+
+def test_stability_command(capsys):
+    assert main(["stability", "hopf-2dof", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["verdict"] == "unstable" and summary["max_real_part"] > 0
+    assert main(["stability", "hopf-2dof", "--param", "beta[1]=0.0"]) == 0
+    assert "stable: largest real part" in capsys.readouterr().out
+
+
+def test_continue_command_with_hopf(tmp_path, capsys):
+    out = tmp_path / "branch"
+    code = main(["continue", "hopf-2dof", "--param", "beta[1]", "--to", "0.0", "--of", "equilibrium", "--follow-hopf",
+                 "--out", str(out), "--json", "-q"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["kind"] == ["equilibrium", "periodic"]
+    hopf = [e for e in summary["events"][0] if e["kind"] == "hopf"]
+    assert hopf[0]["beta[1]"] == pytest.approx(0.0690769556, abs=1e-9)
+    for name in ("branch.csv", "events.json", "bifurcation.png", "periodic/branch.csv"):
+        assert (out / name).exists()
+
+
+def test_continue_command_bvp_and_exit_codes(capsys):
+    assert main(["continue", "table10-set1-comb3-a", "--param", "homotopy:bc", "--to", "1", "--natural", "-q"]) == 1
+    assert "natural continuation cannot pass a fold" in capsys.readouterr().out
+    assert main(["continue", "table10-set1-comb3-a", "--param", "homotopy:bc", "--to", "1", "--json", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["stop"] == ["target reached"]
+    assert main(["continue", "van-der-pol", "--param", "mu", "--to", "2", "--of", "bvp"]) == 2
+    assert "needs [interval] and [bc]" in capsys.readouterr().err

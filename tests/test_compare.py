@@ -105,7 +105,7 @@ def test_a_process_that_dies_is_a_row_and_the_missing_reference_is_explained(mon
 
 def test_a_failed_reference_gives_nan_errors_and_says_why():
     bvp = casbvp.load("divergence-2dof")
-    failed = casbvp.solve(bvp, segments=1, throw=False)
+    failed = casbvp.solve(bvp, segments=1, throw=False, fallback=None)
     frame = casbvp.compare(bvp, ("kalnins-lestingi",), isolate=False, reference=failed)
     assert frame["success"].all() and frame["error"].isna().all()
     assert not frame.attrs["reference"]["success"] and "non_finite" in frame.attrs["reference"]["message"]

@@ -10,7 +10,7 @@ from reference import TABLE10, manufactured, thesis_chain
 
 def test_long_horizon_one_segment_fails_and_enough_segments_solve():
     bvp = casbvp.load("divergence-2dof")
-    one = casbvp.solve(bvp, segments=1, throw=False)
+    one = casbvp.solve(bvp, segments=1, throw=False, fallback=None)
     assert not one.success
     assert one.status is Status.NON_FINITE
     assert "more segments" in one.message
@@ -29,7 +29,7 @@ def test_long_horizon_one_segment_fails_and_enough_segments_solve():
 def test_throw_raises_solve_error_that_carries_the_last_iterate():
     bvp = casbvp.load("divergence-2dof")
     with pytest.raises(casbvp.SolveError) as err:
-        casbvp.solve(bvp, segments=1)
+        casbvp.solve(bvp, segments=1, fallback=None)
     failed = err.value.solution
     assert failed.status is Status.NON_FINITE and not failed.success
     assert failed.y_nodes.shape == (4, 2)
