@@ -188,7 +188,7 @@ def _runs(frame, x_column, y_column):
     where the stability does, not at the nearest computed point."""
     if len(frame) == 0:
         return
-    labels = list(frame["stability"]) if "stability" in frame else ["stable"] * len(frame)
+    labels = list(frame["stability"]) if "stability" in frame else ["solutions"] * len(frame)
     x, y = frame[x_column].to_numpy(float), frame[y_column].to_numpy(float)
     margin = None
     if "max_real" in frame:
@@ -226,7 +226,7 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     if isinstance(branches, pd.DataFrame):
         branches = [branches]
     param = branches[0].attrs.get("param")
-    periodic = [b for b in branches if b.attrs.get("kind") == "periodic"]
+    periodic = [b for b in branches if b.attrs.get("kind") in ("periodic", "bvp")]
     fig, axes = plt.subplots(2 if periodic else 1, 1, figsize=(8, 6.5 if periodic else 4), sharex=True, squeeze=False)
     ax_amp = axes[0, 0]
     colors = iter(["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"])
@@ -258,7 +258,8 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
             column = "max_abs_state"
             ylabel = "max |state| over the nodes"
         for stability, xs, ys in _runs(branch, param, column):
-            ax_amp.plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4, label=f"{kind}: {stability}")
+            ax_amp.plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4,
+                        label=f"{kind}: {stability}" if kind != "bvp" else "BVP solutions")
         for event in branch.attrs.get("events", []):
             if event["kind"] in ("hopf", "fold", "branch_point"):
                 value = event.get(param)
@@ -266,6 +267,16 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
                     if value is not None else None
                 if y is not None:
                     mark(ax_amp, value, y, event["kind"])
+        if kind == "bvp":
+            # The free values at t = a: what the continuation is really solving for.
+            spans = {c: float(np.ptp(branch[c].to_numpy(float))) for c in branch.columns if c.endswith("(a)")}
+            largest = max(spans.values(), default=0.0)
+            free = [c for c, span in spans.items() if span > 0.01 * largest]
+            for name in free:
+                axes[1, 0].plot(x, branch[name], "-", lw=1.2, label=name)
+            axes[1, 0].set_ylabel("free values at t = a")
+            axes[1, 0].legend(fontsize=8, loc="best")
+            axes[1, 0].grid(alpha=0.3)
         if kind == "periodic":
             for stability, xs, ys in _runs(branch, param, "period"):
                 axes[1, 0].plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4)
@@ -278,7 +289,8 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     unique = dict(zip(labels, handles))
     ax_amp.legend(unique.values(), unique.keys(), fontsize=8, loc="best")
     axes[-1, 0].set_xlabel(param)
-    fig.suptitle(title or f"bifurcation diagram in {param} (solid: stable, dashed: unstable)", fontsize=10)
+    what = "solid: stable, dashed: unstable" if any(b.attrs.get("kind") != "bvp" for b in branches) else "BVP solutions"
+    fig.suptitle(title or f"branch in {param} ({what})", fontsize=10)
     fig.tight_layout()
     return _finish(fig, path)
 
