@@ -227,6 +227,7 @@ class Engine:
         """
         s = self.s
         direction = 1.0 if s.to >= x0[-1] else -1.0
+        x0 = self.family.accept(x0)
         if tangent0 is None:
             tangent0, sign0 = self.tangent(x0, direction=direction)
         else:
@@ -279,6 +280,7 @@ class Engine:
                     break
                 current.ds = ds * 0.5
                 continue
+            x_new = self.family.accept(x_new)
             t_new, sign_new = self.tangent(x_new, previous=current.tangent)
             if t_new is None:
                 stop = f"singular Jacobian at {self.family.name} = {x_new[-1]:.8g}"
@@ -293,6 +295,7 @@ class Engine:
                                    "detail": stop})
                     break
                 current.ds = ds * 0.5
+                self.family.accept(current.x)  # back to the reference of the last accepted point
                 continue
             if s.window is not None and not (s.window[0] <= x_new[-1] <= s.window[1]):
                 stop = (f"{self.family.name} = {x_new[-1]:.8g} left the window [{s.window[0]:g}, {s.window[1]:g}]: "
@@ -470,7 +473,7 @@ class EquilibriumFamily:
         return row
 
     def accept(self, x):
-        return None
+        return x
 
 
 class _ShootingFamily:
@@ -576,7 +579,7 @@ class BVPFamily(_ShootingFamily):
         return row
 
     def accept(self, x):
-        return None
+        return x
 
 
 class PeriodicFamily(_ShootingFamily):
@@ -643,13 +646,21 @@ class PeriodicFamily(_ShootingFamily):
         self._build(bvp)
 
     def accept(self, x):
+        """Renew the phase condition against the orbit x; returns x consistent with it (for the
+        integral condition the quadrature state's node values are recomputed for the new reference)."""
         Y, pu = self.tr.unpack(x)
-        shape = None
-        if self.phase == "integral":
-            q = self.tr.q_of(pu)
-            n = self.model.n_states
-            shape = lambda tau: self.tr.flow.dense(Y, q, np.asarray(tau))[:n]  # noqa: E731
-        self._set_reference(Y, float(pu[0]), float(pu[1]), shape)
+        if self.phase != "integral":
+            self._set_reference(Y, float(pu[0]), float(pu[1]), None)
+            return x
+        q = self.tr.q_of(pu)
+        n = self.model.n_states
+        old_flow = self.tr.flow
+        self._set_reference(Y, float(pu[0]), float(pu[1]), lambda tau: old_flow.dense(Y, q, np.asarray(tau))[:n])
+        Y = Y.copy()
+        Y[n, :] = 0.0
+        increments = self.tr.flow.propagate(Y[:, :-1], self.tr.q_of(pu))[n]
+        Y[n, 1:] = np.cumsum(increments)
+        return self.tr.pack(Y, pu)
 
     def _blocks(self, x, Y, q):
         """The segments' sensitivity matrices at x: from the Jacobian the engine has just evaluated
@@ -780,12 +791,10 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     out_dir = Path(out) if out is not None else None
     if resume:
         rows, x0, tangent0, ds0, start_index = _load_state(out_dir, family, x0)
-        family.accept(x0)
 
     def on_point(index, point, info):
         if index == start_index and resume:
             return
-        family.accept(point.x)
         rows.append({"point": index, **info})
         if out_dir is not None:
             _save_state(out_dir, rows, point, index)

@@ -132,7 +132,7 @@ def test_integrator_failure_is_a_status_not_an_exception(integrator):
     # x' = x^2 from x(0) = 1 blows up at t = 1: CVODES gives up, the collocation Newton fails.
     model = casbvp.Model(["x"], {"x": "x^2"})
     bvp = casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC([[1.0]], [[0.0]], [1.0]))
-    sol = casbvp.solve(bvp, integrator=integrator, segments=1, step=0.01, max_iter=5, throw=False)
+    sol = casbvp.solve(bvp, integrator=integrator, segments=1, step=0.01, max_iter=5, throw=False, fallback=None)
     assert not sol.success
     ivp = casbvp.simulate(model, [1.0], (0.0, 2.0), integrator=integrator, segments=1, step=0.01)
     assert not ivp.success and ivp.status is casbvp.Status.NON_FINITE
