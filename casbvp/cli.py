@@ -101,8 +101,9 @@ def _parser() -> argparse.ArgumentParser:
     cont = sub.add_parser("continue", help="follow equilibria, periodic orbits or BVP solutions in a parameter",
                           epilog="Exit codes: 0 the target was reached, 1 the branch stopped before it, 2 bad input.")
     cont.add_argument("file", help="problem file, or a bundled problem name")
-    cont.add_argument("--param", required=True, help="a model parameter (mu, beta[1]); for BVPs also homotopy:bc or "
-                                                      "homotopy:nonlinear (from 0 to 1)")
+    cont.add_argument("--param", required=True, help="a model parameter (mu, beta[1]); for BVPs also a boundary value "
+                                                      "fixed by a condition (v1(b)), homotopy:bc or homotopy:nonlinear "
+                                                      "(from 0 to 1)")
     cont.add_argument("--to", required=True, type=float, help="target value of the parameter")
     cont.add_argument("--of", choices=["bvp", "equilibrium", "periodic"],
                       help="what to follow (default: the BVP when the file has [bc], else equilibria)")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -44,7 +45,8 @@ LIOUVILLE_MAX_STATES = 20
 def _param_index(model: Model, name: str) -> int:
     if name not in model.param_names:
         raise InputError(f"unknown parameter {name!r} to continue in; expected one of: "
-                         f"{', '.join(model.param_names) or '(none)'}" + (", or " + ", ".join(HOMOTOPIES)))
+                         f"{', '.join(model.param_names) or '(none)'}; for a BVP also " + ", ".join(HOMOTOPIES)
+                         + " or a boundary value such as v1(b)")
     return model.param_names.index(name)
 
 
@@ -528,9 +530,44 @@ def _with_placeholder(bc, model: Model, param: str, value: float, scale_values: 
     return NonlinearBC(g)
 
 
+_BOUNDARY_VALUE = re.compile(r"^(?P<state>[A-Za-z_][A-Za-z0-9_]*(\[[0-9]+\])?)\((?P<end>a|b)\)$")
+
+
+def _boundary_row(bvp, state: str, end: str, param: str):
+    """(row, coefficient) of the linear condition that fixes ``state`` at ``end`` alone."""
+    if not isinstance(bvp.bc, LinearBC):
+        raise InputError(f"continuation in the boundary value {param!r} needs linear conditions A·y(a) + B·y(b) = C")
+    k = bvp.model.state_index(state)
+    here, there = (bvp.bc.A, bvp.bc.B) if end == "a" else (bvp.bc.B, bvp.bc.A)
+    rows = [j for j in range(here.shape[0])
+            if here[j, k] != 0 and np.count_nonzero(here[j]) == 1 and not np.any(there[j])]
+    if len(rows) != 1:
+        fixed = [f"{bvp.model.states[int(np.flatnonzero(M[j])[0])]}({e})" for j in range(bvp.bc.A.shape[0])
+                 for M, other, e in ((bvp.bc.A, bvp.bc.B, "a"), (bvp.bc.B, bvp.bc.A, "b"))
+                 if np.count_nonzero(M[j]) == 1 and not np.any(other[j])]
+        raise InputError(f"no condition fixes {param} alone; boundary values that can be continued: "
+                         f"{', '.join(fixed) or '(none)'}")
+    return rows[0], float(here[rows[0], k])
+
+
+def _boundary_value_bc(bc: LinearBC, model: Model, lam_name: str, row: int, coefficient: float, value: float):
+    """A·y(a) + B·y(b) = C with C[row] = coefficient·λ, plus the placeholder ``λ - value``."""
+    states, names = model.states, model.param_names
+    C = ca.DM(bc.C)
+
+    def g(ya, yb, p):
+        rows = ca.mtimes(ca.DM(bc.A), ya.vector) + ca.mtimes(ca.DM(bc.B), yb.vector) - C
+        rows[row] = rows[row] + C[row] - coefficient * p[lam_name]
+        return ca.vertcat(rows, p[lam_name] - value)
+
+    del states, names
+    return NonlinearBC(g)
+
+
 class BVPFamily(_ShootingFamily):
-    """Solutions of a BVP as a model parameter, the conditions' values (``homotopy:bc``: C → s·C)
-    or the nonlinear terms (``homotopy:nonlinear``) change."""
+    """Solutions of a BVP as a model parameter, one boundary value (``"v1(b)"``: the value a
+    linear condition fixes), the conditions' values (``homotopy:bc``: C → s·C) or the nonlinear
+    terms (``homotopy:nonlinear``) change."""
 
     kind = "bvp"
 
@@ -543,12 +580,19 @@ class BVPFamily(_ShootingFamily):
         params = dict(bvp.params)
         for unknown in bvp.unknowns:
             params.pop(unknown, None)
+        boundary = _BOUNDARY_VALUE.match(param)
         if param in HOMOTOPIES:
             kind = param.split(":")[1]
             model = homotopy_model(model, kind)
             lam_name = model.param_names[-1]
             value = 0.0 if start_value is None else float(start_value)
             bc = _with_placeholder(bvp.bc, model, lam_name, value, scale_values=(kind == "bc"))
+        elif boundary and param not in model.param_names:
+            row, coefficient = _boundary_row(bvp, boundary.group("state"), boundary.group("end"), param)
+            model = homotopy_model(model, "bc")  # one spare parameter (the rhs does not use it) carries λ
+            lam_name = model.param_names[-1]
+            value = float(bvp.bc.C[row]) / coefficient if start_value is None else float(start_value)
+            bc = _boundary_value_bc(bvp.bc, model, lam_name, row, coefficient, value)
         else:
             _param_index(model, param)
             if param in bvp.unknowns:
@@ -728,7 +772,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         A Model: its equilibria (from ``guess``, default the origin), with Hopf detection; a
         PeriodicSolution: the orbit's family; a BVP: its solutions.
     param : str
-        A model parameter (``"mu"``, ``"beta[1]"``); for a BVP also ``"homotopy:bc"`` (the
+        A model parameter (``"mu"``, ``"beta[1]"``); for a BVP also a boundary value that a linear
+        condition fixes (``"v1(b)"``, ``"x2(a)"``), ``"homotopy:bc"`` (the
         conditions' values C → s·C, s from 0, where y ≡ 0 solves the s = 0 problem) or
         ``"homotopy:nonlinear"`` (nonlinear terms scaled by s from the linear problem, s = 0).
     to : float

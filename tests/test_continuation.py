@@ -150,3 +150,17 @@ def test_continuation_bad_input(hopf_model):
         casbvp.continuation(hopf_model, "beta[1]", to=1.0, resume=True)
     with pytest.raises(casbvp.InputError, match="`fallback` must be 'auto' or None"):
         casbvp.solve(casbvp.load("table4-set1-fdv"), fallback="always")
+
+
+def test_continuation_in_a_boundary_value_matches_direct_solves():
+    # The linear Table 4 problem: every point of the branch in v1(b) is the BVP with that value.
+    bvp = casbvp.load("table4-set1-fdv")
+    branch = casbvp.continuation(bvp, "v1(b)", to=1.5)
+    assert branch.attrs["stop"] == "target reached" and branch["v1(b)"].iloc[-1] == pytest.approx(1.5, abs=1e-12)
+    C = bvp.bc.C.copy()
+    C[2] = 1.5
+    direct = casbvp.solve(bvp.replace(bc=casbvp.LinearBC(bvp.bc.A, bvp.bc.B, C)), segments=int(branch.attrs["last_nodes"].shape[1] - 1))
+    np.testing.assert_allclose(branch.attrs["last_nodes"], direct.y_nodes, rtol=1e-9, atol=1e-12)
+    with pytest.raises(casbvp.InputError, match="no condition fixes v1\\(a\\) alone; boundary values that can be "
+                                               "continued: x1\\(a\\), x2\\(a\\), v1\\(b\\), v2\\(b\\)"):
+        casbvp.continuation(bvp, "v1(a)", to=1.0)
