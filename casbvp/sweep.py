@@ -1,0 +1,718 @@
+"""Parameter sweeps and stability maps: a local process pool by default, a Dask cluster on request.
+
+A sweep is a grid of parameter values (a full factorial of axes, or a Latin hypercube), split into
+chunks that are fixed by the grid alone, so the results do not depend on scheduling.  Each chunk
+is one task: the worker builds the problem once from its *specification* (the problem file's
+text, or an importable builder function) and caches it, evaluates its points, and returns rows;
+CasADi objects never cross process or machine boundaries.  Every finished chunk is written at
+once as one Parquet file of the output dataset (under a temporary name, then renamed), so an
+interrupted sweep loses at most the chunks in flight, and ``resume`` skips the chunks on disk.
+
+Classes (column ``stability``):
+
+* ``what="stability"``: the equilibrium's eigenvalues -- ``stable`` (largest real part < 0),
+  ``marginal`` (zero to rounding), ``unstable``; figure of merit ``max_real_eig``;
+* ``what="simulate"``: the IVP from the problem's y(a) over its interval -- ``decays`` (the
+  envelope of the last tenth is below a tenth of the first tenth's), ``grows`` (above ten times, or
+  not finite), ``bounded`` otherwise; figure of merit ``log10_growth`` of the envelope;
+* ``what="periodic"``: the limit cycle from a simulated guess -- ``stable_cycle`` /
+  ``unstable_cycle`` / ``inconclusive_cycle`` (Floquet verdict), ``no_cycle`` (the motion decays,
+  grows or never settles); figures of merit ``amplitude_<state>``, ``period``, ``max_multiplier``;
+* ``what="bvp"``: ``solved`` / ``unsolved`` by casbvp's own residual check; ``max_residual`` and
+  the states at a.
+
+A point whose evaluation fails gets class ``failed`` with its status and message; the sweep goes on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CasbvpError, InputError
+
+WHATS = ("stability", "simulate", "periodic", "bvp")
+# Points per task: cheap eigenvalue points in large chunks (the per-task overhead is a few ms),
+# solves in small ones (so that two workers share 400 points evenly).
+DEFAULT_CHUNK = {"stability": 500, "simulate": 8, "periodic": 4, "bvp": 4}
+_FIELD = r"[A-Za-z_][A-Za-z0-9_]*(\[[0-9]+\])?"
+_NUMBER = r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?"
+
+
+# -- the grid -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Axis:
+    """One swept parameter: its values, or (for a Latin hypercube) its range."""
+
+    name: str
+    values: tuple = ()
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+
+
+def parse_param(text: str, *, lhs: bool = False) -> Axis:
+    """``name=lo:hi:n`` (n points, ends included), ``name=log:lo:hi:n``, ``name=v1,v2,v3``, or with
+    ``lhs`` ``name=lo:hi`` / ``name=log:lo:hi`` (a range for the Latin hypercube)."""
+    name, sep, body = text.partition("=")
+    name, body = name.strip(), body.strip()
+    if not sep or not re.fullmatch(_FIELD, name):
+        raise InputError(f"--param must be NAME=SPEC (e.g. 'k[1]=10:1000:50'), got {text!r}")
+    log = body.startswith("log:")
+    if log:
+        body = body[4:]
+    parts = body.split(":")
+    try:
+        if lhs:
+            if len(parts) != 2:
+                raise ValueError
+            low, high = (float(v) for v in parts)
+            _check_range(name, low, high, log)
+            return Axis(name, low=low, high=high, log=log)
+        if len(parts) == 3:
+            low, high, count = float(parts[0]), float(parts[1]), parts[2]
+            if not re.fullmatch(r"\d+", count) or int(count) < 1:
+                raise InputError(f"--param {name}: the number of points must be a positive integer, got {count!r}")
+            count = int(count)
+            _check_range(name, low, high, log)
+            values = np.geomspace(low, high, count) if log else np.linspace(low, high, count)
+            return Axis(name, tuple(float(v) for v in values), low, high, log)
+        if len(parts) == 1 and not log:
+            values = tuple(float(v) for v in body.split(","))
+            if not values or not all(math.isfinite(v) for v in values):
+                raise ValueError
+            if len(set(values)) != len(values):
+                raise InputError(f"--param {name}: a value is listed twice")
+            return Axis(name, values)
+    except ValueError:
+        pass
+    form = "lo:hi or log:lo:hi (with --lhs)" if lhs else "lo:hi:n, log:lo:hi:n or v1,v2,..."
+    raise InputError(f"--param {name}: expected {form}, got {body!r}")
+
+
+def _check_range(name, low, high, log):
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise InputError(f"--param {name}: the range must be finite")
+    if log and not (low > 0 and high > 0):
+        raise InputError(f"--param {name}: a log range needs positive ends, got {low:g}:{high:g}")
+
+
+def grid_points(axes, lhs: int | None = None, seed: int = 0):
+    """DataFrame with ``point`` (0, 1, ...) and one column per axis: the full factorial (the last
+    axis fastest), or ``lhs`` points of a Latin hypercube (scipy.stats.qmc, fixed seed)."""
+    import pandas as pd
+
+    axes = list(axes)
+    if not axes:
+        raise InputError("a sweep needs at least one --param")
+    names = [a.name for a in axes]
+    if len(set(names)) != len(names):
+        raise InputError(f"a parameter is swept twice: {names}")
+    if lhs is not None:
+        if isinstance(lhs, bool) or not isinstance(lhs, (int, np.integer)) or lhs < 1:
+            raise InputError(f"--lhs must be a positive number of points, got {lhs!r}")
+        from scipy.stats import qmc
+
+        unit = qmc.LatinHypercube(d=len(axes), seed=seed).random(int(lhs))
+        columns = {}
+        for j, axis in enumerate(axes):
+            if axis.low is None:
+                raise InputError(f"--param {axis.name}: with --lhs give a range lo:hi")
+            if axis.log:
+                columns[axis.name] = np.exp(np.log(axis.low) + unit[:, j] * (np.log(axis.high) - np.log(axis.low)))
+            else:
+                columns[axis.name] = axis.low + unit[:, j] * (axis.high - axis.low)
+        frame = pd.DataFrame(columns)
+    else:
+        mesh = np.meshgrid(*[np.asarray(a.values) for a in axes], indexing="ij")
+        frame = pd.DataFrame({a.name: m.reshape(-1) for a, m in zip(axes, mesh)})
+    frame.insert(0, "point", np.arange(len(frame)))
+    return frame
+
+
+# -- the problem specification shipped to workers ------------------------------------------------
+def problem_spec(problem) -> dict:
+    """What a worker needs to build the problem: a problem file's text, or an importable builder
+    (``"package.module:function"`` or such a function) that returns a Model, BVP or System."""
+    from .io import resolve
+
+    if callable(problem) and hasattr(problem, "__module__") and hasattr(problem, "__qualname__"):
+        if "<" in problem.__qualname__ or problem.__module__ == "__main__":
+            raise InputError("a builder function must be importable on the workers (defined at module level in "
+                             f"an importable module), got {problem.__module__}.{problem.__qualname__}")
+        return {"builder": f"{problem.__module__}:{problem.__qualname__}"}
+    if isinstance(problem, dict):
+        return dict(problem)
+    if isinstance(problem, (str, Path)):
+        text = str(problem)
+        if re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", text) and not Path(text).exists():
+            return {"builder": text}
+        path = resolve(problem)
+        try:
+            return {"toml": path.read_text(encoding="utf-8"), "source": str(path)}
+        except (OSError, UnicodeDecodeError) as err:
+            raise InputError(f"{path}: cannot read the file ({err.__class__.__name__})") from None
+    raise InputError("`problem` must be a problem file, a bundled problem name or an importable builder function, "
+                     f"got {type(problem).__name__}")
+
+
+_SYSTEMS: dict = {}
+
+
+def _system(spec: dict):
+    """The problem of a specification, built once per process."""
+    key = json.dumps(spec, sort_keys=True)
+    system = _SYSTEMS.get(key)
+    if system is not None:
+        return system
+    from .io import System, system_from_dict
+    from .models.ode import Model
+    from .problem import BVP
+
+    if "toml" in spec:
+        import tomllib
+
+        system = system_from_dict(tomllib.loads(spec["toml"]), source=spec.get("source"))
+    elif "builder" in spec:
+        import importlib
+
+        module, _, name = spec["builder"].partition(":")
+        try:
+            built = getattr(importlib.import_module(module), name)(**spec.get("kwargs", {}))
+        except (ImportError, AttributeError) as err:
+            raise InputError(f"cannot import the builder {spec['builder']!r}: {err}") from None
+        if isinstance(built, BVP):
+            system = System(built.model, dict(built.params), dict(built.inputs), built.title, {}, built, None)
+        elif isinstance(built, Model):
+            system = System(built, dict(built.defaults), {}, built.name, {}, None, None)
+        elif isinstance(built, System):
+            system = built
+        else:
+            raise InputError(f"the builder {spec['builder']!r} returned a {type(built).__name__}; expected a Model, "
+                             "BVP or System")
+    else:
+        raise InputError("a problem specification needs 'toml' or 'builder'")
+    _SYSTEMS[key] = system
+    return system
+
+
+def check_params(system, names, what):
+    missing = [name for name in names if name not in system.model.param_names]
+    if missing:
+        raise InputError(f"unknown parameter(s) {missing} to sweep; expected some of: {', '.join(system.model.param_names)}")
+    if what == "bvp" and system.bvp is None:
+        raise InputError("--what bvp needs a problem file with [interval] and [bc]")
+    if what == "simulate" and system.bvp is None:
+        raise InputError("--what simulate needs a problem file with [interval] (and [bc] for y(a))")
+
+
+# -- evaluating a chunk (runs on the workers) ---------------------------------------------------------
+def run_chunk(spec: dict, what: str, names: list, points: list, options: dict) -> list[dict]:
+    """Rows for ``points`` = [(point id, [values in the order of names]), ...]."""
+    system = _system(spec)
+    evaluate = {"stability": _stability_rows, "simulate": _simulate_rows, "periodic": _periodic_rows,
+                "bvp": _bvp_rows}[what]
+    return evaluate(system, names, points, options)
+
+
+def _params(system, names, values):
+    params = dict(system.params)
+    params.update(zip(names, (float(v) for v in values)))
+    return params
+
+
+def _failed(point, names, values, err, what_class="failed"):
+    row = {"point": int(point), **dict(zip(names, map(float, values))), "stability": what_class,
+           "status": "failed", "message": f"{type(err).__name__}: {err}"}
+    return row
+
+
+def _stability_rows(system, names, points, options):
+    """Eigenvalues of the equilibria of a whole chunk at once: one mapped CasADi call for the
+    right-hand sides at the origin and one for the Jacobians, then numpy's batched eigvals."""
+    import casadi as ca
+
+    from .stability import eigen_verdict, equilibrium
+
+    model = system.model
+    n, K = model.n_states, len(points)
+    base = model.param_values(system.params)
+    index = [model.param_names.index(name) for name in names]
+    P = np.tile(base[:, None], (1, K))
+    for j, (_, values) in enumerate(points):
+        P[index, j] = values
+    u = np.array([system.inputs.get(name, 0.0) for name in model.inputs])
+    functions = model.__dict__.get("_sweep_batch")
+    if functions is None:
+        y, p = model.y, model.p
+        f = model.rhs_function(0.0, y, p, ca.DM(u))
+        functions = (ca.Function("sweep_f", [y, p], [f]), ca.Function("sweep_jac", [y, p], [ca.jacobian(f, y)]))
+        model.__dict__["_sweep_batch"] = functions
+    f_fun, jac_fun = functions
+    Y = np.zeros((n, K))
+    f0 = np.array(f_fun.map(K)(Y, P))
+    rows, at_origin = [], np.all(np.abs(f0) <= 1e-14 * (1.0 + np.abs(f0).max()), axis=0)
+    for j in np.nonzero(~at_origin)[0]:
+        try:  # the origin is not an equilibrium for these values: search from it
+            Y[:, j] = equilibrium(model, params=_params(system, names, points[j][1]), inputs=system.inputs).y
+        except CasbvpError:
+            Y[:, j] = np.nan
+    # The mapped Jacobians sit side by side, (n, n·K): block k is point k.
+    J = np.array(jac_fun.map(K)(np.nan_to_num(Y), P)).reshape(n, K, n).transpose(1, 0, 2)
+    for j, (point, values) in enumerate(points):
+        row = {"point": int(point), **dict(zip(names, map(float, values)))}
+        if not np.all(np.isfinite(Y[:, j])):
+            rows.append({**row, "stability": "failed", "max_real_eig": math.nan, "status": "no_equilibrium",
+                         "message": "no equilibrium found from the origin"})
+            continue
+        if not np.all(np.isfinite(J[j])):
+            rows.append({**row, "stability": "failed", "max_real_eig": math.nan, "status": "non_finite",
+                         "message": "the Jacobian is not finite"})
+            continue
+        eig = np.linalg.eigvals(J[j])
+        verdict = eigen_verdict(eig)
+        pairs = eig[np.abs(eig.imag) > 1e-12]
+        rows.append({**row, "stability": verdict.verdict, "max_real_eig": float(np.max(eig.real)),
+                     "frequency": float(np.max(np.abs(pairs.imag))) if pairs.size else 0.0,
+                     "status": "ok", "message": ""})
+    return rows
+
+
+def _initial_state(system):
+    from .bc import LinearBC
+
+    bvp = system.bvp
+    if isinstance(bvp.bc, LinearBC):
+        return bvp.bc.state_at_a(np.asarray(system.periodic.get("guess", np.zeros(bvp.n_states)), dtype=float))
+    return np.asarray(system.periodic.get("guess", np.full(bvp.n_states, 0.1)), dtype=float)
+
+
+def _simulate_rows(system, names, points, options):
+    from .solvers import simulate
+
+    bvp = system.bvp
+    y0 = _initial_state(system)
+    settings = {k: v for k, v in bvp.solver_options.items() if k in ("integrator", "step", "rtol", "atol")}
+    rows = []
+    for point, values in points:
+        row = {"point": int(point), **dict(zip(names, map(float, values)))}
+        try:
+            sol = simulate(bvp.model, y0, bvp.interval, params=_params(system, names, values), inputs=system.inputs,
+                           segments=int(options.get("segments") or 200), **settings)
+        except CasbvpError as err:
+            rows.append({**row, **_failed(point, names, values, err)})
+            continue
+        t = np.linspace(bvp.a, bvp.b, 2001)
+        Y = sol(t) if sol.success else None
+        if Y is None or not np.all(np.isfinite(Y)):
+            rows.append({**row, "stability": "grows", "log10_growth": math.inf, "status": "ok",
+                         "message": "the trajectory is not finite (blows up)"})
+            continue
+        tenth = max(2, t.size // 10)
+        start = float(np.max(np.abs(Y[:, :tenth])))
+        end = float(np.max(np.abs(Y[:, -tenth:])))
+        growth = math.log10(end / start) if start > 0 and end > 0 else (-math.inf if end == 0 else math.inf)
+        kind = "decays" if growth < -1 else ("grows" if growth > 1 else "bounded")
+        rows.append({**row, "stability": kind, "log10_growth": growth, "final_amplitude": end, "status": "ok",
+                     "message": ""})
+    return rows
+
+
+def _periodic_rows(system, names, points, options):
+    from .errors import NotFoundError
+    from .periodic import periodic
+
+    settings = {k: v for k, v in system.periodic.items() if k not in ("guess",)}
+    start = system.periodic.get("guess")
+    rows, previous = [], None
+    for point, values in points:
+        row = {"point": int(point), **dict(zip(names, map(float, values)))}
+        params = _params(system, names, values)
+        try:
+            orbit = None
+            if previous is not None:  # warm start inside the chunk only: results do not depend on scheduling
+                orbit = periodic(system.model, guess=previous, params=params, inputs=system.inputs, throw=False,
+                                 estimate_error=False, **settings)
+            if orbit is None or not orbit.success:
+                orbit = periodic(system.model, guess=start, params=params, inputs=system.inputs, throw=False,
+                                 estimate_error=False, **settings)
+        except NotFoundError as err:
+            rows.append({**row, "stability": "no_cycle", "period": math.nan, "max_multiplier": math.nan,
+                         "status": "no_cycle", "message": str(err)})
+            previous = None
+            continue
+        except CasbvpError as err:
+            rows.append({**row, **_failed(point, names, values, err)})
+            previous = None
+            continue
+        if not orbit.success:
+            rows.append({**row, "stability": "failed", "period": math.nan, "max_multiplier": math.nan,
+                         "status": orbit.status.value, "message": orbit.message})
+            previous = None
+            continue
+        others = [abs(v) for v in orbit.multipliers if v != orbit.trivial_multiplier]
+        rows.append({**row, "stability": f"{orbit.stability}_cycle", "period": orbit.period,
+                     **{f"amplitude_{k}": v for k, v in orbit.amplitude.items()},
+                     "max_multiplier": float(max(others)) if others else math.nan,
+                     "status": "ok", "message": ""})
+        previous = orbit
+    return rows
+
+
+def _bvp_rows(system, names, points, options):
+    from .solvers import solve
+
+    bvp = system.bvp
+    rows, previous = [], None
+    fallback = options.get("fallback", "auto")
+    for point, values in points:
+        row = {"point": int(point), **dict(zip(names, map(float, values)))}
+        try:
+            problem = bvp.replace(params={k: float(v) for k, v in zip(names, values)})
+            sol = None
+            if previous is not None:  # warm start from the chunk's previous point
+                sol = solve(problem, guess=previous, throw=False, fallback=None, estimate_error=False)
+            if sol is None or not sol.success:
+                sol = solve(problem, throw=False, fallback=fallback, fallback_budget=float(options.get("fallback_budget", 60.0)),
+                            estimate_error=False)
+        except CasbvpError as err:
+            rows.append({**row, **_failed(point, names, values, err)})
+            previous = None
+            continue
+        rows.append({**row, "stability": "solved" if sol.success else "unsolved", "max_residual": sol.max_residual,
+                     "iterations": int(sol.stats.get("iterations", 0)),
+                     **{f"{s}(a)": float(v) for s, v in zip(bvp.model.states, sol.y_a)},
+                     "status": sol.status.value, "message": "" if sol.success else sol.message})
+        previous = sol if sol.success else None
+    return rows
+
+
+# -- running a sweep ------------------------------------------------------------------------------
+def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, seed: int = 0, out=None,
+          resume: bool = False, workers: int | None = None, scheduler: str | None = None,
+          chunk_size: int | None = None, progress: bool = True, fallback: str | None = "auto",
+          fallback_budget: float = 60.0):
+    """Evaluate a problem over a parameter grid; one row per point.
+
+    Parameters
+    ----------
+    problem : path, bundled name, importable builder (``"pkg.module:function"`` or the function)
+    grid : mapping name -> values, or a list of :class:`Axis` / ``--param`` strings
+    what : {"stability", "simulate", "periodic", "bvp"}
+    lhs : int, optional
+        A Latin hypercube of this many points over the axes' ranges instead of the full grid.
+    out : path, optional
+        Parquet dataset (a directory of one file per chunk), written as chunks finish.
+    resume : bool
+        Skip the chunks already in ``out`` (the sweep must be the same).
+    workers : int, optional
+        Local processes (default: the machine's cores; 1 runs in this process).
+    scheduler : str, optional
+        ``"local:N"`` starts a Dask LocalCluster with N workers; any other value is the address of
+        a Dask scheduler (``tcp://host:8786``).
+    chunk_size : int, optional
+        Points per task (default by ``what``); fixed by the grid, never by the scheduling.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``point``, one column per swept parameter, ``stability`` (the class), the figures of
+        merit, ``status``, ``message``; sorted by point.  ``attrs``: ``what``, ``params``, ``seconds``,
+        ``points_per_second``.
+    """
+    import pandas as pd
+
+    started = time.perf_counter()
+    if what not in WHATS:
+        raise InputError(f"unknown --what {what!r}; expected one of: {', '.join(WHATS)}")
+    axes = _axes(grid, lhs)
+    points = grid_points(axes, lhs=lhs, seed=seed)
+    names = [a.name for a in axes]
+    spec = problem_spec(problem)
+    system = _system(spec)
+    check_params(system, names, what)
+    if chunk_size is None:
+        chunk_size = DEFAULT_CHUNK[what]
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise InputError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
+        raise InputError(f"`workers` must be a positive integer, got {workers!r}")
+    if resume and out is None:
+        raise InputError("`resume` needs `out`, the dataset to resume")
+    options = {"fallback": fallback, "fallback_budget": fallback_budget}
+    identity = _identity(spec, what, names, points, chunk_size, options)
+    out = Path(out) if out is not None else None
+    done = _prepare_out(out, identity, resume)
+    chunks = [(c, points.iloc[i:i + chunk_size]) for c, i in enumerate(range(0, len(points), chunk_size))]
+    todo = [(c, [(int(i), [float(v) for v in row]) for i, row in zip(frame["point"], frame[names].to_numpy(float))])
+            for c, frame in chunks if c not in done]
+    results = {}
+
+    def finished(chunk_id, rows):
+        frame = pd.DataFrame(rows)
+        if out is not None:
+            _write_part(out, chunk_id, frame)
+        else:
+            results[chunk_id] = frame
+
+    bar = _bar(progress, total=len(points), initial=sum(len(f) for c, f in chunks if c in done), what=what)
+    try:
+        if scheduler is not None:
+            _run_dask(scheduler, spec, what, names, todo, options, finished, bar)
+        else:
+            _run_local(workers, spec, what, names, todo, options, finished, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    if out is not None:
+        frame = pd.read_parquet(out)
+    else:
+        frame = pd.concat([results[c] for c in sorted(results)], ignore_index=True) if results else pd.DataFrame()
+    frame = frame.sort_values("point", kind="stable").reset_index(drop=True)
+    seconds = time.perf_counter() - started
+    frame.attrs.update(what=what, params=names, seconds=seconds,
+                       points_per_second=(len(points) - sum(len(f) for c, f in chunks if c in done)) / max(seconds, 1e-9))
+    return frame
+
+
+def _axes(grid, lhs):
+    if isinstance(grid, dict):
+        axes = []
+        for name, values in grid.items():
+            if lhs is not None:
+                low, high = values
+                axes.append(Axis(str(name), low=float(low), high=float(high)))
+            else:
+                values = tuple(float(v) for v in np.atleast_1d(values))
+                if not values:
+                    raise InputError(f"the grid of {name!r} is empty")
+                axes.append(Axis(str(name), values))
+        return axes
+    out = []
+    for item in grid:
+        out.append(item if isinstance(item, Axis) else parse_param(str(item), lhs=lhs is not None))
+    return out
+
+
+def _identity(spec, what, names, points, chunk_size, options) -> dict:
+    digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+    grid_digest = hashlib.sha256(np.ascontiguousarray(points[names].to_numpy(float)).tobytes()).hexdigest()
+    return {"what": what, "params": names, "points": int(len(points)), "chunk_size": int(chunk_size),
+            "problem": digest, "grid": grid_digest, "options": options}
+
+
+def _prepare_out(out: Path | None, identity: dict, resume: bool) -> set:
+    """The chunk ids already on disk (resume), after checking the sweep is the same one."""
+    if out is None:
+        return set()
+    meta = out / "_sweep.json"
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {str(out)!r} exists and is not a directory (a Parquet dataset is a directory)")
+    if out.exists() and any(out.glob("part-*.parquet")):
+        if not resume:
+            raise InputError(f"--out {str(out)!r} already holds a sweep: give --resume to continue it, or another path")
+        if not meta.exists():
+            raise InputError(f"{str(out)!r} has result files but no _sweep.json: not a casbvp sweep to resume")
+        saved = json.loads(meta.read_text())
+        different = [k for k in identity if saved.get(k) != identity[k]]
+        if different:
+            raise InputError(f"{str(out)!r} holds another sweep (different {', '.join(different)}): cannot resume it "
+                             "with these settings")
+        return {int(p.stem.split("-")[1]) for p in out.glob("part-*.parquet")}
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(meta, json.dumps(identity, indent=2) + "\n")
+    return set()
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as handle:
+        handle.write(text)
+    os.replace(tmp, path)
+
+
+def _write_part(out: Path, chunk_id: int, frame) -> None:
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".part-{chunk_id:06d}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        frame.to_parquet(tmp, engine="pyarrow", index=False)
+        os.replace(tmp, out / f"part-{chunk_id:06d}.parquet")
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _bar(progress, total, initial, what):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="pt", desc=f"sweep ({what})", file=sys.stderr, smoothing=0.1,
+                dynamic_ncols=True)
+
+
+def _run_local(workers, spec, what, names, todo, options, finished, bar):
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if workers == 1 or len(todo) <= 1:
+        for chunk_id, points in todo:
+            finished(chunk_id, run_chunk(spec, what, names, points, options))
+            if bar is not None:
+                bar.update(len(points))
+        return
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+        pending = {pool.submit(run_chunk, spec, what, names, points, options): (chunk_id, len(points))
+                   for chunk_id, points in todo}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    chunk_id, size = pending.pop(future)
+                    finished(chunk_id, future.result())
+                    if bar is not None:
+                        bar.update(size)
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+
+
+def _run_dask(scheduler, spec, what, names, todo, options, finished, bar):
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise InputError("--scheduler needs dask.distributed: pip install 'casbvp[cluster]'") from None
+    cluster = None
+    match = re.fullmatch(r"local:(\d+)", scheduler)
+    if match:
+        n = int(match.group(1))
+        if n < 1:
+            raise InputError(f"--scheduler local:N needs N ≥ 1, got {scheduler!r}")
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               host="127.0.0.1")
+        client = Client(cluster)
+    elif scheduler.startswith("local"):
+        raise InputError(f"--scheduler must be local:N or a scheduler address, got {scheduler!r}")
+    else:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError) as err:
+            raise InputError(f"cannot reach the Dask scheduler at {scheduler!r}: {err}") from None
+    try:
+        futures = {client.submit(run_chunk, spec, what, names, points, options, pure=False,
+                                 key=f"casbvp-chunk-{chunk_id}-{os.getpid()}-{time.time_ns()}"): (chunk_id, len(points))
+                   for chunk_id, points in todo}
+        for future in as_completed(futures):
+            chunk_id, size = futures[future]
+            finished(chunk_id, future.result())
+            if bar is not None:
+                bar.update(size)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+# -- summaries and figures ---------------------------------------------------------------------------
+def class_summary(frame):
+    """Points per class (with the figure of merit's range), as a DataFrame."""
+    import pandas as pd
+
+    merit = _merit_column(frame)
+    rows = []
+    for name, group in frame.groupby("stability", sort=True):
+        row = {"class": name, "points": int(len(group)), "share": len(group) / max(len(frame), 1)}
+        if merit:
+            values = group[merit].to_numpy(float)
+            finite = values[np.isfinite(values)]
+            row[f"{merit} min"] = float(finite.min()) if finite.size else math.nan
+            row[f"{merit} max"] = float(finite.max()) if finite.size else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _merit_column(frame):
+    for name in ("max_real_eig", "max_multiplier", "log10_growth", "max_residual"):
+        if name in frame:
+            return name
+    return None
+
+
+def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
+    """Stability map: colour = the figure of merit over two swept parameters, the stability
+    boundary as a contour (largest real part 0, multiplier modulus 1, growth 0), failed points
+    marked; with one swept parameter, the figure of merit (and amplitude, period) against it."""
+    from .plotting import _finish, _pyplot
+
+    plt = _pyplot()
+    params = list(frame.attrs.get("params") or [c for c in frame.columns if c not in _RESERVED][:2])
+    x = x or params[0]
+    value = value or _merit_column(frame)
+    failed = frame["status"].astype(str).isin(["failed", "no_equilibrium", "non_finite"]) | \
+        (frame["stability"] == "failed")
+    if len(params) < 2 or y is None and len(params) < 2:
+        fig, ax = plt.subplots(figsize=(8, 4))
+        order = frame.sort_values(x)
+        columns = [c for c in frame.columns if c.startswith("amplitude_")][:2] or [value]
+        for column in columns:
+            ax.plot(order[x], order[column], "o-", ms=3, label=column)
+        if "period" in frame:
+            twin = ax.twinx()
+            twin.plot(order[x], order["period"], "s--", ms=3, color="tab:gray", label="period")
+            twin.set_ylabel("period (s)")
+        ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", label="failed")
+        ax.set_xlabel(x)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.suptitle(title or f"{frame.attrs.get('what', 'sweep')}: {', '.join(columns)} against {x}", fontsize=10)
+        fig.tight_layout()
+        return _finish(fig, path)
+    y = y or params[1]
+    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    level = {"max_real_eig": 0.0, "max_multiplier": 1.0, "log10_growth": 0.0}.get(value)
+    data = frame[[x, y, value]].astype(float)
+    xs, ys = np.unique(data[x]), np.unique(data[y])
+    regular = len(xs) * len(ys) == len(data)
+    values = data[value].to_numpy()
+    finite = np.isfinite(values)
+    from matplotlib.colors import TwoSlopeNorm
+
+    norm = None
+    if level is not None and finite.any() and values[finite].min() < level < values[finite].max():
+        norm = TwoSlopeNorm(vcenter=level, vmin=values[finite].min(), vmax=values[finite].max())
+    cmap = "coolwarm" if level is not None else "viridis"
+    if regular:
+        Z = data.pivot_table(index=y, columns=x, values=value).reindex(index=ys, columns=xs).to_numpy()
+        mesh = ax.pcolormesh(xs, ys, Z, shading="nearest", cmap=cmap, norm=norm)
+        if level is not None and np.isfinite(Z).any() and np.nanmin(Z) < level < np.nanmax(Z):
+            contour = ax.contour(xs, ys, Z, levels=[level], colors="k", linewidths=1.6)
+            ax.clabel(contour, fmt={level: "stability boundary"}, fontsize=8)
+    else:
+        mesh = ax.scatter(data[x], data[y], c=values, cmap=cmap, norm=norm, s=18)
+        if level is not None and finite.sum() >= 3 and values[finite].min() < level < values[finite].max():
+            ax.tricontour(data[x][finite], data[y][finite], values[finite], levels=[level], colors="k", linewidths=1.6)
+    fig.colorbar(mesh, ax=ax, label=value)
+    if failed.any():
+        ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label="failed")
+        ax.legend(fontsize=8, loc="upper right")
+    ax.set_xlabel(x)
+    ax.set_ylabel(y)
+    fig.suptitle(title or f"{frame.attrs.get('what', 'sweep')} map: {value}", fontsize=10)
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+_RESERVED = {"point", "stability", "status", "message", "max_real_eig", "frequency", "period", "max_multiplier",
+             "log10_growth", "final_amplitude", "max_residual", "iterations"}
