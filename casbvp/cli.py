@@ -24,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
                      epilog="Exit codes: 0 solved, 1 not solved, 2 bad input. `casbvp COMMAND --help` for details.")
     parser.add_argument("--version", action="version", version=f"casbvp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
-                                metavar="{solve,simulate,compare,periodic,stability,continue,list}")
+                                metavar="{solve,simulate,compare,periodic,stability,continue,sweep,list}")
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
@@ -121,6 +121,27 @@ def _parser() -> argparse.ArgumentParser:
     cont.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     cont.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
 
+    sw = sub.add_parser("sweep", help="evaluate a problem over a parameter grid: stability maps, BVP sweeps",
+                        epilog="Exit codes: 0 every point evaluated, 1 some points failed, 2 bad input.")
+    sw.add_argument("file", help="problem file, or a bundled problem name")
+    sw.add_argument("--param", action="append", default=[], required=True, metavar="SPEC",
+                    help="NAME=lo:hi:n, NAME=log:lo:hi:n or NAME=v1,v2,... (with --lhs: NAME=lo:hi); repeatable")
+    sw.add_argument("--what", choices=["stability", "bvp", "periodic", "simulate"], default="stability",
+                    help="what to evaluate at each point (default stability: the equilibrium's eigenvalues)")
+    sw.add_argument("--lhs", type=int, metavar="N", help="N points of a Latin hypercube over the --param ranges")
+    sw.add_argument("--seed", type=int, default=0, help="seed of the Latin hypercube (default 0)")
+    sw.add_argument("--out", default="sweep.parquet", help="Parquet dataset (a directory, one file per chunk) "
+                                                           "(default sweep.parquet); the map and summary go beside it")
+    sw.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping the chunks done")
+    sw.add_argument("--workers", type=int, help="local worker processes (default: the machine's cores)")
+    sw.add_argument("--scheduler", help="local:N for a Dask LocalCluster of N workers, or a scheduler address "
+                                        "(tcp://host:8786)")
+    sw.add_argument("--chunk-size", type=int, dest="chunk_size", help="points per task (default by --what)")
+    sw.add_argument("--no-fallback", action="store_true", dest="no_fallback",
+                    help="--what bvp: direct solves only (by default a failed point tries the fallback steps)")
+    sw.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
     sub.add_parser("list", help="list the bundled problems with their titles")
     return parser
 
@@ -142,6 +163,8 @@ def main(argv=None) -> int:
             return _stability(args)
         if args.command == "continue":
             return _continue(args)
+        if args.command == "sweep":
+            return _sweep(args)
         return _simulate(args)
     except InputError as err:
         print(f"casbvp: error: {err}", file=sys.stderr)
@@ -438,6 +461,43 @@ def _continue(args) -> int:
         if files:
             print(f"  wrote {', '.join(files.values())}")
     return 0 if reached else 1
+
+
+def _sweep(args) -> int:
+    from pathlib import Path
+
+    from .sweep import class_summary, plot_map, sweep
+
+    started = time.perf_counter()
+    out = Path(args.out)
+    _check_out(str(out))
+    frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
+                  workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
+                  fallback=None if args.no_fallback else "auto")
+    stem = out.with_suffix("") if out.suffix == ".parquet" else out
+    summary = class_summary(frame)
+    files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
+             "map": f"{stem}-map.png"}
+    summary.to_csv(files["summary_csv"], index=False)
+    Path(files["summary"]).write_text(_markdown(summary) + "\n")
+    plot_map(frame, files["map"], title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
+    failed = int((frame["stability"] == "failed").sum())
+    if args.json:
+        print(json.dumps({"points": int(len(frame)), "classes": {r["class"]: r["points"] for r in summary.to_dict("records")},
+                          "failed": failed, "files": files, "wall_time": time.perf_counter() - started,
+                          "points_per_second": frame.attrs["points_per_second"]}))
+    else:
+        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.0f} points/s")
+        print(summary.to_string(index=False))
+        print(f"wrote {', '.join(files.values())}")
+    return 0 if failed == 0 else 1
+
+
+def _markdown(frame) -> str:
+    from .comparison import markdown_table
+
+    rows = [[f"{v:.4g}" if isinstance(v, float) else v for v in row] for row in frame.itertuples(index=False)]
+    return "\n".join(markdown_table(list(frame.columns), rows))
 
 
 def _report(solution, args, started) -> int:

@@ -602,16 +602,20 @@ def format_table(frame) -> str:
     return "\n".join(lines)
 
 
+def _escape(text) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def markdown_table(headers, rows) -> list[str]:
+    """Lines of a Markdown table (cells escaped)."""
+    out = ["| " + " | ".join(_escape(h) for h in headers) + " |", "|" + "|".join(" --- " for _ in headers) + "|"]
+    out += ["| " + " | ".join(_escape(c) for c in r) + " |" for r in rows]
+    return out
+
+
 def to_markdown(frame) -> str:
     """The comparison as a Markdown page: the table, per-state absolute errors and every message."""
-    def escape(text):
-        return str(text).replace("|", "\\|").replace("\n", " ")
-
-    def table(headers, rows):
-        out = ["| " + " | ".join(escape(h) for h in headers) + " |", "|" + "|".join(" --- " for _ in headers) + "|"]
-        out += ["| " + " | ".join(escape(c) for c in r) + " |" for r in rows]
-        return out
-
+    escape, table = _escape, markdown_table
     headers, rows = _cells(frame)
     lines = [f"# {escape(frame.attrs.get('title', 'comparison'))}", "", escape(_reference_line(frame)), ""]
     lines += table(headers, rows)

@@ -94,6 +94,8 @@ def parse_param(text: str, *, lhs: bool = False) -> Axis:
             if len(set(values)) != len(values):
                 raise InputError(f"--param {name}: a value is listed twice")
             return Axis(name, values)
+    except InputError:
+        raise
     except ValueError:
         pass
     form = "lo:hi or log:lo:hi (with --lhs)" if lhs else "lo:hi:n, log:lo:hi:n or v1,v2,..."
