@@ -537,18 +537,16 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
 
 
 def _crossings(result, phase, model):
+    """(dense, start, period) once the motion repeats, else None.  The period is measured on the
+    state with the largest range; a point phase condition then picks the start where its state
+    crosses its value upward (NotFoundError when the settled orbit never reaches that value)."""
+    from scipy.optimize import brentq
+
     t, Y = result.t, result.y
     keep = t >= t[0] + 0.5 * (t[-1] - t[0])
     ranges = np.ptp(Y[:, keep], axis=1)
-    if isinstance(phase, dict):
-        (state, value), = phase.items()
-        k = model.state_index(state)
-        level = float(value)
-        if not (Y[k, keep].min() < level < Y[k, keep].max()):
-            return None
-    else:
-        k = int(np.argmax(ranges))
-        level = 0.5 * (Y[k, keep].max() + Y[k, keep].min())
+    k = int(np.argmax(ranges))
+    level = 0.5 * (Y[k, keep].max() + Y[k, keep].min())
     if ranges[k] <= 1e-10 * (1.0 + np.max(np.abs(Y[:, -1]))):
         return None
     tt = np.linspace(t[keep][0], t[-1], max(20000, 20 * int(keep.sum())))
@@ -556,8 +554,6 @@ def _crossings(result, phase, model):
     up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
     if up.size < 5:
         return None
-    from scipy.optimize import brentq
-
     times = np.array([brentq(lambda s: result.sol(s)[k] - level, tt[j], tt[j + 1], xtol=1e-13) for j in up[-5:]])
     spacing = np.diff(times)
     if np.ptp(spacing[-3:]) > 1e-6 * spacing[-1]:
@@ -568,7 +564,21 @@ def _crossings(result, phase, model):
     previous = result.sol(np.linspace(times[-2], times[-1], 2000))
     if np.max(np.abs(np.ptp(last, axis=1) - np.ptp(previous, axis=1))) > 1e-6 * (1.0 + np.max(np.ptp(last, axis=1))):
         return None
-    return result.sol, float(times[-2]), T
+    start = float(times[-2])
+    if isinstance(phase, dict):
+        (state, value), = phase.items()
+        i = model.state_index(state)
+        # One period earlier than the measured start, so that start + T stays inside the simulation.
+        grid = np.linspace(times[-3], times[-3] + T, 4001)
+        xi = result.sol(grid)[i] - float(value)
+        up = np.nonzero((xi[:-1] < 0) & (xi[1:] >= 0))[0]
+        if up.size == 0:
+            raise NotFoundError(f"the phase condition {state} = {value:g} is never met on the orbit found by simulation "
+                                f"({state} ranges over [{xi.min() + value:.6g}, {xi.max() + value:.6g}]); choose a "
+                                "value inside that range")
+        j = up[0]
+        start = float(brentq(lambda s: result.sol(s)[i] - float(value), grid[j], grid[j + 1], xtol=1e-13))
+    return result.sol, start, T
 
 
 def _forced_guess(model, y0, p, u, T, transient):

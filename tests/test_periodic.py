@@ -154,6 +154,9 @@ def test_periodic_bad_input_and_nothing_found():
         casbvp.periodic(casbvp.duffing())
     with pytest.raises(casbvp.InputError, match="`period` must be a positive number"):
         casbvp.periodic(vdp, period=-1.0)
+    # A point phase condition the orbit never meets is said at once, with the state's range.
+    with pytest.raises(casbvp.NotFoundError, match="x = 5 is never met on the orbit .* ranges over \\[-2.00862, 2.00862\\]"):
+        casbvp.periodic(vdp, phase={"x": 5.0})
     # A damped oscillator has no limit cycle: the simulated guess says so.
     with pytest.raises(casbvp.NotFoundError, match="decays to an equilibrium"):
         casbvp.periodic(vdp, params={"mu": -0.5})
