@@ -106,6 +106,7 @@ class Settings:
     progress: bool = False
     deadline: float | None = None
     window: tuple | None = None
+    max_norm: float = 1e8
 
 
 def _det_sign(lu) -> float:
@@ -252,6 +253,9 @@ class Engine:
         if on_point:
             on_point(index, current, {**info, "ds": current.ds, "corrector_iterations": 0})
         stop = f"{s.max_steps} steps made (max_steps)"
+        if start_index > 0 and abs(x0[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
+            self.last = current
+            return events, "target reached"  # a resumed branch that had already arrived
         for _ in range(s.max_steps):
             if s.deadline is not None and time.perf_counter() > s.deadline:
                 stop = f"time budget used up at {self.family.name} = {current.x[-1]:.8g}"
@@ -282,7 +286,25 @@ class Engine:
                     break
                 current.ds = ds * 0.5
                 continue
-            x_new = self.family.accept(x_new)
+            try:
+                x_new = self.family.accept(x_new)
+            except InputError:
+                x_new = None  # e.g. a trial orbit with a negative period: not a point of the branch
+            if x_new is None:
+                if ds * 0.5 < s.ds_min:
+                    stop = f"the corrector left the valid region at {self.family.name} = {current.x[-1]:.8g}"
+                    events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
+                                   "detail": stop})
+                    break
+                current.ds = ds * 0.5
+                self.family.accept(current.x)
+                continue
+            size = float(np.max(np.abs(x_new[:-1]))) if x_new.size > 1 else 0.0
+            if size > s.max_norm:
+                stop = (f"the branch runs off to |state| = {size:.3g} at {self.family.name} = {x_new[-1]:.8g} "
+                        f"(beyond {s.max_norm:g}): it is unbounded here")
+                events.append({"kind": "stopped", "index": index, self.family.name: float(x_new[-1]), "detail": stop})
+                break
             t_new, sign_new = self.tangent(x_new, previous=current.tangent)
             if t_new is None:
                 stop = f"singular Jacobian at {self.family.name} = {x_new[-1]:.8g}"
@@ -316,7 +338,7 @@ class Engine:
             if on_point:
                 on_point(index, new, info)
             if s.progress:
-                print(f"continuation {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
+                print(f"continuation ({self.family.kind}) {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
                       f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
             current, tests = new, tests_new
             if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
@@ -724,19 +746,25 @@ class PeriodicFamily(_ShootingFamily):
         Y, pu = self.tr.unpack(x)
         q = self.tr.q_of(pu)
         n = self.model.n_states
-        tau = np.linspace(0.0, 1.0, 20 * self.tr.M + 1)
-        samples = self.tr.flow.dense(Y, q, tau)[:n]
+        from .periodic import refined_amplitudes
+
+        def orbit(tau):
+            return self.tr.flow.dense(Y, q, np.mod(tau, 1.0))[:n]
+
+        amplitude = refined_amplitudes(orbit, 1.0, self.model.states, 20 * self.tr.M + 1)
         row = {self.name: float(x[-1]), "period": float(pu[0])}
-        row.update({f"amplitude_{s}": float(v) for s, v in zip(self.model.states, np.max(np.abs(samples), axis=1))})
+        row.update({f"amplitude_{s}": v for s, v in amplitude.items()})
         multipliers = floquet_multipliers(self._blocks(x, Y, q))
         trivial, verdict = orbit_verdict(multipliers)
         others = np.delete(multipliers.values, trivial)
         if self.model.n_states <= LIOUVILLE_MAX_STATES:
             from .periodic import trace_integral
+            from .stability import liouville_checked
 
             n_p, n_u = len(self.model.param_names), len(self.model.inputs)
-            row["liouville_difference"] = float(np.sum(multipliers.log_abs)) - trace_integral(
-                self.model, self.tr.t_nodes * float(pu[0]), Y[:n], q[:n_p], q[len(q) - n_u:])
+            trace = trace_integral(self.model, self.tr.t_nodes * float(pu[0]), Y[:n], q[:n_p], q[len(q) - n_u:])
+            row["liouville_difference"] = float(np.sum(multipliers.log_abs)) - trace
+            verdict = liouville_checked(verdict, float(np.sum(multipliers.log_abs)), trace)
         row.update(max_multiplier=float(np.max(np.abs(others))) if others.size else math.nan,
                    trivial_multiplier=float(abs(multipliers.values[trivial])),
                    multipliers=" ".join(f"{v.real:.6g}{v.imag:+.6g}j" for v in multipliers.values),
@@ -820,29 +848,38 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         raise InputError(f"`max_steps` must be a positive integer, got {max_steps!r}")
     if resume and out is None:
         raise InputError("`resume` needs `out`, the directory of the branch to resume")
+    for name, value in (("ds", ds), ("ds_min", ds_min), ("ds_max", ds_max)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
+                                  or not math.isfinite(value) or value <= 0):
+            raise InputError(f"`{name}` must be a positive number, got {value!r}")
     family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step, rtol=rtol,
                          atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase)
     span = abs(float(to) - float(x0[-1]))
     if ds is None:
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
-    settings = Settings(to=float(to), ds=float(ds), ds_min=float(ds_min if ds_min is not None else ds * 1e-6),
-                        ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
-                        arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
-                        window=None if window is None else (float(min(window)), float(max(window))))
-    engine = Engine(family, settings)
     rows = []
     tangent0 = ds0 = None
     start_index = 0
+    start_value = float(x0[-1])
     out_dir = Path(out) if out is not None else None
     if resume:
-        rows, x0, tangent0, ds0, start_index = _load_state(out_dir, family, x0)
+        rows, x0, tangent0, ds0, start_index, start_value = _load_state(out_dir, family, x0)
+    if window is None:
+        # A branch that wanders a whole span beyond its start and target is not going there.
+        span = max(abs(float(to) - start_value), 1e-3 * (1.0 + abs(float(to))))
+        window = (min(start_value, float(to)) - span, max(start_value, float(to)) + span)
+    settings = Settings(to=float(to), ds=float(ds), ds_min=float(ds_min if ds_min is not None else ds * 1e-6),
+                        ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
+                        arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
+                        window=(float(min(window)), float(max(window))))
+    engine = Engine(family, settings)
 
     def on_point(index, point, info):
         if index == start_index and resume:
             return
         rows.append({"point": index, **info})
         if out_dir is not None:
-            _save_state(out_dir, rows, point, index)
+            _save_state(out_dir, rows, point, index, start_value)
 
     events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index, grow=grow)
     frame = pd.DataFrame(rows)
@@ -873,7 +910,8 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
             phase = "integral" if str(problem.stats.get("phase", "")).startswith("phase: integral") else "poincare"
         family = PeriodicFamily(problem.model, param, problem.y_nodes, problem.period, problem.params,
                                 dict(problem.bvp.inputs) if problem.bvp is not None else None,
-                                segments=segments or len(problem.t_nodes) - 1, integrator=integ, step=step_tau,
+                                segments=segments if segments is not None else len(problem.t_nodes) - 1,
+                                integrator=integ, step=step_tau,
                                 rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit,
                                 phase=phase)
         x0 = family.tr.pack(family.start_nodes, np.array([problem.period, problem.params[param]]))
@@ -886,9 +924,11 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
         from .solvers import solve
 
         options = dict(problem.solver_options)
-        family = BVPFamily(problem, param, segments=segments or options.get("segments"),
-                           integrator=integrator or options.get("integrator", "rk4"), step=step or options.get("step"),
-                           rtol=rtol or options.get("rtol"), atol=atol or options.get("atol"), jit=jit)
+        def pick(value, key, default=None):
+            return value if value is not None else options.get(key, default)
+
+        family = BVPFamily(problem, param, segments=pick(segments, "segments"), integrator=pick(integrator, "integrator", "rk4"),
+                           step=pick(step, "step"), rtol=pick(rtol, "rtol"), atol=pick(atol, "atol"), jit=jit)
         # The starting point, solved as a BVP of its own (λ fixed by the placeholder row).
         start = family.family_bvp
         first = solve(start, "newton", segments=family.tr.M, integrator=family.integrator, step=family.step,
@@ -901,13 +941,13 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
     raise InputError(f"`problem` must be a Model, a PeriodicSolution or a BVP, got {type(problem).__name__}")
 
 
-def _save_state(directory: Path, rows, point: _Point, index: int) -> None:
+def _save_state(directory: Path, rows, point: _Point, index: int, start_value: float) -> None:
     import pandas as pd
 
     directory.mkdir(parents=True, exist_ok=True)
     for name, write in (("branch.csv", lambda path: pd.DataFrame(rows).to_csv(path, index=False, float_format="%.17g")),
                         ("branch-state.npz", lambda path: np.savez(path, x=point.x, tangent=point.tangent,
-                                                                   ds=point.ds, index=index))):
+                                                                   ds=point.ds, index=index, start=start_value))):
         fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=Path(name).suffix)
         os.close(fd)
         try:
@@ -930,7 +970,8 @@ def _load_state(directory: Path, family, x0):
         raise InputError(f"the saved branch in {directory} has {x.size} unknowns; this problem has {x0.size} "
                          "(other segments or another problem): start afresh without resume")
     rows = pd.read_csv(csv_path, float_precision="round_trip").to_dict("records")
-    return rows, x, np.asarray(data["tangent"], dtype=float), float(data["ds"]), int(data["index"])
+    start = float(data["start"]) if "start" in data else float(rows[0][family.name]) if rows else float(x[-1])
+    return rows, x, np.asarray(data["tangent"], dtype=float), float(data["ds"]), int(data["index"]), start
 
 
 def _write_events(directory: Path, frame) -> None:

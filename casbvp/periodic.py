@@ -20,11 +20,14 @@ from .errors import InputError, NotFoundError, SolveError
 from .models.ode import Model
 from .problem import BVP
 from .solution import Solution
-from .stability import Verdict, floquet_multipliers, orbit_verdict
+from .stability import Verdict, floquet_multipliers, liouville_checked, orbit_verdict
 
 # At least this many segments around an orbit: the monodromy matrix is then a product of
 # moderate factors, and a Newton step sees the orbit's shape, not only its ends.
 MIN_ORBIT_SEGMENTS = 20
+# Beyond this conditioning the shooting Jacobian of an orbit is singular to rounding: the orbit
+# belongs to a continuum (the harmonic oscillator's center), not an isolated limit cycle.
+NOT_ISOLATED_CONDITIONING = 1e12
 
 
 def time_scaled(model: Model) -> Model:
@@ -221,6 +224,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     if period is not None and not (isinstance(period, (int, float)) and not isinstance(period, bool)
                                    and math.isfinite(period) and period > 0):
         raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
+    _check_grid(segments, step)
     p = model.param_values(params)
     u = _inputs(model, inputs)
     shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient)
@@ -271,6 +275,14 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     if throw and not solution.success:
         raise SolveError(solution)
     return solution
+
+
+def _check_grid(segments, step) -> None:
+    if segments is not None and (isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 1):
+        raise InputError(f"`segments` must be a positive integer, got {segments!r}")
+    if step is not None and (isinstance(step, bool) or not isinstance(step, (int, float, np.floating))
+                             or not math.isfinite(step) or step <= 0):
+        raise InputError(f"`step` must be a positive number of seconds, got {step!r}")
 
 
 def _inputs(model, inputs) -> np.ndarray:
@@ -355,6 +367,10 @@ def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, sta
             verdict = _forced_verdict(values)
         trace = _trace_integral(model, solution)
         liouville = {"sum_log": float(np.sum(logs)), "trace_integral": trace, "difference": float(np.sum(logs) - trace)}
+        verdict = liouville_checked(verdict, float(np.sum(logs)), trace)
+        if inner.conditioning > NOT_ISOLATED_CONDITIONING:
+            verdict = Verdict("inconclusive", f"the orbit is not isolated (conditioning {inner.conditioning:.2g}): "
+                              "a family of periodic orbits (a center) passes through it, and this is one of them")
         amplitude = _amplitudes(solution)
         stats["multiplier_sweeps"] = multipliers.sweeps
         stats["multipliers_converged"] = multipliers.converged
@@ -412,20 +428,23 @@ def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:
 
 
 def _amplitudes(solution) -> dict:
-    """Largest |state| over one period: the largest sample of a fine grid, refined by Brent's
-    method on the re-integrated trajectory (the maximum of a smooth function: the sampling error,
-    quadratic in the grid spacing, is removed)."""
+    return refined_amplitudes(solution, solution.period, solution.states, max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
+
+
+def refined_amplitudes(evaluate, T: float, states, samples: int) -> dict:
+    """Largest |state| over one period of ``evaluate(t) -> (n, len(t))``: the largest sample of a
+    uniform grid, refined by Brent's method on the trajectory itself (the maximum of a smooth
+    function: the sampling error, quadratic in the spacing, is removed)."""
     from scipy.optimize import minimize_scalar
 
-    T = solution.period
-    t = np.linspace(0.0, T, max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
-    values = np.abs(solution(t))
+    t = np.linspace(0.0, T, samples)
+    values = np.abs(evaluate(t))
     out = {}
     dt = t[1] - t[0]
-    for k, state in enumerate(solution.states):
+    for k, state in enumerate(states):
         j = int(np.argmax(values[k]))
         best = float(values[k, j])
-        result = minimize_scalar(lambda s: -abs(float(solution(np.array([s]))[k, 0])),
+        result = minimize_scalar(lambda s: -abs(float(evaluate(np.array([s]))[k, 0])),
                                  bracket=(t[j] - dt, t[j], t[j] + dt), tol=1e-12)
         if result.success and -result.fun >= best:
             best = float(-result.fun)
@@ -500,6 +519,10 @@ def _time_scale(model, y0, p, u) -> float:
     return 2 * math.pi / size if size > 0 and math.isfinite(size) else 1.0
 
 
+def _state_text(y) -> str:
+    return "(" + ", ".join(f"{float(v):.6g}" for v in np.asarray(y).reshape(-1)) + ")"
+
+
 def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_multiple: float = 5000.0):
     """Simulate from y0 until the motion repeats; (dense(t), start time, period).
 
@@ -525,13 +548,13 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
             return found
         end = result.y[:, -1]
         if float(np.max(np.abs(end))) > 1e8 * (1.0 + float(np.max(np.abs(y0)))):
-            raise NotFoundError(f"no periodic orbit found by simulation: the motion from {list(np.round(y0, 6))} grows "
+            raise NotFoundError(f"no periodic orbit found by simulation: the motion from {_state_text(y0)} grows "
                              f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s)")
         if t0 + length >= limit:
             spread = float(np.ptp(result.y[:, result.t >= result.t[-1] - length / 2], axis=1).max())
             what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
             raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
-                             f"{list(np.round(y0, 6))} {what}; give a start state near the orbit or a guess")
+                             f"{_state_text(y0)} {what}; give a start state near the orbit or a guess")
         t0, y = result.t[-1], end
         length *= 2.0
 
@@ -634,6 +657,7 @@ def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None
     if np.linalg.norm(v.imag) > np.linalg.norm(v.real):
         v = v * 1j
     v = v / np.linalg.norm(v.real)
+    _check_grid(segments, step)
     eps = float(amplitude) if amplitude is not None else 1e-2 * (1.0 + float(np.linalg.norm(y_h)))
     if not (math.isfinite(eps) and eps > 0):
         raise InputError(f"`amplitude` must be a positive number, got {amplitude!r}")

@@ -194,13 +194,43 @@ def orbit_verdict(multipliers: Multipliers) -> tuple[int, Verdict]:
                                 f"{accuracy:.1e} from 1: the orbit or its sensitivities are not accurate enough{note}")
     if others.size == 0:
         return trivial, Verdict("stable", "one-dimensional flow: the trivial multiplier is the only one")
-    largest = float(np.max(np.abs(values[others])))
+    top_log = float(np.max(multipliers.log_abs[others]))
+    largest = math.exp(top_log) if top_log < 709 else math.inf
+    text = modulus_text(top_log)
     if largest > 1.0 + margin:
-        return trivial, Verdict("unstable", f"a non-trivial multiplier has modulus {largest:.6g} > 1{note}")
+        return trivial, Verdict("unstable", f"a non-trivial multiplier has modulus {text} > 1{note}")
     if largest < 1.0 - margin:
-        return trivial, Verdict("stable", f"every non-trivial multiplier has modulus ≤ {largest:.6g} < 1{note}")
+        return trivial, Verdict("stable", f"every non-trivial multiplier has modulus ≤ {text} < 1{note}")
     return trivial, Verdict("inconclusive", f"the largest non-trivial multiplier has modulus {largest:.9g}, within "
                             f"{margin:.1e} of 1 (ten times the trivial multiplier's distance from 1){note}")
+
+
+def modulus_text(log_abs: float) -> str:
+    """|λ| from its logarithm, also where it under- or overflows a double."""
+    if -700 < log_abs < 700:
+        return f"{math.exp(log_abs):.6g}"
+    return f"10^{log_abs / math.log(10):.1f}"
+
+
+# Relative mismatch of Liouville's formula above which the multipliers' logarithms are reported as
+# inaccurate, and above which the verdict is withheld.
+LIOUVILLE_WARN = 1e-6
+LIOUVILLE_FAIL = 1e-2
+
+
+def liouville_checked(verdict: Verdict, sum_log: float, trace_integral: float) -> Verdict:
+    """The verdict, qualified by Liouville's check Σ log|λ| = ∫ tr ∂f/∂y dt."""
+    if not (math.isfinite(sum_log) and math.isfinite(trace_integral)):
+        return verdict
+    scale = max(1.0, abs(trace_integral))
+    mismatch = abs(sum_log - trace_integral)
+    if mismatch <= LIOUVILLE_WARN * scale:
+        return verdict
+    detail = (f"Liouville's check is off by {mismatch:.3g} (Σ log|λ| = {sum_log:.8g}, ∫ tr J dt = {trace_integral:.8g}): "
+              "the multipliers are inaccurate; use a smaller step or integrator='cvodes'")
+    if mismatch > LIOUVILLE_FAIL * scale:
+        return Verdict("inconclusive", f"{detail} (the verdict would have been {verdict.verdict}: {verdict.reason})")
+    return Verdict(verdict.verdict, f"{verdict.reason}; {detail}")
 
 
 def eigen_verdict(eigenvalues: np.ndarray) -> Verdict:

@@ -92,13 +92,17 @@ def test_continuation_in_mu_against_long_simulations():
     assert branch["mu"].iloc[-1] == pytest.approx(10.0, abs=1e-12)
     # Liouville on every orbit of the branch (the step grows with T: h ≈ 1e-3 s at mu = 10).
     assert np.max(np.abs(branch["liouville_difference"])) < 1e-6
+    # The sharp velocity peak of mu = 10 too (sampling alone misses it by about 1%).
+    direct = casbvp.periodic(model, params={"mu": 10.0}, step=5e-4, segments=100)
+    assert branch["amplitude_v"].iloc[-1] == pytest.approx(direct.amplitude["v"], rel=1e-6)
     assert (branch["stability"] == "stable").all()
     for index in (0, len(branch) // 2, len(branch) - 1):
         row = branch.iloc[index]
         period, amplitude = _ivp_orbit(float(row["mu"]))
         assert row["period"] == pytest.approx(period, rel=1e-7)
-        # The branch's amplitude is the largest of 20 samples per segment (error ~ (2π/1200)² / 2).
-        assert row["amplitude_x"] == pytest.approx(amplitude, rel=5e-5)
+        # The branch's amplitude is refined on the trajectory (Brent), like the orbit's own; the IVP
+        # measurement itself is good to about its tolerance.
+        assert row["amplitude_x"] == pytest.approx(amplitude, rel=1e-8)
 
 
 def test_point_phase_condition_gives_the_same_orbit(vdp1):
@@ -136,6 +140,18 @@ def test_floquet_multipliers_of_a_known_product():
         assert result.converged
 
 
+def test_a_coarse_orbit_fails_liouville_and_a_center_is_not_isolated():
+    # mu = 20 with the default step: the sensitivities miss the relaxation jumps, and Liouville's
+    # check says so; the verdict is withheld.
+    coarse = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 20.0}, segments=40)
+    assert abs(coarse.liouville["difference"]) > 1e-2 * abs(coarse.liouville["trace_integral"])
+    assert coarse.stability == "inconclusive" and "Liouville's check is off" in coarse.stability_reason
+    # mu = 0 is the harmonic oscillator: every circle is periodic, none is a limit cycle.
+    circle = (lambda t: np.vstack([np.cos(t), -np.sin(t)]), 2 * np.pi)
+    center = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 0.0}, guess=circle)
+    assert center.stability == "inconclusive" and "not isolated" in center.stability_reason
+
+
 def test_equilibrium_and_its_verdict():
     eq = casbvp.equilibrium(casbvp.van_der_pol(), params={"mu": 1.0})
     np.testing.assert_allclose(eq.y, 0.0)
@@ -154,6 +170,10 @@ def test_periodic_bad_input_and_nothing_found():
         casbvp.periodic(casbvp.duffing())
     with pytest.raises(casbvp.InputError, match="`period` must be a positive number"):
         casbvp.periodic(vdp, period=-1.0)
+    with pytest.raises(casbvp.InputError, match="`segments` must be a positive integer, got 0"):
+        casbvp.periodic(vdp, segments=0)
+    with pytest.raises(casbvp.InputError, match="`step` must be a positive number of seconds, got -1"):
+        casbvp.periodic(vdp, step=-1.0)
     # A point phase condition the orbit never meets is said at once, with the state's range.
     with pytest.raises(casbvp.NotFoundError, match="x = 5 is never met on the orbit .* ranges over \\[-2.00862, 2.00862\\]"):
         casbvp.periodic(vdp, phase={"x": 5.0})
