@@ -104,6 +104,8 @@ def _parser() -> argparse.ArgumentParser:
     cont.add_argument("--param", required=True, help="a model parameter (mu, beta[1]); for BVPs also a boundary value "
                                                       "fixed by a condition (v1(b)), homotopy:bc or homotopy:nonlinear "
                                                       "(from 0 to 1)")
+    cont.add_argument("--from", type=float, dest="start", metavar="VALUE",
+                      help="starting value of the (model) parameter (default: the file's)")
     cont.add_argument("--to", required=True, type=float, help="target value of the parameter")
     cont.add_argument("--of", choices=["bvp", "equilibrium", "periodic"],
                       help="what to follow (default: the BVP when the file has [bc], else equilibria)")
@@ -363,8 +365,11 @@ def _periodic(args) -> int:
     phase = _phase(args.phase)
     if phase is not None:
         options["phase"] = phase
-    solution = periodic(system.model, guess=guess, params=_overrides(args.param, system), inputs=system.inputs,
-                        throw=False, verbose=args.verbose, **options)
+    params = _overrides(args.param, system)
+    changed = ", ".join(f"{k} = {v:g}" for k, v in params.items() if v != system.params.get(k))
+    title = f"{system.title}: periodic orbit" + (f" ({changed})" if changed else "")
+    solution = periodic(system.model, guess=guess, params=params, inputs=system.inputs, throw=False,
+                        verbose=args.verbose, title=title, **options)
     code = _report(solution, args, started)
     if not args.json and solution.success:
         print(f"  period {solution.period:.12g} s; {solution.stability}: {solution.stability_reason}")
@@ -406,32 +411,52 @@ def _continue(args) -> int:
 
     started = time.perf_counter()
     _check_out(args.out)
+    if args.resume and args.out is None:
+        raise InputError("--resume needs --out, the directory of the branch to resume")
+    if args.max_steps < 1:
+        raise InputError(f"--max-steps must be a positive integer, got {args.max_steps}")
+    for flag, value in (("--ds", args.ds), ("--step", args.step)):
+        if value is not None and not (value > 0 and value < float("inf")):
+            raise InputError(f"{flag} must be a positive number, got {value:g}")
+    if args.segments is not None and args.segments < 1:
+        raise InputError(f"--segments must be a positive integer, got {args.segments}")
     system = load_system(args.file)
     what = args.of or ("bvp" if system.bvp is not None else "equilibrium")
     if what == "bvp" and system.bvp is None:
         raise InputError(f"{args.file}: --of bvp needs [interval] and [bc] in the file")
     if args.follow_hopf and what != "equilibrium":
         raise InputError("--follow-hopf goes with --of equilibrium")
+    if what != "bvp" and args.param not in system.model.param_names:
+        raise InputError(f"unknown parameter {args.param!r} to continue in; expected one of: "
+                         f"{', '.join(system.model.param_names)}")
+    params = dict(system.params)
+    if args.start is not None:
+        if what == "bvp" and args.param not in system.model.param_names:
+            raise InputError("--from sets a model parameter's starting value; a homotopy starts at 0 and a boundary "
+                             "value at the file's value")
+        params[args.param] = args.start
     options = dict(to=args.to, arclength=not args.natural, ds=args.ds, max_steps=args.max_steps,
                    progress=not args.quiet, out=args.out, resume=args.resume)
     branches = []
     if what == "bvp":
-        branch = continuation(system.bvp, args.param, segments=args.segments, step=args.step, **options)
+        bvp = system.bvp if args.start is None else system.bvp.replace(params={args.param: args.start})
+        branch = continuation(bvp, args.param, segments=args.segments, step=args.step, **options)
     elif what == "equilibrium":
-        branch = continuation(system.model, args.param, params=system.params, inputs=system.inputs, **options)
+        branch = continuation(system.model, args.param, params=params, inputs=system.inputs, **options)
     else:
         settings = {k: v for k, v in system.periodic.items() if k != "guess"}
-        orbit = periodic(system.model, guess=system.periodic.get("guess"), params=system.params, inputs=system.inputs,
+        settings.update({k: v for k, v in (("segments", args.segments), ("step", args.step)) if v is not None})
+        orbit = periodic(system.model, guess=system.periodic.get("guess"), params=params, inputs=system.inputs,
                          **settings)
-        branch = continuation(orbit, args.param, segments=args.segments, **options)
+        branch = continuation(orbit, args.param, segments=args.segments, step=args.step, **options)
     branches.append(branch)
     hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
     if args.follow_hopf and not hopf and not args.json:
         print(f"no Hopf point on the equilibrium branch between {args.param} = {branch[args.param].iloc[0]:g} and "
               f"{branch[args.param].iloc[-1]:g}: no periodic branch to follow", file=sys.stderr)
+    sub = None if args.out is None else f"{args.out}/periodic"
     if args.follow_hopf and hopf:
-        orbit = hopf_orbit(system.model, hopf[0], args.param, params=system.params, inputs=system.inputs)
-        sub = None if args.out is None else f"{args.out}/periodic"
+        orbit = hopf_orbit(system.model, hopf[0], args.param, params=params, inputs=system.inputs)
         start = float(branch[args.param].iloc[0])
         margin = 0.1 * abs(args.to - start)
         window = (min(start, args.to) - margin, max(start, args.to) + margin)
@@ -447,9 +472,12 @@ def _continue(args) -> int:
         plot_bifurcation(branches, path, title=f"{system.title}: {args.param}")
         files = {"branch": str(Path(args.out) / "branch.csv"), "events": str(Path(args.out) / "events.json"),
                  "bifurcation": str(path)}
-    reached = branches[0].attrs["stop"] == "target reached"
+        if len(branches) > 1:
+            files.update(periodic_branch=f"{sub}/branch.csv", periodic_events=f"{sub}/events.json")
+    reached = [b.attrs["stop"] == "target reached" for b in branches]
     if args.json:
-        print(json.dumps({"title": system.title, "param": args.param, "kind": [b.attrs["kind"] for b in branches],
+        print(json.dumps({"title": system.title, "param": args.param, "success": reached[0], "reached": reached,
+                          "kind": [b.attrs["kind"] for b in branches],
                           "points": [len(b) for b in branches], "stop": [b.attrs["stop"] for b in branches],
                           "events": [b.attrs["events"] for b in branches], "files": files,
                           "wall_time": time.perf_counter() - started}, default=float))
@@ -460,7 +488,7 @@ def _continue(args) -> int:
                 print(f"  {event['kind']}: {event['detail']}")
         if files:
             print(f"  wrote {', '.join(files.values())}")
-    return 0 if reached else 1
+    return 0 if reached[0] else 1
 
 
 def _sweep(args) -> int:

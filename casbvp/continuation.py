@@ -17,6 +17,7 @@ The branch is a pandas DataFrame, one row per point; it can be resumed from its 
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -254,8 +255,10 @@ class Engine:
             on_point(index, current, {**info, "ds": current.ds, "corrector_iterations": 0})
         stop = f"{s.max_steps} steps made (max_steps)"
         if start_index > 0 and abs(x0[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
-            self.last = current
-            return events, "target reached"  # a resumed branch that had already arrived
+            self.last = current  # a resumed branch that had already arrived
+            events.append({"kind": "target", "index": start_index, self.family.name: float(x0[-1]),
+                           "detail": f"{self.family.name} = {s.to:g} reached"})
+            return events, "target reached"
         for _ in range(s.max_steps):
             if s.deadline is not None and time.perf_counter() > s.deadline:
                 stop = f"time budget used up at {self.family.name} = {current.x[-1]:.8g}"
@@ -882,6 +885,10 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
             _save_state(out_dir, rows, point, index, start_value)
 
     events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index, grow=grow)
+    if resume and (out_dir / "events.json").exists():
+        # The events of the runs before (written when each of them ended) stay with the branch.
+        earlier = json.loads((out_dir / "events.json").read_text()).get("events", [])
+        events = [e for e in earlier if e.get("kind") not in ("target", "stopped")] + events
     frame = pd.DataFrame(rows)
     frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started)
     if hasattr(family, "tr"):
@@ -975,8 +982,6 @@ def _load_state(directory: Path, family, x0):
 
 
 def _write_events(directory: Path, frame) -> None:
-    import json
-
     directory.mkdir(parents=True, exist_ok=True)
     text = json.dumps({"events": frame.attrs["events"], "stop": frame.attrs["stop"], "param": frame.attrs["param"],
                        "kind": frame.attrs["kind"]}, indent=2)

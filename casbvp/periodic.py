@@ -185,7 +185,8 @@ class PeriodicSolution(Solution):
 def periodic(model: Model, *, guess=None, params=None, inputs=None, period: float | None = None, phase="poincare",
              segments: int | None = None, integrator: str = "rk4", step: float | None = None, rtol=None, atol=None,
              method: str = "newton", tol: float = 1e-9, max_iter: int = 50, jit: bool = False, throw: bool = True,
-             verbose: int = 0, transient: float | None = None, estimate_error: bool = True) -> PeriodicSolution:
+             verbose: int = 0, transient: float | None = None, estimate_error: bool = True,
+             title: str | None = None) -> PeriodicSolution:
     """A periodic orbit of ``model``, its period, amplitude and Floquet multipliers.
 
     Parameters
@@ -208,6 +209,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     transient : float, optional
         Length of simulation (s) before the period is measured; by default chosen until the
         oscillation settles.
+    title : str, optional
+        For output and figures (default: the model's name and its parameters).
 
     Returns
     -------
@@ -244,7 +247,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         phase_note = (f"phase: integral condition ∫⟨y, ŷ'⟩dτ = 0 against the guess, ŷ' by "
                       f"{INTEGRAL_PHASE_HARMONICS} harmonics")
         bvp = BVP(scaled, (0.0, 1.0), bc, params={**base, **extra}, unknowns={name: T0}, inputs=inputs,
-                  title=f"{model.name}: periodic orbit{shown}")
+                  title=title or f"{model.name}: periodic orbit{shown}")
         guess_shape = shape
         shape = lambda tau: np.vstack([guess_shape(tau), np.zeros((1, np.size(tau)))])  # noqa: E731
     else:
@@ -253,10 +256,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         pass  # built above
     elif autonomous:
         bvp = BVP(scaled, (0.0, 1.0), bc, params=base, unknowns={name: T0}, inputs=inputs,
-                  title=f"{model.name}: periodic orbit{shown}")
+                  title=title or f"{model.name}: periodic orbit{shown}")
     else:
         bvp = BVP(scaled, (0.0, 1.0), bc, params={**base, name: T0}, inputs=inputs,
-                  title=f"{model.name}: periodic response, forcing period {T0:g} s")
+                  title=title or f"{model.name}: periodic response, forcing period {T0:g} s")
     if segments is None:
         from .solvers.shooting import default_segments
 

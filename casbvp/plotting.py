@@ -73,8 +73,9 @@ def plot_phase(solution, path=None, *, t=None):
     for ax, (x_name, v_name) in zip(axes[0], pairs):
         i, j = model.states.index(x_name), model.states.index(v_name)
         ax.plot(y[i], y[j], lw=0.8, color="tab:blue")
+        # The end first and larger, hollow: on a closed orbit it lies on the start.
+        ax.plot(y[i, -1], y[j, -1], "s", mfc="none", color="tab:red", ms=9, label=f"t = {t[-1]:g} s")
         ax.plot(y[i, 0], y[j, 0], "o", color="tab:green", ms=5, label=f"t = {t[0]:g} s")
-        ax.plot(y[i, -1], y[j, -1], "s", color="tab:red", ms=5, label=f"t = {t[-1]:g} s")
         ax.set_xlabel(model.state_label(x_name))
         ax.set_ylabel(model.state_label(v_name))
         ax.grid(alpha=0.3)
@@ -258,7 +259,7 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
             column = "max_abs_state"
             ylabel = "max |state| over the nodes"
         for stability, xs, ys in _runs(branch, param, column):
-            ax_amp.plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4,
+            ax_amp.plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4, marker=".", ms=4,
                         label=f"{kind}: {stability}" if kind != "bvp" else "BVP solutions")
         for event in branch.attrs.get("events", []):
             if event["kind"] in ("hopf", "fold", "branch_point"):
@@ -279,8 +280,10 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
             axes[1, 0].grid(alpha=0.3)
         if kind == "periodic":
             for stability, xs, ys in _runs(branch, param, "period"):
-                axes[1, 0].plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4)
-            axes[1, 0].ticklabel_format(axis="y", useOffset=False)
+                axes[1, 0].plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4, marker=".", ms=4)
+            period = branch["period"].to_numpy(float)
+            # A nearly constant period reads better with an offset than with twelve-digit ticks.
+            axes[1, 0].ticklabel_format(axis="y", useOffset=bool(np.ptp(period) < 1e-5 * np.max(np.abs(period))))
             axes[1, 0].set_ylabel("period (s)")
             axes[1, 0].grid(alpha=0.3)
     ax_amp.set_ylabel(ylabel)
@@ -290,7 +293,9 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     ax_amp.legend(unique.values(), unique.keys(), fontsize=8, loc="best")
     axes[-1, 0].set_xlabel(param)
     what = "solid: stable, dashed: unstable" if any(b.attrs.get("kind") != "bvp" for b in branches) else "BVP solutions"
-    fig.suptitle(title or f"branch in {param} ({what})", fontsize=10)
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(title or f"branch in {param} ({what})", 95)), fontsize=10)
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -310,7 +315,7 @@ def plot_multipliers(orbit, path=None):
     """Floquet multipliers in the complex plane with the unit circle (and their log-moduli, which
     show the ones too small to see)."""
     plt = _pyplot()
-    fig, (ax, ax_log) = plt.subplots(1, 2, figsize=(9, 4.2))
+    fig, (ax, ax_log) = plt.subplots(1, 2, figsize=(10.5, 4.2), gridspec_kw={"wspace": 0.65})
     theta = np.linspace(0, 2 * np.pi, 400)
     ax.plot(np.cos(theta), np.sin(theta), "k-", lw=0.8, label="unit circle")
     values = np.asarray(orbit.multipliers)
@@ -322,7 +327,7 @@ def plot_multipliers(orbit, path=None):
     ax.set_xlabel("Re λ")
     ax.set_ylabel("Im λ")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     logs = np.asarray(orbit.log_multipliers) / np.log(10)
     index = np.arange(1, len(logs) + 1)
     trivial = np.isclose(values, orbit.trivial_multiplier, rtol=0, atol=1e-12) if np.isfinite(orbit.trivial_multiplier) \
@@ -339,5 +344,5 @@ def plot_multipliers(orbit, path=None):
     ax_log.set_ylabel("log10 |λ|")
     ax_log.grid(alpha=0.3)
     fig.suptitle(f"Floquet multipliers: period {orbit.period:.8g} s, {orbit.stability}", fontsize=10)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.07, right=0.97, bottom=0.13, top=0.88)
     return _finish(fig, path)

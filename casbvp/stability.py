@@ -227,7 +227,8 @@ def liouville_checked(verdict: Verdict, sum_log: float, trace_integral: float) -
     if mismatch <= LIOUVILLE_WARN * scale:
         return verdict
     detail = (f"Liouville's check is off by {mismatch:.3g} (Σ log|λ| = {sum_log:.8g}, ∫ tr J dt = {trace_integral:.8g}): "
-              "the multipliers are inaccurate; use a smaller step or integrator='cvodes'")
+              "the multipliers' logarithms are accurate to about that; a smaller step or integrator='cvodes' "
+              "tightens it")
     if mismatch > LIOUVILLE_FAIL * scale:
         return Verdict("inconclusive", f"{detail} (the verdict would have been {verdict.verdict}: {verdict.reason})")
     return Verdict(verdict.verdict, f"{verdict.reason}; {detail}")

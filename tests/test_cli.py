@@ -128,14 +128,26 @@ def test_stability_command(capsys):
 
 def test_continue_command_with_hopf(tmp_path, capsys):
     out = tmp_path / "branch"
-    code = main(["continue", "hopf-2dof", "--param", "beta[1]", "--to", "0.0", "--of", "equilibrium", "--follow-hopf",
+    code = main(["continue", "hopf-2dof", "--param", "beta[1]", "--from", "0", "--to", "0.3", "--of", "equilibrium", "--follow-hopf",
                  "--out", str(out), "--json", "-q"])
     summary = json.loads(capsys.readouterr().out)
-    assert code == 0 and summary["kind"] == ["equilibrium", "periodic"]
+    assert code == 0 and summary["kind"] == ["equilibrium", "periodic"] and summary["reached"] == [True, True]
     hopf = [e for e in summary["events"][0] if e["kind"] == "hopf"]
     assert hopf[0]["beta[1]"] == pytest.approx(0.0690769556, abs=1e-9)
     for name in ("branch.csv", "events.json", "bifurcation.png", "periodic/branch.csv"):
         assert (out / name).exists()
+    # Resuming an arrived branch adds nothing and keeps its events.
+    rows = len(pd.read_csv(out / "branch.csv"))
+    assert main(["continue", "hopf-2dof", "--param", "beta[1]", "--from", "0", "--to", "0.3", "--of", "equilibrium",
+                 "--out", str(out), "--resume", "--json", "-q"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert len(pd.read_csv(out / "branch.csv")) == rows
+    assert [e["kind"] for e in again["events"][0]] == ["hopf", "target"]
+    for flags, message in ((["--ds", "0"], "--ds must be a positive number"),
+                           (["--max-steps", "0"], "--max-steps must be a positive integer"),
+                           (["--resume"], "--resume needs --out")):
+        assert main(["continue", "hopf-2dof", "--param", "beta[1]", "--to", "0.3", *flags]) == 2
+        assert message in capsys.readouterr().err
 
 
 def test_continue_command_bvp_and_exit_codes(capsys):
