@@ -220,11 +220,24 @@ def check_params(system, names, what):
 
 # -- evaluating a chunk (runs on the workers) ---------------------------------------------------------
 def run_chunk(spec: dict, what: str, names: list, points: list, options: dict) -> list[dict]:
-    """Rows for ``points`` = [(point id, [values in the order of names]), ...]."""
+    """Rows for ``points`` = [(point id, [values in the order of names]), ...], every row with every
+    column of ``what`` (NaN where a point has no value), so that all chunks share one schema."""
     system = _system(spec)
     evaluate = {"stability": _stability_rows, "simulate": _simulate_rows, "periodic": _periodic_rows,
                 "bvp": _bvp_rows}[what]
-    return evaluate(system, names, points, options)
+    columns = result_columns(system, names, what)
+    rows = evaluate(system, names, points, options)
+    text = {"stability", "status", "message"}
+    return [{c: row.get(c, "" if c in text else math.nan) for c in columns} for row in rows]
+
+
+def result_columns(system, names, what) -> list[str]:
+    states = system.model.states
+    merit = {"stability": ["max_real_eig", "frequency"],
+             "simulate": ["log10_growth", "final_amplitude"],
+             "periodic": ["period", *(f"amplitude_{s}" for s in states), "max_multiplier"],
+             "bvp": ["max_residual", "iterations", *(f"{s}(a)" for s in states)]}[what]
+    return ["point", *names, "stability", *merit, "status", "message"]
 
 
 def _params(system, names, values):
@@ -392,7 +405,7 @@ def _bvp_rows(system, names, points, options):
             previous = None
             continue
         rows.append({**row, "stability": "solved" if sol.success else "unsolved", "max_residual": sol.max_residual,
-                     "iterations": int(sol.stats.get("iterations", 0)),
+                     "iterations": float(sol.stats.get("iterations", 0)),
                      **{f"{s}(a)": float(v) for s, v in zip(bvp.model.states, sol.y_a)},
                      "status": sol.status.value, "message": "" if sol.success else sol.message})
         previous = sol if sol.success else None

@@ -183,3 +183,12 @@ def test_cli_sweep_writes_results_map_and_summary(tmp_path, capsys):
         assert Path(summary["files"][key]).exists()
     assert main(["sweep", "table16-set3-comb1", "--param", "c[1]=0:1", "--out", str(tmp_path / "x.parquet")]) == 2
     assert "expected lo:hi:n" in capsys.readouterr().err
+
+
+def test_chunks_share_one_schema_on_disk(tmp_path):
+    # The first chunk has no limit cycle (no amplitude); the dataset must still have the column.
+    out = tmp_path / "cycles.parquet"
+    frame = sweep("hopf-2dof", {"beta[1]": [0.03, 0.25]}, "periodic", out=out, chunk_size=1, progress=False, workers=1)
+    on_disk = pd.read_parquet(out).sort_values("point")
+    assert list(on_disk.columns) == list(frame.columns)
+    assert np.isnan(on_disk["amplitude_x1"].iloc[0]) and on_disk["amplitude_x1"].iloc[1] > 0.5
