@@ -16,6 +16,7 @@ from .problem import BVP
 from .solution import Solution, Status
 from .solvers import METHODS, simulate, solve
 from .stability import Equilibrium, equilibrium, floquet_multipliers
+from .sweep import plot_map, sweep, sweep_summary
 
 __version__ = "0.1.0"
 
@@ -46,8 +47,11 @@ __all__ = [
     "load",
     "load_system",
     "periodic",
+    "plot_map",
     "rayleigh",
     "simulate",
     "solve",
+    "sweep",
+    "sweep_summary",
     "van_der_pol",
 ]

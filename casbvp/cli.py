@@ -141,6 +141,8 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--chunk-size", type=int, dest="chunk_size", help="points per task (default by --what)")
     sw.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                     help="--what bvp: direct solves only (by default a failed point tries the fallback steps)")
+    sw.add_argument("--color", help="column that colours the map (default: the figure of merit, e.g. max_real_eig; "
+                                    "amplitude_x1 for a limit-cycle amplitude map)")
     sw.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -494,21 +496,32 @@ def _continue(args) -> int:
 def _sweep(args) -> int:
     from pathlib import Path
 
-    from .sweep import class_summary, plot_map, sweep
+    from .sweep import sweep_summary, plot_map, sweep
 
     started = time.perf_counter()
     out = Path(args.out)
     _check_out(str(out))
+    if args.color is not None:
+        from .errors import InputError
+        from .sweep import _system, parse_param, problem_spec, result_columns
+
+        names = [parse_param(text, lhs=args.lhs is not None).name for text in args.param]
+        columns = [c for c in result_columns(_system(problem_spec(args.file)), names, args.what)
+                   if c not in ("point", "stability", "status", "message")]
+        if args.color not in columns:
+            raise InputError(f"--color {args.color!r} is not a column of a {args.what} sweep; expected one of: "
+                             f"{', '.join(columns)}")
     frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
                   workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
                   fallback=None if args.no_fallback else "auto")
     stem = out.with_suffix("") if out.suffix == ".parquet" else out
-    summary = class_summary(frame)
+    summary = sweep_summary(frame)
     files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
              "map": f"{stem}-map.png"}
     summary.to_csv(files["summary_csv"], index=False)
     Path(files["summary"]).write_text(_markdown(summary) + "\n")
-    plot_map(frame, files["map"], title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
+    plot_map(frame, files["map"], value=args.color,
+             title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
     failed = int((frame["stability"] == "failed").sum())
     if args.json:
         print(json.dumps({"points": int(len(frame)), "classes": {r["class"]: r["points"] for r in summary.to_dict("records")},

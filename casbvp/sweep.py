@@ -641,7 +641,7 @@ def _run_dask(scheduler, spec, what, names, todo, options, finished, bar):
 
 
 # -- summaries and figures ---------------------------------------------------------------------------
-def class_summary(frame):
+def sweep_summary(frame):
     """Points per class (with the figure of merit's range), as a DataFrame."""
     import pandas as pd
 

@@ -18,7 +18,7 @@ import pytest
 from scipy.optimize import brentq
 
 import casbvp
-from casbvp.sweep import class_summary, grid_points, parse_param, plot_map, sweep
+from casbvp.sweep import sweep_summary, grid_points, parse_param, plot_map, sweep
 
 
 def test_grid_syntax():
@@ -164,7 +164,7 @@ def test_figures_and_summary(tmp_path):
     frame = sweep("table16-set3-comb1", ["c[1]=0:1:21", "beta[1]=0:1:21"], progress=False, workers=1)
     plot_map(frame, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
-    summary = class_summary(frame)
+    summary = sweep_summary(frame)
     assert summary["points"].sum() == len(frame) == 441
     line = sweep("hopf-2dof", {"beta[1]": [0.1, 0.2]}, "periodic", progress=False, workers=1)
     plot_map(line, tmp_path / "line.png")
