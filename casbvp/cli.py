@@ -24,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
                      epilog="Exit codes: 0 solved, 1 not solved, 2 bad input. `casbvp COMMAND --help` for details.")
     parser.add_argument("--version", action="version", version=f"casbvp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
-                                metavar="{solve,simulate,compare,periodic,stability,continue,sweep,list}")
+                                metavar="{solve,simulate,compare,periodic,stability,continue,sweep,reproduce,list}")
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
@@ -146,6 +146,18 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
+    rep = sub.add_parser("reproduce", help="solve every case of the thesis and write trajectories, figures and a summary",
+                         epilog="Exit codes: 0 every selected case solved and verified, 1 some not, 2 bad input.")
+    rep.add_argument("what", choices=["thesis"], help="what to reproduce")
+    rep.add_argument("--out", default="results/thesis", help="directory (default results/thesis): one folder per case, "
+                                                             "summary.csv and summary.md")
+    rep.add_argument("--only", metavar="GLOB", help="comma-separated patterns of case ids, e.g. 'table4-*,table12-comb1-*'")
+    rep.add_argument("--workers", type=int, help="local worker processes (default: the machine's cores)")
+    rep.add_argument("--budget", type=float, default=120.0, metavar="SECONDS",
+                     help="fallback time per case (default 120 s)")
+    rep.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    rep.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
     sub.add_parser("list", help="list the bundled problems with their titles")
     return parser
 
@@ -169,6 +181,8 @@ def main(argv=None) -> int:
             return _continue(args)
         if args.command == "sweep":
             return _sweep(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
         return _simulate(args)
     except InputError as err:
         print(f"casbvp: error: {err}", file=sys.stderr)
@@ -532,6 +546,32 @@ def _sweep(args) -> int:
         print(summary.to_string(index=False))
         print(f"wrote {', '.join(files.values())}")
     return 0 if failed == 0 else 1
+
+
+def _reproduce(args) -> int:
+    from .errors import InputError
+    from .thesis import reproduce, select
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be a positive integer, got {args.workers}")
+    if not args.budget >= 0:
+        raise InputError(f"--budget must be a non-negative number of seconds, got {args.budget:g}")
+    select(args.only)  # a bad selection is said before any work
+    frame = reproduce(args.out, only=args.only, workers=args.workers, budget=args.budget, progress=not args.quiet)
+    solved = int(frame["solved"].sum())
+    if args.json:
+        print(json.dumps({"cases": int(len(frame)), "solved": solved,
+                          "unsolved": [r for r in frame.loc[~frame["solved"], "case"]],
+                          "files": {"summary": f"{args.out}/summary.md", "summary_csv": f"{args.out}/summary.csv"},
+                          "wall_time": time.perf_counter() - started}))
+    else:
+        print(f"{solved} of {len(frame)} cases solved and verified in {time.perf_counter() - started:.0f} s")
+        for record in frame.loc[~frame["solved"]].to_dict("records"):
+            print(f"  not solved: {record['case']}: {record.get('status')}")
+        print(f"wrote {args.out}/summary.md, {args.out}/summary.csv and one folder per solved case")
+    return 0 if solved == len(frame) else 1
 
 
 def _markdown(frame) -> str:

@@ -1,0 +1,306 @@
+"""The thesis's BVP cases: its tables transcribed, one problem file per case, and
+``casbvp reproduce thesis`` which solves every case (with ``solve``'s fallback -- the one machinery
+for hard cases) and writes trajectories, figures and a summary table.
+
+Cases (the thesis's own numbering):
+
+* undamped 2-DOF, Table 4 data sets i-viii x Table 2 cases a f(d), b f(v), c f(dv), with the
+  Table 3 conditions of the same data set: ``table4-set<i>-<fd|fv|fdv>`` (24 cases);
+* damped 2-DOF, Table 10 data sets 1-2 x Table 8 combinations 1-4 x cases a-d, Table 9
+  conditions: ``table10-set<s>-comb<c>-<case>`` (32 cases);
+* damped 3-DOF, Table 12 x combinations 1-4 x cases a-d, Table 11 conditions:
+  ``table12-comb<c>-<case>`` (16 cases).
+
+Horizons: 100 s for the 2-DOF cases, 50 s for the 3-DOF ones.  Table 2's case d ("nonlinear
+displacement term and both displacement and velocity") keeps alpha, beta and gamma; case c keeps
+alpha and beta; a keeps alpha; b keeps beta.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CasbvpError, InputError
+
+ROMAN = ["i", "ii", "iii", "iv", "v", "vi", "vii", "viii"]
+
+# Table 3 (conditions of the undamped cases, per data set): y1(a), y3(a) in m; y2(b), y4(b) in m/s.
+TABLE3 = {
+    "x1_a": [0.01] * 8,
+    "x2_a": [0.02] * 8,
+    "v1_b": [-0.6113, -0.0477, -0.1875, 0.372, 0.246, 0.165, 0.277, -0.5745],
+    "v2_b": [-0.8557, -0.1780, -0.1999, 0.882, 0.411, 0.290, 0.759, -0.605],
+}
+# Table 4 (undamped 2-DOF), per data set i-viii.
+TABLE4 = {
+    "m": [10, 10, 10, 10, 100, 100, 100, 10],
+    "k": [100, 10, 10, 100, 100, 100, 1000, 1000],
+    "alpha": [0.3, 0.3, 0.1, 0.1, 0.1, 0.3, 0.1, 0.1],
+    "beta": [0.3, 0.3, 0.1, 0.1, 0.1, 0.3, 0.1, 0.1],
+}
+# Table 9 (damped 2-DOF conditions) and Table 11 (3-DOF).
+TABLE9 = {"x1_a": 0.01, "v1_b": 0.70, "x2_a": 0.02, "v2_b": 0.80}
+TABLE11 = {"x1_a": 0.01, "v1_b": 0.70, "x2_a": 0.02, "v2_b": 0.80, "x3_a": 0.80, "v3_b": 0.90}
+# Table 10 (damped 2-DOF), data sets 1 and 2.
+TABLE10 = {
+    1: dict(m=[100.0, 100.0], k=[100.0, 100.0], k3=[0.30, 0.30], c=[0.03, 30.0], c3=[0.003, 0.003],
+            alpha=[0.20, 0.25], beta=[0.10, 0.20], gamma=[0.001, 0.002]),
+    2: dict(m=[100.0, 1000.0], k=[1000.0, 1000.0], k3=[-0.30, -0.30], c=[0.03, 30.0], c3=[-0.003, -0.003],
+            alpha=[0.15, 0.20], beta=[0.15, 0.25], gamma=[0.015, 0.025]),
+}
+# Table 12 (damped 3-DOF).
+TABLE12 = dict(m=[100.0, 100.0, 100.0], k=[100.0, 100.0, 100.0], k3=[0.30, 0.30, 0.30], c=[0.03, 10.0, 30.0],
+               c3=[0.003, 0.003, 0.003], alpha=[0.20, 0.25, 0.23], beta=[0.10, 0.20, 0.15],
+               gamma=[0.001, 0.002, 0.025])
+# Table 8: which nonlinear elements a combination keeps (cubic springs, cubic dampers).
+COMBINATIONS = {1: (False, False), 2: (False, True), 3: (True, False), 4: (True, True)}
+# Table 2: which self-excited coefficients a case keeps.
+CASES = {"a": ("alpha",), "b": ("beta",), "c": ("alpha", "beta"), "d": ("alpha", "beta", "gamma")}
+CASE_NAMES = {"a": "f(d)", "b": "f(v)", "c": "f(dv)", "d": "f(n)"}
+UNDAMPED_SUFFIX = {"a": "fd", "b": "fv", "c": "fdv"}
+UNITS = {"m": "kg", "k": "N/m", "k3": "N/m^3", "c": "Ns/m", "c3": "Ns/m^3", "alpha": "N/m", "beta": "Ns/m",
+         "gamma": "Ns/m^3"}
+
+
+def cases() -> list[dict]:
+    """Every BVP case: id, title, chain coefficients, interval, named conditions, notes."""
+    out = []
+    for s in range(8):
+        for case in ("a", "b", "c"):
+            n = 2
+            coefficients = {"m": [float(TABLE4["m"][s])] * n, "k": [float(TABLE4["k"][s])] * n}
+            for name in ("alpha", "beta"):
+                coefficients[name] = [float(TABLE4[name][s])] * n if name in CASES[case] else [0.0] * n
+            out.append({
+                "id": f"table4-set{s + 1}-{UNDAMPED_SUFFIX[case]}",
+                "title": (f"2-DOF, undamped, self-excited force {CASE_NAMES[case]} (case {case}), Table 4 data set "
+                          f"{ROMAN[s]}, Table 3 set {ROMAN[s]} conditions"),
+                "coefficients": coefficients, "interval": (0.0, 100.0),
+                "at_a": {"x1": TABLE3["x1_a"][s], "x2": TABLE3["x2_a"][s]},
+                "at_b": {"v1": TABLE3["v1_b"][s], "v2": TABLE3["v2_b"][s]},
+                "family": "undamped 2-DOF (Tables 2-4)",
+                "notes": [f"Thesis Table 4, data set {ROMAN[s]}; Table 2 case {case} {CASE_NAMES[case]}; conditions of "
+                          f"Table 3, data set {ROMAN[s]}."],
+            })
+    for data_set in (1, 2):
+        for combination in (1, 2, 3, 4):
+            for case in ("a", "b", "c", "d"):
+                out.append(_damped(f"table10-set{data_set}-comb{combination}-{case}", TABLE10[data_set], combination,
+                                   case, TABLE9, (0.0, 100.0), "damped 2-DOF (Tables 8-10)",
+                                   f"Table 10, data set {data_set}", "Table 9"))
+    for combination in (1, 2, 3, 4):
+        for case in ("a", "b", "c", "d"):
+            out.append(_damped(f"table12-comb{combination}-{case}", TABLE12, combination, case, TABLE11, (0.0, 50.0),
+                               "damped 3-DOF (Tables 11-12)", "Table 12", "Table 11"))
+    return out
+
+
+def _damped(case_id, data, combination, case, conditions, interval, family, data_name, bc_name):
+    keep_k3, keep_c3 = COMBINATIONS[combination]
+    n = len(data["m"])
+    zeros = [0.0] * n
+    coefficients = {"m": data["m"], "k": data["k"], "k3": data["k3"] if keep_k3 else zeros, "c": data["c"],
+                    "c3": data["c3"] if keep_c3 else zeros}
+    for name in ("alpha", "beta", "gamma"):
+        coefficients[name] = data[name] if name in CASES[case] else zeros
+    springs = "cubic" if keep_k3 else "linear"
+    dampers = "cubic" if keep_c3 else "linear"
+    return {
+        "id": case_id,
+        "title": (f"{n}-DOF, damped, combination {combination} ({springs} springs, {dampers} dampers), case {case} "
+                  f"{CASE_NAMES[case]}, {data_name}, {bc_name} conditions"),
+        "coefficients": {k: [float(v) for v in values] for k, values in coefficients.items()},
+        "interval": interval,
+        "at_a": {key[:-2]: value for key, value in conditions.items() if key.endswith("_a")},
+        "at_b": {key[:-2]: value for key, value in conditions.items() if key.endswith("_b")},
+        "family": family,
+        "notes": [f"Thesis {data_name}; Table 8 combination {combination} ({springs} springs, {dampers} dampers: the "
+                  "cubic coefficients of the other kind are 0); Table 2 case "
+                  f"{case} {CASE_NAMES[case]} (the self-excited coefficients it does not use are 0); conditions of "
+                  f"{bc_name}."],
+    }
+
+
+def problem_text(case: dict) -> str:
+    """The TOML problem file of a case."""
+    lines = [f'title = "{case["title"]}"']
+    lines += [f"# {note}" for note in case["notes"]]
+    lines += ["# Written by `python -m casbvp.thesis`; the values are the thesis's tables.", "", "[model]",
+              'kind = "chain"']
+    for name, values in case["coefficients"].items():
+        text = "[" + ", ".join(_number(v) for v in values) + "]"
+        lines.append(f"{name} = {text:<24s}# {UNITS[name]}")
+    a, b = case["interval"]
+    lines += ["", "[interval]", f"a = {_number(a):<22s}# s", f"b = {_number(b):<22s}# s", "", "[bc.a]"]
+    lines += [f"{k} = {_number(v):<21s}# m" for k, v in case["at_a"].items()]
+    lines += ["", "[bc.b]"]
+    lines += [f"{k} = {_number(v):<21s}# m/s" for k, v in case["at_b"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def _number(value: float) -> str:
+    text = repr(float(value))
+    return text
+
+
+def write_problems(directory: Path, overwrite: bool = False) -> list[Path]:
+    """Write the problem file of every case that has none (hand-written files are kept)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    for case in cases():
+        path = directory / f"{case['id']}.toml"
+        if path.exists() and not overwrite:
+            continue
+        path.write_text(problem_text(case))
+        written.append(path)
+    return written
+
+
+# -- reproduce ---------------------------------------------------------------------------------------
+def case_ids() -> list[str]:
+    return [case["id"] for case in cases()]
+
+
+def select(only: str | None) -> list[str]:
+    ids = case_ids()
+    if only is None:
+        return ids
+    chosen = [i for i in ids if any(fnmatch.fnmatch(i, pattern.strip()) for pattern in only.split(","))]
+    if not chosen:
+        raise InputError(f"--only {only!r} selects no case; case ids look like table4-set1-fd, table10-set2-comb3-b, "
+                         "table12-comb4-d")
+    return chosen
+
+
+def reproduce_case(case_id: str, out: str, budget: float) -> dict:
+    """Solve one case, write its trajectory and figures; the summary row."""
+    from .io import load
+    from .solvers import simulate, solve
+    from .stability import eigen_verdict
+
+    started = time.perf_counter()
+    bvp = load(f"thesis/{case_id}")
+    row = {"case": case_id, "title": bvp.title}
+    model = bvp.model
+    eig = np.linalg.eigvals(model.jacobian(bvp.a, np.zeros(bvp.n_states), bvp.param_vector))
+    verdict = eigen_verdict(eig)
+    row.update(max_real_eig=float(np.max(eig.real)), linear_stability=verdict.verdict)
+    try:
+        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget)
+    except CasbvpError as err:
+        row.update(solved=False, status="error", message=str(err), seconds=time.perf_counter() - started)
+        return row
+    steps = sol.stats.get("fallback") or []
+    solved_by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct" if sol.success else "")
+    row.update(solved=bool(sol.success), status=sol.status.value, method=sol.method, solved_by=solved_by,
+               segments=len(sol.t_nodes) - 1, max_residual=sol.max_residual, conditioning=sol.conditioning,
+               error_estimate=sol.error_estimate)
+    for name, value in zip(model.states, sol.y_a):
+        row[f"{name}(a)"] = float(value)
+    for name, value in zip(model.states, sol.y_b):
+        row[f"{name}(b)"] = float(value)
+    if not sol.success:
+        folds = [e for e in steps if "folds" in e or "points" in e]
+        row["message"] = sol.message
+        row["branch"] = "; ".join(f"{e['step']}: {e['status']}" + (f" ({e.get('detail')})" if e.get("detail") else "")
+                                  for e in folds)
+        row["seconds"] = time.perf_counter() - started
+        return row
+    directory = Path(out) / case_id
+    sol.save(directory)
+    t = np.linspace(bvp.a, bvp.b, 4001)
+    Y = sol(t)
+    positions = [model.states.index(x) for x, _ in model.pairs]
+    row["max_abs_x"] = float(np.max(np.abs(Y[positions])))
+    tenth = t >= bvp.b - 0.1 * (bvp.b - bvp.a)
+    row["end_envelope"] = float(np.max(np.abs(Y[positions][:, tenth])))
+    # Long-time behaviour of the IVP from the solved y(a): ten horizons.
+    horizon = 10 * (bvp.b - bvp.a)
+    ivp = simulate(model, sol.y_a, (bvp.a, bvp.a + horizon), params=dict(bvp.params), segments=200, integrator="cvodes",
+                   rtol=1e-8, atol=1e-10)
+    if not ivp.success:
+        row["ivp_long_time"] = "grows (blows up)"
+    else:
+        tt = np.linspace(bvp.a, bvp.a + horizon, 20001)
+        YY = ivp(tt)[positions]
+        first = float(np.max(np.abs(YY[:, tt <= bvp.a + 0.1 * horizon])))
+        last = float(np.max(np.abs(YY[:, tt >= bvp.a + 0.9 * horizon])))
+        ratio = last / first if first > 0 else math.inf
+        row["ivp_long_time"] = "decays" if ratio < 0.1 else ("grows" if ratio > 10 else "steady")
+    row["seconds"] = time.perf_counter() - started
+    return row
+
+
+def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float = 120.0,
+              progress: bool = True):
+    """Solve the selected cases; returns the summary DataFrame (also written as CSV and Markdown)."""
+    import pandas as pd
+
+    ids = select(only)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ids), unit="case", desc="reproduce thesis", file=sys.stderr)
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(ids) == 1:
+        for case_id in ids:
+            rows.append(reproduce_case(case_id, str(out), budget))
+            if bar is not None:
+                bar.update(1)
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(reproduce_case, case_id, str(out), budget) for case_id in ids]
+            for future in as_completed(futures):
+                rows.append(future.result())
+                if bar is not None:
+                    bar.update(1)
+    if bar is not None:
+        bar.close()
+    order = {case_id: i for i, case_id in enumerate(ids)}
+    frame = pd.DataFrame(rows).sort_values("case", key=lambda s: s.map(order)).reset_index(drop=True)
+    frame.to_csv(out / "summary.csv", index=False)
+    (out / "summary.md").write_text(summary_markdown(frame))
+    return frame
+
+
+def summary_markdown(frame) -> str:
+    from .comparison import markdown_table
+
+    columns = [c for c in ("case", "solved", "solved_by", "segments", "max_residual", "v1(a)", "v2(a)", "v3(a)",
+                           "max_abs_x", "end_envelope", "linear_stability", "max_real_eig", "ivp_long_time")
+               if c in frame]
+    rows = [[_cell(record.get(c)) for c in columns] for record in frame.to_dict("records")]
+    solved = int(frame["solved"].sum())
+    lines = [f"# Thesis cases: {solved} of {len(frame)} solved and verified", ""]
+    lines += markdown_table(columns, rows)
+    unsolved = frame[~frame["solved"]]
+    if len(unsolved):
+        lines += ["", "## Not solved", ""]
+        lines += [f"- **{r['case']}**: {r.get('message', '')} {r.get('branch', '')}" for r in unsolved.to_dict("records")]
+    return "\n".join(lines) + "\n"
+
+
+def _cell(value):
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.4g}"
+    return "" if value is None else value
+
+
+if __name__ == "__main__":
+    from .io import problems_dir
+
+    written = write_problems(problems_dir() / "thesis", overwrite="--overwrite" in sys.argv)
+    print(f"wrote {len(written)} problem files")

@@ -1,0 +1,97 @@
+"""The thesis's cases: every problem file equals the tables (transcribed here again, by hand), and
+`casbvp reproduce thesis` on a small selection writes verified solutions, figures and the summary."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import casbvp
+from casbvp.cli import main
+from casbvp.thesis import case_ids
+
+from reference import CASES, COMBINATIONS, TABLE10, TABLE12
+
+# Tables 3 and 4 (undamped 2-DOF), data sets i..viii: (m, k, alpha = beta, v1(b), v2(b)).
+TABLE4_AND_3 = [(10, 100, 0.3, -0.6113, -0.8557), (10, 10, 0.3, -0.0477, -0.1780), (10, 10, 0.1, -0.1875, -0.1999),
+                (10, 100, 0.1, 0.372, 0.882), (100, 100, 0.1, 0.246, 0.411), (100, 100, 0.3, 0.165, 0.290),
+                (100, 1000, 0.1, 0.277, 0.759), (10, 1000, 0.1, -0.5745, -0.605)]
+UNDAMPED = {"fd": ("alpha",), "fv": ("beta",), "fdv": ("alpha", "beta")}
+
+
+def _values(bvp, name, n):
+    return [bvp.params[f"{name}[{i + 1}]"] for i in range(n)]
+
+
+def _conditions(bvp):
+    A, B, C = bvp.bc.A, bvp.bc.B, bvp.bc.C
+    out = {}
+    for row in range(len(C)):
+        for matrix, end in ((A, "a"), (B, "b")):
+            if np.count_nonzero(matrix[row]) == 1:
+                state = bvp.model.states[int(np.flatnonzero(matrix[row])[0])]
+                out[f"{state}({end})"] = C[row] / matrix[row][np.flatnonzero(matrix[row])[0]]
+    return out
+
+
+def test_there_are_72_bvp_cases_with_files():
+    ids = case_ids()
+    assert len(ids) == len(set(ids)) == 72
+    assert sum(i.startswith("table4-") for i in ids) == 24
+    assert sum(i.startswith("table10-") for i in ids) == 32
+    assert sum(i.startswith("table12-") for i in ids) == 16
+    for case_id in ids:
+        casbvp.load(f"thesis/{case_id}")
+
+
+@pytest.mark.parametrize("data_set", range(1, 9))
+def test_undamped_files_equal_tables_3_and_4(data_set):
+    m, k, coefficient, v1b, v2b = TABLE4_AND_3[data_set - 1]
+    for suffix, kept in UNDAMPED.items():
+        bvp = casbvp.load(f"thesis/table4-set{data_set}-{suffix}")
+        assert _values(bvp, "m", 2) == [m, m] and _values(bvp, "k", 2) == [k, k]
+        for name in ("alpha", "beta"):
+            assert _values(bvp, name, 2) == ([coefficient] * 2 if name in kept else [0.0, 0.0])
+        for name in ("k3", "c", "c3", "gamma"):
+            assert _values(bvp, name, 2) == [0.0, 0.0]
+        assert _conditions(bvp) == {"x1(a)": 0.01, "x2(a)": 0.02, "v1(b)": v1b, "v2(b)": v2b}
+        assert bvp.interval == (0.0, 100.0)
+
+
+@pytest.mark.parametrize("prefix, data, conditions, horizon", [
+    ("table10-set1", TABLE10[1], {"x1(a)": 0.01, "x2(a)": 0.02, "v1(b)": 0.70, "v2(b)": 0.80}, 100.0),
+    ("table10-set2", TABLE10[2], {"x1(a)": 0.01, "x2(a)": 0.02, "v1(b)": 0.70, "v2(b)": 0.80}, 100.0),
+    ("table12", TABLE12, {"x1(a)": 0.01, "x2(a)": 0.02, "x3(a)": 0.80, "v1(b)": 0.70, "v2(b)": 0.80, "v3(b)": 0.90}, 50.0),
+])
+def test_damped_files_equal_tables_8_to_12(prefix, data, conditions, horizon):
+    n = len(data["m"])
+    for combination, (keep_k3, keep_c3) in COMBINATIONS.items():
+        for case, kept in CASES.items():
+            bvp = casbvp.load(f"thesis/{prefix}-comb{combination}-{case}")
+            for name in ("m", "k", "c"):
+                assert _values(bvp, name, n) == data[name]
+            assert _values(bvp, "k3", n) == (data["k3"] if keep_k3 else [0.0] * n)
+            assert _values(bvp, "c3", n) == (data["c3"] if keep_c3 else [0.0] * n)
+            for name in ("alpha", "beta", "gamma"):
+                assert _values(bvp, name, n) == (data[name] if name in kept else [0.0] * n)
+            assert _conditions(bvp) == pytest.approx(conditions, abs=0) and bvp.interval == (0.0, horizon)
+
+
+def test_reproduce_a_selection(tmp_path, capsys):
+    out = tmp_path / "thesis"
+    code = main(["reproduce", "thesis", "--only", "table4-set2-fd,table10-set1-comb1-c", "--out", str(out),
+                 "--workers", "1", "--json", "-q"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["cases"] == 2 and summary["solved"] == 2
+    table = pd.read_csv(out / "summary.csv")
+    assert (table["max_residual"] <= 1e-9).all() and table["solved"].all()
+    assert set(table["linear_stability"]) <= {"stable", "unstable", "marginal"}
+    for case in table["case"]:
+        for name in ("trajectory.csv", "summary.json", "xt.png", "phase.png"):
+            assert (out / case / name).exists()
+    assert "2 of 2 solved" in (out / "summary.md").read_text()
+    assert main(["reproduce", "thesis", "--only", "nothing-*", "--out", str(tmp_path / "x")]) == 2
+    assert "selects no case" in capsys.readouterr().err
