@@ -108,6 +108,7 @@ class Settings:
     deadline: float | None = None
     window: tuple | None = None
     max_norm: float = 1e8
+    mirror: float | None = None
 
 
 def _det_sign(lu) -> float:
@@ -272,9 +273,12 @@ class Engine:
             else:
                 x_pred = None  # at a fold: no step in λ exists
             target_crossed = False
-            if x_pred is not None and (x_pred[-1] - s.to) * direction > 0:
+            goal = s.to
+            if x_pred is not None and s.mirror is not None and (current.x[-1] - s.mirror) * (x_pred[-1] - s.mirror) < 0:
+                goal = s.mirror  # the mirror image of the target (a symmetric problem): as good
+            if x_pred is not None and ((x_pred[-1] - s.to) * direction > 0 or goal != s.to):
                 # Land on the target exactly: a natural step there.
-                x_pred = current.x + current.tangent * ((s.to - current.x[-1]) / current.tangent[-1]) \
+                x_pred = current.x + current.tangent * ((goal - current.x[-1]) / current.tangent[-1]) \
                     if abs(current.tangent[-1]) > 1e-12 else x_pred
                 target_crossed = True
             x_new, iterations = (None, 0) if x_pred is None else self.correct(
@@ -346,8 +350,8 @@ class Engine:
             current, tests = new, tests_new
             if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
                 events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
-                               "detail": f"{self.family.name} = {s.to:g} reached"})
-                stop = "target reached"
+                               "detail": f"{self.family.name} = {goal:g} reached"})
+                stop = "target reached" if goal == s.to else "mirror target reached"
                 break
         self.last = current
         return events, stop
@@ -794,7 +798,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
-                 phase: str | None = None):
+                 phase: str | None = None, mirror: float | None = None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -829,6 +833,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         small orbit born at a Hopf point, which exists on one side only).
     window : (float, float), optional
         Stop when the parameter leaves this range.
+    mirror : float, optional
+        A second value that ends the branch (``stop`` is then "mirror target reached"): for a problem
+        symmetric under (y, λ) → (−y, −λ), a solution at λ = −to is (negated) one at to.
     phase : {"poincare", "integral"}, optional
         Phase condition of a periodic branch, renewed at every point (default: the orbit's own
         if it was solved with the integral condition, else the Poincaré plane).
@@ -874,7 +881,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     settings = Settings(to=float(to), ds=float(ds), ds_min=float(ds_min if ds_min is not None else ds * 1e-6),
                         ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
                         arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
-                        window=(float(min(window)), float(max(window))))
+                        window=(float(min(window)), float(max(window))),
+                        mirror=None if mirror is None else float(mirror))
     engine = Engine(family, settings)
 
     def on_point(index, point, info):

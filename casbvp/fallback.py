@@ -37,6 +37,23 @@ def _applicable_bc_homotopy(bvp) -> str | None:
     return None
 
 
+def _odd(bvp) -> bool:
+    """Whether f(t, -y) = -f(t, y) for the BVP's parameters (checked at random states)."""
+    from .bc import LinearBC
+
+    if not isinstance(bvp.bc, LinearBC) or np.any(bvp.input_vector != 0):
+        return False
+    rng = np.random.default_rng(0)
+    model = bvp.model
+    for _ in range(4):
+        y = rng.normal(size=model.n_states) * 3.0
+        f_plus = np.array(model.rhs_function(bvp.a, y, bvp.param_vector, bvp.input_vector)).reshape(-1)
+        f_minus = np.array(model.rhs_function(bvp.a, -y, bvp.param_vector, bvp.input_vector)).reshape(-1)
+        if not np.allclose(f_plus, -f_minus, rtol=1e-12, atol=1e-12 * (1.0 + np.abs(f_plus).max())):
+            return False
+    return True
+
+
 def _applicable_nonlinear_homotopy(bvp) -> str | None:
     model = bvp.model
     if not ca.depends_on(ca.jacobian(model.f, model.y), model.y):
@@ -114,20 +131,26 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, record, run, ste
         record(step, "not applicable", t0, detail=not_applicable)
         return None
     left = deadline - time.perf_counter()
+    # For an odd model (f(-y) = -f(y)) and linear conditions, (y, s) -> (-y, -s) maps the branch onto
+    # itself: reaching s = -1 gives the solution -y, and the branch may wander to either side.
+    symmetric = param == "homotopy:bc" and not bvp.unknowns and _odd(bvp)
     try:
         branch = continuation(bvp, param, to=1.0, segments=M, integrator=attempt["integrator"], step=attempt["step"],
                               rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
-                              max_steps=2000, ds=0.01, deadline=time.perf_counter() + left)
+                              max_steps=1_000_000, ds=0.01, deadline=time.perf_counter() + left,
+                              mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5))
     except InputError as err:
         record(step, "failed", t0, detail=str(err))
         return None
     folds = sum(1 for e in branch.attrs["events"] if e["kind"] == "fold")
-    if branch.attrs["stop"] != "target reached":
+    if branch.attrs["stop"] not in ("target reached", "mirror target reached"):
         record(step, "failed", t0, detail=f"{branch.attrs['stop']} after {len(branch)} points, {folds} fold(s)",
                points=len(branch))
         return None
-    record(step, "branch reached s = 1", t0, points=len(branch), folds=folds)
-    nodes = branch.attrs["last_nodes"]
+    mirrored = branch.attrs["stop"] == "mirror target reached"
+    record(step, "branch reached s = -1 (the mirror image of s = 1)" if mirrored else "branch reached s = 1", t0,
+           points=len(branch), folds=folds)
+    nodes = -branch.attrs["last_nodes"] if mirrored else branch.attrs["last_nodes"]
     unknowns = branch.attrs["last_unknowns"]
     guess = _NodeGuess(nodes, unknowns)
     return run(f"{step}: final solve", M, guess)

@@ -193,7 +193,8 @@ def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     verdict = eigen_verdict(eig)
     row.update(max_real_eig=float(np.max(eig.real)), linear_stability=verdict.verdict)
     try:
-        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget)
+        # Compiled flow maps: the hard cases spend their time in thousands of continuation steps.
+        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget, jit=True)
     except CasbvpError as err:
         row.update(solved=False, status="error", message=str(err), seconds=time.perf_counter() - started)
         return row
@@ -223,8 +224,9 @@ def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     row["end_envelope"] = float(np.max(np.abs(Y[positions][:, tenth])))
     # Long-time behaviour of the IVP from the solved y(a): ten horizons.
     horizon = 10 * (bvp.b - bvp.a)
-    ivp = simulate(model, sol.y_a, (bvp.a, bvp.a + horizon), params=dict(bvp.params), segments=200, integrator="cvodes",
-                   rtol=1e-8, atol=1e-10)
+    # RK4 (the solve's own integrator): a trajectory that blows up ends in NaN quietly, where CVODES
+    # would print its error messages.
+    ivp = simulate(model, sol.y_a, (bvp.a, bvp.a + horizon), params=dict(bvp.params), segments=200)
     if not ivp.success:
         row["ivp_long_time"] = "grows (blows up)"
     else:

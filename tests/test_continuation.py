@@ -164,3 +164,17 @@ def test_continuation_in_a_boundary_value_matches_direct_solves():
     with pytest.raises(casbvp.InputError, match="no condition fixes v1\\(a\\) alone; boundary values that can be "
                                                "continued: x1\\(a\\), x2\\(a\\), v1\\(b\\), v2\\(b\\)"):
         casbvp.continuation(bvp, "v1(a)", to=1.0)
+
+
+def test_an_odd_model_reaches_its_solution_through_the_mirror_image():
+    # The chain's forces are odd (k x + k3 x^3, c v + c3 v^3, alpha x + beta v + gamma x^2 v) and the
+    # conditions linear, so (y, s) -> (-y, -s) maps the C -> s·C branch onto itself: Table 10 set 2,
+    # combination 2, case a folds back through s = 0 and reaches s = -1, whose negated nodes solve s = 1.
+    bvp = casbvp.load("thesis/table10-set2-comb2-a")
+    assert not casbvp.solve(bvp, throw=False, fallback=None).success
+    sol = casbvp.solve(bvp, throw=False)
+    steps = {e["step"]: e["status"] for e in sol.stats["fallback"]}
+    assert steps["continuation in the conditions' values"].startswith("branch reached s = -1")
+    assert sol.success
+    np.testing.assert_allclose(sol.y_a[[0, 2]], [0.01, 0.02], atol=1e-12)
+    np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)

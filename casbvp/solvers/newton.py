@@ -30,7 +30,8 @@ class NewtonResult:
 
 
 def _norm(x: np.ndarray, scale: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((x / scale) ** 2)))
+    with np.errstate(over="ignore"):  # a diverging trial step is inf, which the tests handle
+        return float(np.sqrt(np.mean((x / scale) ** 2)))
 
 
 def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_tol: float = 1e-10,
