@@ -5,13 +5,16 @@ In order, each within what is left of the time budget:
 1. more segments: four times as many, and at least the default count from the linearization
    (shorter segments keep the sensitivities moderate);
 2. a simulated guess (the IVP from y(a) completed by zeros in the free states);
-3. pseudo-arclength continuation (on at least the default number of segments) in the conditions' values, C → s·C from s = 0 -- valid where
+3. pseudo-arclength continuation (on at least the default number of segments, then on four times as
+   many) in the conditions' values, C → s·C from s = 0 -- valid where
    y ≡ 0 solves the s = 0 problem: an autonomous model with f(0) = 0 (an equilibrium at the
    origin, zero inputs);
 4. pseudo-arclength continuation in the nonlinear terms, from the linear problem at s = 0.
 
 A continuation that reaches s = 1 hands its last point to a final direct solve of the original
-BVP, so the result is verified exactly like any other solve.  Every step is recorded.
+BVP, so the result is verified exactly like any other solve.  For an odd model (f(-y) = -f(y), as
+every chain of springs, dampers and self-excited forces) with linear conditions, s = -1 is as good:
+its negated nodes solve s = 1.  Every step is recorded.
 """
 
 from __future__ import annotations
@@ -106,6 +109,11 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
     steps.append(("continuation in the conditions' values",
                   lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, steady, deadline,
                                     record, run, "continuation in the conditions' values")))
+    if more > steady:
+        # Shorter segments keep the large-amplitude solutions of a branch within the corrector's reach.
+        steps.append((f"continuation in the conditions' values on {more} segments",
+                      lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, more, deadline,
+                                        record, run, f"continuation in the conditions' values on {more} segments")))
     steps.append(("continuation in the nonlinear terms",
                   lambda: _continue(bvp, "homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), attempt, steady,
                                     deadline, record, run, "continuation in the nonlinear terms")))

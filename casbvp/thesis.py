@@ -181,12 +181,13 @@ def select(only: str | None) -> list[str]:
 
 def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     """Solve one case, write its trajectory and figures; the summary row."""
-    from .io import load
+    from .io import load, problems_dir
     from .solvers import simulate, solve
     from .stability import eigen_verdict
 
     started = time.perf_counter()
-    bvp = load(f"thesis/{case_id}")
+    # The bundled file by its own path: a folder named like the case where this runs must not shadow it.
+    bvp = load(problems_dir() / "thesis" / f"{case_id}.toml")
     row = {"case": case_id, "title": bvp.title}
     model = bvp.model
     eig = np.linalg.eigvals(model.jacobian(bvp.a, np.zeros(bvp.n_states), bvp.param_vector))
