@@ -86,6 +86,13 @@ def plot_phase(solution, path=None, *, t=None):
 
 
 def _title(solution) -> str:
+    import textwrap
+
+    # Long problem titles (the thesis's) wrap instead of running off the figure.
+    return "\n".join(textwrap.fill(line, 90) for line in _title_lines(solution).split("\n"))
+
+
+def _title_lines(solution) -> str:
     if solution.method == "simulate":
         return f"{solution.title}\ninitial value problem, {solution.stats.get('integrator', '')}"
     if not solution.success:

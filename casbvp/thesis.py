@@ -182,7 +182,7 @@ def select(only: str | None) -> list[str]:
 def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     """Solve one case, write its trajectory and figures; the summary row."""
     from .io import load, problems_dir
-    from .solvers import simulate, solve
+    from .solvers import solve
     from .stability import eigen_verdict
 
     started = time.perf_counter()
@@ -199,6 +199,8 @@ def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     except CasbvpError as err:
         row.update(solved=False, status="error", message=str(err), seconds=time.perf_counter() - started)
         return row
+    sol, refinements = _refine(bvp, sol)
+    row["step_refinements"] = refinements
     steps = sol.stats.get("fallback") or []
     solved_by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct" if sol.success else "")
     row.update(solved=bool(sol.success), status=sol.status.value, method=sol.method, solved_by=solved_by,
@@ -223,22 +225,54 @@ def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     row["max_abs_x"] = float(np.max(np.abs(Y[positions])))
     tenth = t >= bvp.b - 0.1 * (bvp.b - bvp.a)
     row["end_envelope"] = float(np.max(np.abs(Y[positions][:, tenth])))
-    # Long-time behaviour of the IVP from the solved y(a): ten horizons.
-    horizon = 10 * (bvp.b - bvp.a)
-    # RK4 (the solve's own integrator): a trajectory that blows up ends in NaN quietly, where CVODES
-    # would print its error messages.
-    ivp = simulate(model, sol.y_a, (bvp.a, bvp.a + horizon), params=dict(bvp.params), segments=200)
-    if not ivp.success:
-        row["ivp_long_time"] = "grows (blows up)"
-    else:
-        tt = np.linspace(bvp.a, bvp.a + horizon, 20001)
-        YY = ivp(tt)[positions]
-        first = float(np.max(np.abs(YY[:, tt <= bvp.a + 0.1 * horizon])))
-        last = float(np.max(np.abs(YY[:, tt >= bvp.a + 0.9 * horizon])))
-        ratio = last / first if first > 0 else math.inf
-        row["ivp_long_time"] = "decays" if ratio < 0.1 else ("grows" if ratio > 10 else "steady")
+    # Long-time behaviour of the IVP from the solved y(a): ten horizons, by LSODA (it switches to a
+    # stiff method where the cubic dampers at these velocities would make a fixed step unstable).
+    row["ivp_long_time"] = _long_time(model, bvp, sol.y_a, positions, 10 * (bvp.b - bvp.a))
     row["seconds"] = time.perf_counter() - started
     return row
+
+
+def _long_time(model, bvp, y0, positions, horizon) -> str:
+    from scipy.integrate import solve_ivp
+
+    from .periodic import _ivp_functions
+
+    rhs, jac = _ivp_functions(model, bvp.param_vector, bvp.input_vector)
+    t = np.linspace(bvp.a, bvp.a + horizon, 20001)
+    with np.errstate(all="ignore"):
+        result = solve_ivp(rhs, (bvp.a, bvp.a + horizon), y0, method="LSODA", jac=jac, rtol=1e-8, atol=1e-10, t_eval=t)
+    finite = np.all(np.isfinite(result.y), axis=0)
+    if not result.success or not finite.all():
+        end = result.t[int(np.argmin(finite))] if not finite.all() else result.t[-1]
+        return f"grows (blows up by t = {end:.4g} s)"
+    Y = result.y[positions]
+    first = float(np.max(np.abs(Y[:, t <= bvp.a + 0.1 * horizon])))
+    last = float(np.max(np.abs(Y[:, t >= bvp.a + 0.9 * horizon])))
+    ratio = last / first if first > 0 else math.inf
+    return "decays" if ratio < 0.1 else ("grows" if ratio > 10 else "steady")
+
+
+# The discretization error the report aims at (relative to each state's largest value).
+TARGET_ERROR = 1e-4
+
+
+def _refine(bvp, sol, max_refinements: int = 3):
+    """Re-solve with a smaller RK4 step while the estimated discretization error exceeds
+    TARGET_ERROR: large-amplitude solutions need finer steps than the linearization's h·ω = 0.1.
+    The step follows RK4's h⁴ law; each solve starts from the previous solution."""
+    from .solvers import solve
+
+    done = 0
+    while (sol.success and sol.error_estimate is not None and sol.error_estimate > TARGET_ERROR
+           and done < max_refinements and sol.stats.get("integrator") == "rk4"):
+        factor = min(8.0, max(1.5, (sol.error_estimate / (0.5 * TARGET_ERROR)) ** 0.25))
+        finer = solve(bvp, segments=len(sol.t_nodes) - 1, step=sol.stats["step"] / factor, guess=sol, throw=False,
+                      fallback=None, jit=True)
+        done += 1
+        if not (finer.success and finer.error_estimate is not None and finer.error_estimate < sol.error_estimate):
+            break
+        sol = finer
+    return sol, done
 
 
 def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float = 120.0,
@@ -282,7 +316,7 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
 def summary_markdown(frame) -> str:
     from .comparison import markdown_table
 
-    columns = [c for c in ("case", "solved", "solved_by", "segments", "max_residual", "v1(a)", "v2(a)", "v3(a)",
+    columns = [c for c in ("case", "solved", "solved_by", "segments", "max_residual", "error_estimate", "v1(a)", "v2(a)", "v3(a)",
                            "max_abs_x", "end_envelope", "linear_stability", "max_real_eig", "ivp_long_time")
                if c in frame]
     rows = [[_cell(record.get(c)) for c in columns] for record in frame.to_dict("records")]
