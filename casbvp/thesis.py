@@ -233,19 +233,17 @@ def reproduce_case(case_id: str, out: str, budget: float) -> dict:
 
 
 def _long_time(model, bvp, y0, positions, horizon) -> str:
-    from scipy.integrate import solve_ivp
+    """decays / steady / grows of the IVP from y0 over ``horizon``, by CVODES (adaptive: a fixed
+    step goes unstable with cubic dampers at the velocities these solutions have)."""
+    from .solvers import simulate
 
-    from .periodic import _ivp_functions
-
-    rhs, jac = _ivp_functions(model, bvp.param_vector, bvp.input_vector)
+    ivp = simulate(model, y0, (bvp.a, bvp.a + horizon), params=dict(bvp.params), inputs=dict(bvp.inputs),
+                   segments=200, integrator="cvodes", rtol=1e-8, atol=1e-10)
+    if not ivp.success:
+        bad = int(np.argmax(~np.all(np.isfinite(ivp.y_nodes), axis=0)))
+        return f"grows (blows up by t = {ivp.t_nodes[bad]:.4g} s)"
     t = np.linspace(bvp.a, bvp.a + horizon, 20001)
-    with np.errstate(all="ignore"):
-        result = solve_ivp(rhs, (bvp.a, bvp.a + horizon), y0, method="LSODA", jac=jac, rtol=1e-8, atol=1e-10, t_eval=t)
-    finite = np.all(np.isfinite(result.y), axis=0)
-    if not result.success or not finite.all():
-        end = result.t[int(np.argmin(finite))] if not finite.all() else result.t[-1]
-        return f"grows (blows up by t = {end:.4g} s)"
-    Y = result.y[positions]
+    Y = ivp(t)[positions]
     first = float(np.max(np.abs(Y[:, t <= bvp.a + 0.1 * horizon])))
     last = float(np.max(np.abs(Y[:, t >= bvp.a + 0.9 * horizon])))
     ratio = last / first if first > 0 else math.inf
