@@ -199,10 +199,11 @@ def reproduce_case(case_id: str, out: str, budget: float) -> dict:
     except CasbvpError as err:
         row.update(solved=False, status="error", message=str(err), seconds=time.perf_counter() - started)
         return row
-    sol, refinements = _refine(bvp, sol)
-    row["step_refinements"] = refinements
+    # How it was solved is the first solve's story (a refinement starts from its solution).
     steps = sol.stats.get("fallback") or []
     solved_by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct" if sol.success else "")
+    sol, refinements = _refine(bvp, sol)
+    row["step_refinements"] = refinements
     row.update(solved=bool(sol.success), status=sol.status.value, method=sol.method, solved_by=solved_by,
                segments=len(sol.t_nodes) - 1, max_residual=sol.max_residual, conditioning=sol.conditioning,
                error_estimate=sol.error_estimate)
