@@ -283,29 +283,35 @@ class Engine:
                 target_crossed = True
             x_new, iterations = (None, 0) if x_pred is None else self.correct(
                 x_pred, current.tangent, natural=(not s.arclength) or target_crossed)
-            if x_new is None:
+            where = f"{self.family.name} = {current.x[-1]:.8g}"
+
+            def shrink(reason: str, restore: bool) -> bool:
+                """Halve the step for another try; False (and the stop recorded) at the smallest one."""
+                nonlocal stop
                 if ds * 0.5 < s.ds_min:
-                    where = f"{self.family.name} = {current.x[-1]:.8g}"
-                    stop = (f"the corrector failed with the smallest step ({s.ds_min:g}) at {where}"
-                            + ("; natural continuation cannot pass a fold: use arclength" if not s.arclength else ""))
+                    stop = reason
                     events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
-                                   "detail": stop})
-                    break
+                                   "detail": reason})
+                    return False
                 current.ds = ds * 0.5
-                continue
+                if restore:
+                    self.family.accept(current.x)  # back to the reference of the last accepted point
+                return True
+
+            if x_new is None:
+                if shrink(f"the corrector failed with the smallest step ({s.ds_min:g}) at {where}"
+                          + ("; natural continuation cannot pass a fold: use arclength" if not s.arclength else ""),
+                          restore=False):
+                    continue
+                break
             try:
                 x_new = self.family.accept(x_new)
             except InputError:
                 x_new = None  # e.g. a trial orbit with a negative period: not a point of the branch
             if x_new is None:
-                if ds * 0.5 < s.ds_min:
-                    stop = f"the corrector left the valid region at {self.family.name} = {current.x[-1]:.8g}"
-                    events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
-                                   "detail": stop})
-                    break
-                current.ds = ds * 0.5
-                self.family.accept(current.x)
-                continue
+                if shrink(f"the corrector left the valid region at {where}", restore=True):
+                    continue
+                break
             size = float(np.max(np.abs(x_new[:-1]))) if x_new.size > 1 else 0.0
             if size > s.max_norm:
                 stop = (f"the branch runs off to |state| = {size:.3g} at {self.family.name} = {x_new[-1]:.8g} "
@@ -320,14 +326,9 @@ class Engine:
             if s.arclength and not target_crossed and not self._close_enough(current, x_new, x_pred, t_new, ds):
                 # The corrector landed far from the prediction or on a turned branch: a step this
                 # long risks jumping to another part of the curve.
-                if ds * 0.5 < s.ds_min:
-                    stop = f"the branch turns too sharply to follow at {self.family.name} = {current.x[-1]:.8g}"
-                    events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
-                                   "detail": stop})
-                    break
-                current.ds = ds * 0.5
-                self.family.accept(current.x)  # back to the reference of the last accepted point
-                continue
+                if shrink(f"the branch turns too sharply to follow at {where}", restore=True):
+                    continue
+                break
             if s.window is not None and not (s.window[0] <= x_new[-1] <= s.window[1]):
                 stop = (f"{self.family.name} = {x_new[-1]:.8g} left the window [{s.window[0]:g}, {s.window[1]:g}]: "
                         "the branch does not reach the target there")
