@@ -9,7 +9,6 @@ from .comparison import compare
 from .errors import CasbvpError, ExpressionError, InputError, NotFoundError, ProblemFileError, SolveError
 from .io import bundled_problems, load, load_system
 from .models import Model, chain, duffing, rayleigh, van_der_pol
-from . import fallback
 from .continuation import continuation
 from .periodic import PeriodicSolution, hopf_orbit, periodic
 from .problem import BVP

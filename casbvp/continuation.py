@@ -24,7 +24,7 @@ import re
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -436,9 +436,7 @@ class EquilibriumFamily:
         self.name = param
         self.k = _param_index(model, param)
         self.p = model.param_values(params)
-        from .stability import _input_vector
-
-        self.u = _input_vector(model, inputs)
+        self.u = model.input_values(inputs)
         y, p = model.y, model.p
         f = model.rhs_function(0.0, y, p, ca.DM(self.u))
         self._F = ca.Function("equilibrium_family", [y, p], [f, ca.jacobian(f, y), ca.jacobian(f, p)[:, self.k]])
@@ -687,11 +685,11 @@ class PeriodicFamily(_ShootingFamily):
         self._set_reference(Y, float(period), self.value0, shape=None)
 
     def _set_reference(self, Y, T, lam, shape):
-        from .periodic import INTEGRAL_PHASE_HARMONICS, _integral_conditions, integral_phase_model, reference_coefficients
+        from .periodic import _integral_conditions, integral_phase_model, reference_coefficients
 
         n = self.model.n_states
         p = self.model.param_values({**self.params, self.name: lam})
-        u = np.array([self.inputs.get(name, 0.0) for name in self.model.inputs])
+        u = self.model.input_values(self.inputs)
         lam_name = self.name
         if self.phase == "integral":
             model = integral_phase_model(self.model)
@@ -847,8 +845,6 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         One row per point (``attrs``: ``events``, ``stop``, ``kind``, ``param``).
     """
     import pandas as pd
-
-    from .periodic import PeriodicSolution
 
     started = time.perf_counter()
     if not isinstance(param, str):

@@ -229,7 +229,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
     _check_grid(segments, step)
     p = model.param_values(params)
-    u = _inputs(model, inputs)
+    u = model.input_values(inputs)
     shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient)
     if not autonomous:
         T0 = float(period)
@@ -286,15 +286,6 @@ def _check_grid(segments, step) -> None:
     if step is not None and (isinstance(step, bool) or not isinstance(step, (int, float, np.floating))
                              or not math.isfinite(step) or step <= 0):
         raise InputError(f"`step` must be a positive number of seconds, got {step!r}")
-
-
-def _inputs(model, inputs) -> np.ndarray:
-    u = np.zeros(len(model.inputs))
-    for key, value in (inputs or {}).items():
-        if key not in model.inputs:
-            raise InputError(f"unknown input {key!r}; expected one of: {', '.join(model.inputs) or '(none)'}")
-        u[model.inputs.index(key)] = float(value)
-    return u
 
 
 def _integral_conditions(n: int) -> LinearBC:

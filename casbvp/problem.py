@@ -69,11 +69,7 @@ class BVP:
             model._check_positive(name, p[model.param_names.index(name)])
             index.append(model.param_names.index(name))
 
-        u = np.zeros(len(model.inputs))
-        for name, value in (inputs or {}).items():
-            if name not in model.inputs:
-                raise InputError(f"unknown input {name!r}; expected one of: {', '.join(model.inputs) or '(none)'}")
-            u[model.inputs.index(name)] = _finite_float(value, f"input {name!r}")
+        u = model.input_values(inputs)
 
         ya = ca.SX.sym("ya", model.n_states)
         yb = ca.SX.sym("yb", model.n_states)

@@ -280,7 +280,7 @@ def equilibrium(model, *, params=None, inputs=None, guess=None, t: float = 0.0, 
     Raises InputError when no equilibrium is found from the guess (the message says how far it got).
     """
     p = model.param_values(params)
-    u = _input_vector(model, inputs)
+    u = model.input_values(inputs)
     y = np.zeros(model.n_states) if guess is None else np.asarray(guess, dtype=float).reshape(-1)
     if y.shape != (model.n_states,):
         raise InputError(f"equilibrium guess must have {model.n_states} entries, got {y.size}")
@@ -323,15 +323,6 @@ def _newton_equilibrium(model, y, p, u, t, tol, max_iter):
         return y
     raise NotFoundError(f"no equilibrium found from the guess: |f| = {size:.3e} after {max_iter} Newton steps "
                      f"(at {np.array2string(y, precision=4)}); give another guess")
-
-
-def _input_vector(model, inputs) -> np.ndarray:
-    u = np.zeros(len(model.inputs))
-    for name, value in (inputs or {}).items():
-        if name not in model.inputs:
-            raise InputError(f"unknown input {name!r}; expected one of: {', '.join(model.inputs) or '(none)'}")
-        u[model.inputs.index(name)] = float(value)
-    return u
 
 
 # -- finite-time growth -----------------------------------------------------------------------

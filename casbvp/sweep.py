@@ -266,7 +266,7 @@ def _stability_rows(system, names, points, options):
     P = np.tile(base[:, None], (1, K))
     for j, (_, values) in enumerate(points):
         P[index, j] = values
-    u = np.array([system.inputs.get(name, 0.0) for name in model.inputs])
+    u = model.input_values(system.inputs)
     functions = model.__dict__.get("_sweep_batch")
     if functions is None:
         y, p = model.y, model.p

@@ -10,6 +10,7 @@ from scipy.optimize import brentq
 
 import casbvp
 
+from casbvp.fallback import _NodeGuess
 from reference import TABLE10, manufactured, thesis_chain
 
 
@@ -79,7 +80,7 @@ def test_arclength_passes_the_folds_and_the_bvp_is_then_solved(comb3_40s):
     folds = [e for e in branch.attrs["events"] if e["kind"] == "fold"]
     assert branch.attrs["stop"] == "target reached" and len(folds) >= 1
     assert folds[0]["homotopy:bc"] == pytest.approx(0.047, abs=0.005)
-    guess = casbvp.fallback._NodeGuess(branch.attrs["last_nodes"], branch.attrs["last_unknowns"])
+    guess = _NodeGuess(branch.attrs["last_nodes"], branch.attrs["last_unknowns"])
     sol = casbvp.solve(comb3_40s, segments=branch.attrs["last_nodes"].shape[1] - 1, guess=guess, fallback=None)
     assert sol.success and sol.stats["iterations"] <= 2
     np.testing.assert_allclose(sol.y_a[[0, 2]], [0.01, 0.02], atol=1e-12)
@@ -121,7 +122,7 @@ def test_a_homotopy_that_ends_at_another_solution_is_still_verified():
     direct = casbvp.solve(bvp, segments=1, fallback=None)
     branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=1, max_steps=400)
     assert branch.attrs["stop"] == "target reached"
-    guess = casbvp.fallback._NodeGuess(branch.attrs["last_nodes"], {})
+    guess = _NodeGuess(branch.attrs["last_nodes"], {})
     other = casbvp.solve(bvp, segments=1, guess=guess, fallback=None)
     assert other.success and np.max(np.abs(other.y_a - direct.y_a)) > 1.0
     for sol in (direct, other):

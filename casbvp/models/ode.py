@@ -197,6 +197,15 @@ class Model:
             self._check_positive(key, values[key])
         return np.array([values[k] for k in self.param_names], dtype=float)
 
+    def input_values(self, inputs: Mapping[str, float] | None = None) -> np.ndarray:
+        """Input vector in model order: zeros updated by ``inputs`` (validated)."""
+        u = np.zeros(len(self.inputs))
+        for name, value in (inputs or {}).items():
+            if name not in self.inputs:
+                raise InputError(f"unknown input {name!r}; expected one of: {', '.join(self.inputs) or '(none)'}")
+            u[self.inputs.index(name)] = _finite_float(value, f"input {name!r}")
+        return u
+
     def _check_positive(self, key: str, value: float) -> None:
         if key in getattr(self, "positive", ()) and not value > 0:
             raise InputError(f"parameter {key!r} must be positive, got {value}")
