@@ -194,6 +194,10 @@ def orbit_verdict(multipliers: Multipliers) -> tuple[int, Verdict]:
                                 f"{accuracy:.1e} from 1: the orbit or its sensitivities are not accurate enough{note}")
     if others.size == 0:
         return trivial, Verdict("stable", "one-dimensional flow: the trivial multiplier is the only one")
+    if not np.all(np.isfinite(multipliers.log_abs[others])):
+        return trivial, Verdict("inconclusive", "a non-trivial multiplier's logarithm is not finite (its modulus "
+                                "under- or overflowed in the sensitivity product): use more segments or a smaller step"
+                                f"{note}")
     top_log = float(np.max(multipliers.log_abs[others]))
     largest = math.exp(top_log) if top_log < 709 else math.inf
     text = modulus_text(top_log)
@@ -220,10 +224,13 @@ LIOUVILLE_FAIL = 1e-2
 
 def liouville_checked(verdict: Verdict, sum_log: float, trace_integral: float) -> Verdict:
     """The verdict, qualified by Liouville's check Σ log|λ| = ∫ tr ∂f/∂y dt."""
-    if not (math.isfinite(sum_log) and math.isfinite(trace_integral)):
-        return verdict
+    if not math.isfinite(trace_integral):
+        return Verdict("inconclusive", f"the trace integral for Liouville's check is {trace_integral} "
+                       f"(the verdict would have been {verdict.verdict}: {verdict.reason})")
+    # A flow map is never singular (its determinant is exp of the trace integral): a multiplier whose
+    # logarithm under- or overflowed to ±inf is a failure of the computation, not evidence of stability.
     scale = max(1.0, abs(trace_integral))
-    mismatch = abs(sum_log - trace_integral)
+    mismatch = abs(sum_log - trace_integral) if math.isfinite(sum_log) else math.inf
     if mismatch <= LIOUVILLE_WARN * scale:
         return verdict
     detail = (f"Liouville's check is off by {mismatch:.3g} (Σ log|λ| = {sum_log:.8g}, ∫ tr J dt = {trace_integral:.8g}): "
