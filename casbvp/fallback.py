@@ -93,7 +93,7 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
             record(step, "not applicable", t0, detail=str(err))
             return None
         record(step, solution.status.value, t0, segments=segments)
-        return solution if solution.success else None
+        return solution if solution.discretely_solved else None
 
     try:
         default = default_segments(bvp)

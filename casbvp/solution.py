@@ -22,6 +22,7 @@ class Status(Enum):
     NON_FINITE = "non_finite"
     BACKEND_FAILED = "backend_failed"
     RESIDUAL_ABOVE_TOL = "residual_above_tol"
+    ACCURACY_NOT_REACHED = "accuracy_not_reached"
     SIMULATED = "simulated"
     INFEASIBLE = "infeasible"
     RESIMULATION_MISMATCH = "resimulation_mismatch"
@@ -32,7 +33,10 @@ class Status(Enum):
 
 
 _ADVICE = {
-    Status.SOLVED: "every scaled continuity defect and condition row is within tol",
+    Status.SOLVED: "every scaled continuity defect and condition row is within tol, and the estimated error, "
+                   "checked against the method's order, is within the accuracy",
+    Status.ACCURACY_NOT_REACHED: "the discrete equations hold, but their solution is not shown to be within the "
+                                 "accuracy of the ODE's (what limits it is said next)",
     Status.SIMULATED: "initial value problem integrated; the trajectory is finite",
     Status.MAX_ITERATIONS: "the iteration limit was reached first: raise max_iter, use more segments, "
                            "or start from a better guess (guess='simulate' or a previous Solution)",
@@ -61,7 +65,9 @@ class Solution:
     Attributes
     ----------
     success : bool
-        True only when casbvp's recomputed residuals are finite and within ``tol``.
+        True only when casbvp's recomputed residuals are finite and within ``tol`` and the
+        estimated global error is trusted and within the accuracy asked (``Status.SOLVED``),
+        or, for an IVP, when the trajectory stayed finite.
     status : Status
     message : str
     method : str
@@ -110,6 +116,12 @@ class Solution:
         self._interpolant = interpolant
 
     # -- values -------------------------------------------------------------------------------
+    @property
+    def discretely_solved(self) -> bool:
+        """Whether the discrete shooting equations hold within ``tol`` (solved, or solved to an
+        accuracy that is not reached): a starting point for refinement, not an answer."""
+        return self.status in (Status.SOLVED, Status.ACCURACY_NOT_REACHED)
+
     @property
     def states(self) -> tuple[str, ...]:
         return self.model.states
@@ -187,6 +199,8 @@ class Solution:
             "tol": self.tol,
             "conditioning": _json_float(self.conditioning),
             "error_estimate": None if self.error_estimate is None else _json_float(self.error_estimate),
+            "error_trusted": self.stats.get("error_trusted"),
+            "accuracy": self.stats.get("accuracy"),
             "log10_growth": None if self.stats.get("log10_growth") is None else _json_float(self.stats["log10_growth"]),
             "iterations": int(self.stats.get("iterations", 0)),
             "wall_time": float(self.stats.get("wall_time", 0.0)),

@@ -81,7 +81,9 @@ def test_rk4_converges_with_order_four():
     exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, 20.0)
     errors = []
     for step in (0.04, 0.02, 0.01):
-        sol = casbvp.solve(bvp, segments=20, step=step)
+        # A fixed step is kept as given; the discrete solution is what is studied here.
+        sol = casbvp.solve(bvp, segments=20, step=step, throw=False)
+        assert sol.discretely_solved and sol.stats["accuracy_limit"].startswith("`step` fixed")
         errors.append(np.max(np.abs(sol.y_nodes - exact(sol.t_nodes))))
     ratios = [errors[0] / errors[1], errors[1] / errors[2]]
     # Global error of a 4th-order method scales as h^4: halving h divides it by 16.
@@ -92,7 +94,7 @@ def test_dense_output_is_reintegrated_not_interpolated():
     model = casbvp.chain([10.0, 10.0], [100.0, 100.0], alpha=[0.3, 0.3], beta=[0.3, 0.3])
     bc = casbvp.LinearBC.from_values(model, {"x1": 0.01, "x2": 0.02}, {"v1": -0.6113, "v2": -0.8557})
     bvp = casbvp.BVP(model, (0.0, 100.0), bc)
-    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12, segments=50)
+    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12, segments=50, accuracy=1e-7)
     exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, 100.0)
     t = np.linspace(0.0, 100.0, 2001)
     scale = np.abs(exact(t)).max(axis=1, keepdims=True)
@@ -106,21 +108,26 @@ def test_dense_output_is_reintegrated_not_interpolated():
     (dict(integrator="rk8", step=0.1), 8),
 ])
 def test_discretization_error_estimate_matches_the_true_error(options, order):
-    # The estimate compares with a flow of half the step: for a method of order p it captures
-    # the fraction 1 - 2^-p of the true error (15/16 for RK4, 63/64 for 3-stage Gauss-Legendre).
+    # The correction with a flow of half the step captures the fraction 1 - 2^-p of the true error
+    # for a method of order p (15/16 for RK4, 63/64 for 3-stage Gauss-Legendre); the one with twice
+    # the step confirms the order, and the estimate is then corrected to the error itself.
     bvp = casbvp.load("table4-set1-fdv")
     bc = bvp.bc
-    sol = casbvp.solve(bvp, segments=50, **options)
+    sol = casbvp.solve(bvp, segments=50, throw=False, **options)
     exact = exact_linear(bvp.model, bvp.param_vector, bc.A, bc.B, bc.C, 0.0, 100.0)(sol.t_nodes)
     true = np.max(np.abs(sol.y_nodes - exact).max(axis=1) / np.abs(sol.y_nodes).max(axis=1))
-    assert sol.error_estimate == pytest.approx((1 - 2.0**-order) * true, rel=0.02)
+    assert sol.stats["error_trusted"] and sol.stats["observed_order"] == pytest.approx(order, abs=0.5)
+    assert sol.error_estimate == pytest.approx(true, rel=0.02)
+    # Every one of these fixed steps is too coarse for the default accuracy 1e-8: kept, and said so.
+    assert true > 1e-8 and sol.status is casbvp.Status.ACCURACY_NOT_REACHED
     assert sol.summary()["error_estimate"] == sol.error_estimate
 
 
 def test_cvodes_error_estimate_is_of_the_right_size():
     bvp = casbvp.load("table4-set1-fdv")
     bc = bvp.bc
-    sol = casbvp.solve(bvp, segments=50, integrator="cvodes", rtol=1e-8, atol=1e-8)
+    sol = casbvp.solve(bvp, segments=50, integrator="cvodes", rtol=1e-8, atol=1e-8, throw=False)
+    assert sol.discretely_solved
     exact = exact_linear(bvp.model, bvp.param_vector, bc.A, bc.B, bc.C, 0.0, 100.0)(sol.t_nodes)
     true = np.max(np.abs(sol.y_nodes - exact).max(axis=1) / np.abs(sol.y_nodes).max(axis=1))
     # Tolerances / 100 give a reference ~100x closer; the estimate is then within 10% of the truth.
@@ -135,11 +142,11 @@ def test_rk8_converges_at_order_8_and_compiles_to_the_same_numbers():
     exact = exact_linear(bvp.model, bvp.param_vector, bc.A, bc.B, bc.C, 0.0, 100.0)
     errors = []
     for step in (0.2, 0.1):
-        sol = casbvp.solve(bvp, segments=50, integrator="rk8", step=step, fallback=None)
-        assert sol.success
+        sol = casbvp.solve(bvp, segments=50, integrator="rk8", step=step, fallback=None, throw=False)
+        assert sol.discretely_solved
         errors.append(np.max(np.abs(sol.y_nodes - exact(sol.t_nodes)).max(axis=1) / np.abs(sol.y_nodes).max(axis=1)))
     assert 7.0 < np.log2(errors[0] / errors[1]) < 8.8, errors
-    compiled = casbvp.solve(bvp, segments=50, integrator="rk8", step=0.1, fallback=None, jit=True)
+    compiled = casbvp.solve(bvp, segments=50, integrator="rk8", step=0.1, fallback=None, jit=True, throw=False)
     np.testing.assert_allclose(compiled.y_nodes, sol.y_nodes, rtol=0, atol=1e-12)
     assert compiled.stats["integrator"] == "rk8"
 
@@ -163,7 +170,7 @@ def test_solution_growth_matches_the_matrix_exponential():
     from scipy.linalg import expm
 
     bvp = casbvp.load("table4-set1-fdv")
-    sol = casbvp.solve(bvp, segments=50, step=0.005, fallback=None)
+    sol = casbvp.solve(bvp, segments=50, step=0.005, fallback=None, accuracy=1e-6)
     A = bvp.model.jacobian(0.0, np.zeros(4), bvp.param_vector)
     assert sol.stats["log10_growth"] == pytest.approx(np.log10(np.linalg.norm(expm(A * 100.0), 2)), abs=1e-6)
 

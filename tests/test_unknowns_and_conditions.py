@@ -97,22 +97,22 @@ def test_simulate_matches_the_solution_it_started_from():
 
 def test_jit_gives_the_same_answer_and_is_cached():
     bvp = casbvp.load("table4-set1-fdv")
-    plain = casbvp.solve(bvp, segments=40, step=0.01)
-    first = casbvp.solve(bvp, segments=40, step=0.01, jit=True)
-    second = casbvp.solve(bvp, segments=40, step=0.01, jit=True)
+    plain = casbvp.solve(bvp, segments=40, step=0.01, accuracy=1e-5)
+    first = casbvp.solve(bvp, segments=40, step=0.01, jit=True, accuracy=1e-5)
+    second = casbvp.solve(bvp, segments=40, step=0.01, jit=True, accuracy=1e-5)
     assert first.stats["jit"] and second.stats["jit"]
     assert not second.stats["compiled"]  # loaded from the on-disk cache
     np.testing.assert_allclose(first.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
     np.testing.assert_allclose(second.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
     # Other parameter values reuse the same compiled library: parameters are inputs, not constants.
-    other = casbvp.solve(bvp.replace(params={"beta[1]": 0.1}), segments=40, step=0.01, jit=True)
+    other = casbvp.solve(bvp.replace(params={"beta[1]": 0.1}), segments=40, step=0.01, jit=True, accuracy=1e-5)
     assert other.success and not other.stats["compiled"]
 
 
 def test_step_that_does_not_divide_the_segment_is_reported():
     bvp = casbvp.load("table4-set1-fdv")
-    sol = casbvp.solve(bvp, segments=10, step=0.03)
-    assert sol.stats["step"] == pytest.approx(10.0 / 333)
+    sol = casbvp.solve(bvp, segments=10, step=0.03, throw=False)
+    assert sol.discretely_solved and sol.stats["step"] == pytest.approx(10.0 / 333)
     assert "does not divide" in sol.message
 
 

@@ -18,8 +18,9 @@ from .kalnins import kalnins_lestingi
 from .newton import newton
 from .scipy_bvp import scipy_bvp
 from ..stability import finite_time_growth
-from .shooting import (Transcription, conditioning, default_segments, discretization_error, factorize, segment_blocks,
-                       simulate_nodes, verify)
+from .accuracy import (DEFAULT_ACCURACY, MAX_REFINEMENTS, MIN_ACCURACY, RK8_BELOW, estimate, refined_settings,
+                       rounding_floor, state_scales)
+from .shooting import Transcription, conditioning, default_segments, factorize, segment_blocks, simulate_nodes, verify
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
 MIN_TOL = 1e-15
@@ -27,20 +28,33 @@ MIN_TOL = 1e-15
 # Names used by the CLI and problem files -> implementations.
 METHODS = {"newton": newton, "ipopt": ipopt, "kalnins-lestingi": kalnins_lestingi, "scipy": scipy_bvp}
 
-_SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "step": None, "rtol": None,
-                   "atol": None, "tol": 1e-9, "max_iter": 50, "guess": None, "jit": False}
+_SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": None, "step": None, "rtol": None,
+                   "atol": None, "tol": 1e-9, "accuracy": DEFAULT_ACCURACY, "max_iter": 50, "guess": None, "jit": False}
 
 
 def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, integrator: str | None = None,
           step: float | None = None, rtol: float | None = None, atol: float | None = None, tol: float | None = None,
-          max_iter: int | None = None, guess=None, jit: bool | None = None, throw: bool = True, verbose: int = 0,
+          accuracy: float | None = None, max_iter: int | None = None, guess=None, jit: bool | None = None,
+          throw: bool = True, verbose: int = 0,
           estimate_error: bool = True, fallback: str | None = "auto", fallback_budget: float = 300.0,
           **method_options) -> Solution:
     """Solve a BVP by multiple shooting.
 
     Keywords left at ``None`` take the BVP's ``solver_options`` (a problem file's ``[solver]``
-    section) and otherwise the defaults: ``method="newton"``, ``integrator="rk4"``,
-    ``tol=1e-9``, ``max_iter=50``, segments and step chosen from the model's linearization.
+    section) and otherwise the defaults: ``method="newton"``, ``tol=1e-9``, ``accuracy=1e-8``,
+    ``max_iter=50``, the integrator by the accuracy (``rk8`` below 1e-6, else ``rk4``; ``rk4``
+    when a step is given), segments and a first step chosen from the model's linearization.
+
+    A solution is ``solved`` only when casbvp's recomputed residual is within ``tol`` *and* the
+    estimated global error of what is returned -- the trajectory, per state relative to that
+    state's largest value, and the unknown parameters relative to 1 + |p| -- is within
+    ``accuracy``, with the estimate checked against the method's order (see
+    :mod:`casbvp.solvers.accuracy`).  Until then the step (CVODES: the tolerances) is refined,
+    each solve starting from the last; a step or tolerance the caller fixes is kept, and the
+    verdict still applies.  What limits a solution that does not get there -- rounding, an
+    estimate that does not converge (no solution, or one the conditions do not determine), the
+    step limit, settings fixed by the caller -- is in its message, with ``Status.ACCURACY_NOT_REACHED``;
+    ``stats["refinements"]`` records every solve of the refinement.
 
     Parameters
     ----------
@@ -53,14 +67,17 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         Number of shooting segments M.
     integrator : {"rk4", "rk8", "cvodes", "collocation"}
         Fixed-step RK4; the fixed-step eighth-order Runge-Kutta of DOP853 (fewer, costlier steps: the
-        faster choice at tight accuracy); CVODES (adaptive); Gauss-Legendre collocation.
+        faster choice at tight accuracy, and the default below 1e-6); CVODES (adaptive);
+        Gauss-Legendre collocation.
     step : float, optional
         Fixed step (s) of rk4 / rk8 / element length of collocation; by default h·ω_max ≤ 0.1
         (rk8: 0.5).
     rtol, atol : float, optional
         CVODES tolerances (default 1e-10).
     tol : float
-        casbvp's success tolerance on every scaled defect and condition row.
+        casbvp's tolerance on every scaled defect and condition row (the discrete equations).
+    accuracy : float
+        The target for the estimated global error of the returned solution (default 1e-8).
     max_iter : int
     guess : None, "zeros", "simulate", ("simulate", free), number, array, callable or Solution
     jit : bool
@@ -68,9 +85,9 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     throw : bool
         Raise :class:`SolveError` (carrying the Solution) when not solved.
     estimate_error : bool
-        Estimate the discretization error of a solved BVP with a flow map about 16x more accurate
-        (one more sweep); ``sol.error_estimate``.  The residual check says the discrete equations
-        hold; this says how close their solution is to the ODE's.
+        Estimate (and control) the global error; ``sol.error_estimate``.  ``False`` judges the
+        discrete equations only -- for clients that check accuracy their own way -- and the
+        status then says ``solved`` for them alone.
     verbose : int
         > 0 prints the iteration log on stderr.
     fallback : "auto" or None
@@ -92,7 +109,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if not isinstance(bvp, BVP):
         raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
     given = {"method": method, "segments": segments, "integrator": integrator, "step": step, "rtol": rtol,
-             "atol": atol, "tol": tol, "max_iter": max_iter, "guess": guess, "jit": jit}
+             "atol": atol, "tol": tol, "accuracy": accuracy, "max_iter": max_iter, "guess": guess, "jit": jit}
     settings = dict(_SOLVE_DEFAULTS)
     file_options = dict(bvp.solver_options)
     guess_file = file_options.pop("guess_file", None)
@@ -116,6 +133,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         raise InputError(f"`tol` must be a positive number, got {tol!r}")
     if tol < MIN_TOL:
         raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
+    accuracy = check_accuracy(settings["accuracy"])
     max_iter = settings["max_iter"]
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
         raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")
@@ -131,15 +149,21 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
     if not (_is_number(fallback_budget) and fallback_budget >= 0 and math.isfinite(fallback_budget)):
         raise InputError(f"`fallback_budget` must be a non-negative number of seconds, got {fallback_budget!r}")
-    attempt = dict(segments=settings["segments"], integrator=settings["integrator"], step=settings["step"],
-                   rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, max_iter=max_iter,
-                   verbose=verbose, estimate_error=estimate_error, method_options=method_options)
+    integrator = settings["integrator"]
+    if integrator is None:
+        integrator = "rk4" if settings["step"] is not None or accuracy >= RK8_BELOW else "rk8"
+    attempt = dict(segments=settings["segments"], integrator=integrator, step=settings["step"],
+                   rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, accuracy=accuracy,
+                   max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options)
     solution = _solve_once(bvp, name, settings["guess"], started=started, **attempt)
-    if not solution.success and fallback == "auto" and name == "newton":
+    if not solution.discretely_solved and fallback == "auto" and name == "newton":
         from ..fallback import run_fallback
 
         solution = run_fallback(bvp, solution, attempt, settings["guess"], budget=float(fallback_budget),
                                 started=started, solve_once=_solve_once)
+    if estimate_error and solution.discretely_solved:
+        fixed = {key for key in ("step", "rtol", "atol") if settings[key] is not None}
+        solution = _refine_to_accuracy(bvp, name, solution, attempt, fixed, started)
     if verbose:
         import sys
 
@@ -153,7 +177,84 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     return solution
 
 
-def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, max_iter, verbose,
+def check_accuracy(accuracy) -> float:
+    """``accuracy`` validated: a number in [MIN_ACCURACY, 1)."""
+    if not (_is_number(accuracy) and math.isfinite(accuracy) and 0 < accuracy < 1):
+        raise InputError(f"`accuracy` must be a number between 0 and 1 (a relative error), got {accuracy!r}")
+    if accuracy < MIN_ACCURACY:
+        raise InputError(f"`accuracy` {accuracy:g} cannot be certified in double precision; expected at least "
+                         f"{MIN_ACCURACY:g}")
+    return float(accuracy)
+
+
+def _refinement_record(solution: Solution, started: float) -> dict:
+    stats = solution.stats
+    return {"integrator": stats.get("integrator"), "segments": len(solution.t_nodes) - 1, "step": stats.get("step"),
+            "rtol": stats.get("rtol"), "atol": stats.get("atol"), "status": solution.status.value,
+            "error_estimate": stats.get("error_estimate"), "trusted": stats.get("error_trusted"),
+            "observed_order": stats.get("observed_order"), "seconds": round(time.perf_counter() - started, 4)}
+
+
+def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set, started: float) -> Solution:
+    """Refine the step (CVODES: the tolerances) from the last solution until the trusted estimate
+    meets the accuracy, or say what stops it."""
+    accuracy = attempt["accuracy"]
+    history = [_refinement_record(solution, started)]
+    limit = None
+    while solution.status is Status.ACCURACY_NOT_REACHED:
+        stats = solution.stats
+        error, floor = stats.get("error_estimate"), stats.get("rounding_floor")
+        integrator = stats.get("integrator")
+        if name == "scipy":
+            limit = ("scipy's collocation is judged at casbvp's nodes, and a finer judge does not change it: "
+                     "tighten `scipy_tol`")
+            break
+        if (integrator == "cvodes" and fixed & {"rtol", "atol"}) or (integrator != "cvodes" and "step" in fixed):
+            what = "`rtol` and `atol`" if integrator == "cvodes" else "`step`"
+            limit = f"{what} fixed by the caller (leave {what} free to let casbvp refine it)"
+            break
+        if floor is not None and math.isfinite(error if error is not None else math.inf) and floor > 0.5 * accuracy:
+            limit = (f"rounding: the conditioning {solution.conditioning:.2g} times what the discrete equations can "
+                     f"be solved to gives errors of about {floor:.1e}; the answer is not determined to the accuracy "
+                     "asked")
+            break
+        if len(history) > 1:
+            before = history[-2]["error_estimate"]
+            if error is not None and before is not None and math.isfinite(before) and not error < 0.5 * before:
+                limit = ("the estimate does not decrease as the step is refined: the problem may have no solution, "
+                         "one that blows up inside the interval, or one its conditions do not determine")
+                break
+        if len(history) > MAX_REFINEMENTS:
+            limit = f"{MAX_REFINEMENTS} refinements did not reach the accuracy"
+            break
+        settings = refined_settings(solution._flow, error if error is not None else math.inf, accuracy)
+        if settings is None:
+            limit = "the step limit: a finer step would exceed the total number of steps allowed"
+            break
+        finer = {**attempt, "segments": len(solution.t_nodes) - 1, **settings}
+        try:
+            candidate = _solve_once(bvp, name, solution, started=started, **finer)
+        except InputError as err:  # a refined step beyond a limit that is checked when the flow is built
+            limit = f"the step limit: {err}"
+            break
+        history.append(_refinement_record(candidate, started))
+        if not candidate.discretely_solved:
+            limit = (f"the finer discretization ({_describe_settings(settings)}) did not solve: "
+                     f"{candidate.status.value}")
+            break
+        solution = candidate
+    solution.stats["refinements"] = history
+    solution.stats["accuracy_limit"] = limit
+    if limit is not None:
+        solution.message += f"; limited by {limit}"
+    return solution
+
+
+def _describe_settings(settings: dict) -> str:
+    return ", ".join(f"{key} {value:.3g}" for key, value in settings.items())
+
+
+def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, accuracy, max_iter, verbose,
                 estimate_error, method_options, started=None) -> Solution:
     """One solve with fixed settings (no fallback)."""
     started = time.perf_counter() if started is None else started
@@ -166,7 +267,7 @@ def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit
     # The flow's CasADi graphs are built on first use, inside the method: count that as building.
     lazy = tr.flow.build_seconds - lazy_before
     build_done += lazy
-    return _make_solution(tr, result, name, tol, started, build_done, solve_done, estimate_error)
+    return _make_solution(tr, result, name, tol, started, build_done, solve_done, estimate_error, accuracy)
 
 
 def _is_number(value) -> bool:
@@ -195,14 +296,16 @@ def _check_method_options(name: str, options: dict) -> None:
         raise InputError(f"unknown option(s) {unknown} for method {name!r}; it takes: {', '.join(accepted) or '(none)'}")
 
 
-def _make_solution(tr, result, method, tol, started, build_done, solve_done, estimate_error=True) -> Solution:
+def _make_solution(tr, result, method, tol, started, build_done, solve_done, estimate_error=True,
+                   accuracy=DEFAULT_ACCURACY) -> Solution:
     check = verify(tr, result.z)
     status = result.status
     if status is Status.SOLVED and not check["finite"]:
         status = Status.NON_FINITE
     elif status is Status.SOLVED and check["max"] > tol:
         status = Status.RESIDUAL_ABOVE_TOL
-    cond, error, growth = math.inf, None, None
+    cond, error, growth, floor = math.inf, None, None, None
+    Y, pu = tr.unpack(result.z)
     if check["finite"] and np.all(np.isfinite(result.z)):
         # Newton's factors are from its last iterate, which a converged solve barely moved from.
         reuse = status is Status.SOLVED and result.lu is not None and getattr(result, "J", None) is not None
@@ -210,18 +313,27 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
         if J is not None:
             growth = finite_time_growth(segment_blocks(tr, J))
         if lu is not None:
-            cond = conditioning(tr, result.z, lu=lu)
+            scale = state_scales(tr, Y, tr.q_of(pu))
+            cond = conditioning(tr, result.z, lu=lu, scale=scale)
             if estimate_error and status is Status.SOLVED:
-                error = discretization_error(tr, result.z, lu)
-    Y, pu = tr.unpack(result.z)
+                error = estimate(tr, result.z, lu, accuracy, scale)
+                floor = rounding_floor(cond, check["max"], tr.flow)
+                if not (error["trusted"] and error["max"] <= accuracy):
+                    status = Status.ACCURACY_NOT_REACHED
+        elif estimate_error and status is Status.SOLVED:
+            status = Status.ACCURACY_NOT_REACHED  # a singular Jacobian at the solution determines nothing
     bvp = tr.bvp
     params = dict(bvp.params)
     unknowns = {name: float(value) for name, value in zip(bvp.unknowns, pu)}
     params.update(unknowns)
-    message = f"{status.value}: max scaled residual {check['max']:.3e} (tol {tol:g}); {status.advice}"
+    message = f"{status.value}: max scaled residual {check['max']:.3e} (tol {tol:g})"
     if error is not None:
-        message += (f"; estimated discretization error {error['max']:.1e} (relative to each state's largest value;"
-                    " a smaller step or tighter tolerances reduce it)")
+        trust = "" if error["trusted"] else f", not trusted: {error['reason']}"
+        message += (f"; estimated error {error['max']:.1e} (accuracy {accuracy:g}; relative to each state's largest "
+                    f"value{trust})")
+    elif status is Status.ACCURACY_NOT_REACHED:
+        message += "; the shooting Jacobian is singular at the solution: the conditions do not determine it"
+    message += f"; {status.advice}"
     if result.detail:
         message += f" [{result.detail}]"
     notes = [note for note in (tr.step_note, tr.jit_note) if note]
@@ -245,6 +357,12 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
         **flow.describe(),
         "notes": notes,
         "error_estimate": error["max"] if error else None,
+        "error_trusted": error["trusted"] if error else None,
+        "observed_order": error["observed_order"] if error else None,
+        "error_per_state": dict(zip(bvp.model.states, map(float, error["per_state"]))) if error else None,
+        "error_per_unknown": dict(zip(bvp.unknowns, map(float, error["per_unknown"]))) if error else None,
+        "accuracy": accuracy if estimate_error else None,
+        "rounding_floor": floor,
         "log10_growth": growth,
         "log": result.log,
     }

@@ -334,45 +334,17 @@ def segment_blocks(tr: Transcription, J) -> np.ndarray:
     return np.stack([J[i * n:(i + 1) * n, i * n:(i + 1) * n].toarray() for i in range(M)], axis=2)
 
 
-def discretization_error(tr: Transcription, z: np.ndarray, lu) -> dict:
-    """Estimate of how far the node states are from the exact ODE's solution of the BVP.
+def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None, scale=None) -> float:
+    """Estimate of ||(W J D)^-1||_inf: how much a perturbation of the discrete equations -- of the
+    conditions, or of the flow map over a segment -- is amplified into the relative error of the
+    returned node states and unknowns.
 
-    The solution satisfies the discrete system r_h(z) = 0.  With a flow map about 16x more accurate
-    (see ``integrators.refined``), r_fine(z) is nearly the exact residual at z, and one linearized
-    correction dz = J^-1 r_fine(z) estimates the node error.  Reported relative to each state's
-    largest |value| over the nodes (the project's error measure; at least 1e-6 of the largest
-    state's), and ``max`` is the largest over states.
-    """
-    from ..integrators import refined
-
-    fine = getattr(tr.flow, "_refined", None)  # kept with the (cached) flow it refines
-    if fine is None:
-        fine = refined(tr.flow)
-        if getattr(tr.flow, "_jitted", False):
-            try:
-                fine.jit()
-            except RuntimeError:
-                pass
-        tr.flow._refined = fine
-    Y, pu = tr.unpack(z)
-    defects = fine.propagate(Y[:, :-1], tr.q_of(pu)) - Y[:, 1:]
-    r_fine = np.concatenate([defects.T.reshape(-1), np.zeros(tr.n_rows_bc)])
-    dz = lu.solve(r_fine)
-    dY, _ = tr.unpack(dz)
-    # A state that is (nearly) zero at every node -- with few segments that happens -- is measured
-    # against a millionth of the largest state instead of its own vanishing size.
-    scale = np.abs(Y).max(axis=1)
-    scale = np.maximum(scale, max(1e-6 * float(scale.max()), np.finfo(float).tiny))
-    per_state = np.abs(dY).max(axis=1) / scale
-    value = float(per_state.max()) if np.all(np.isfinite(per_state)) else math.inf
-    return {"max": value, "per_state": per_state, "reference": fine.describe()}
-
-
-def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
-    """Estimate of ||(W J D)^-1||_inf: how much the largest scaled residual is amplified into the
-    largest relative error of the unknowns.
-
-    W scales the rows as in the success test, D = diag(1 + |z|).  Hager's estimator (as in
+    With ``scale`` (each state's largest |value| along the trajectory, see
+    ``accuracy.state_scales``) the perturbations and errors are measured as the project measures
+    errors: each state's relative to its own largest value, so a continuity row of state k is
+    perturbed by up to its scale, a condition row by up to 1 + |C_j|, and unknowns relative to
+    1 + |p|.  (Without it: the success test's weights, D = diag(1 + |z|), which call a
+    near-singular problem whose solution is large well conditioned.)  Hager's estimator (as in
     LAPACK's xLACON, deterministic) from a few solves with the sparse LU factors.
     """
     from scipy.sparse.linalg import splu
@@ -382,10 +354,18 @@ def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None) -> float:
             if J is None:
                 _, J = tr.residual_and_jacobian(z)
             lu = splu(J.tocsc())
-        w = tr.weights(z)
-        d = tr.variable_scale(z)
+        if scale is None:
+            w = tr.weights(z)
+            d = tr.variable_scale(z)
+        else:
+            _, pu = tr.unpack(z)
+            node = np.tile(np.asarray(scale, dtype=float), tr.M + 1)
+            d = np.concatenate([node, 1.0 + np.abs(pu)])
+            w = 1.0 / np.concatenate([node[tr.n:], tr.bvp._bc_scale])
         # X = (W J D)^-1 = D^-1 J^-1 W^-1 and ||X||_inf = ||X^T||_1: estimate the 1-norm of X^T.
-        value = _hager_one_norm(lambda x: lu.solve(x / d, trans="T") / w, lambda x: lu.solve(x / w) / d, tr.size)
+        # (Overflow on a blown-up solution is an infinite conditioning, said below, not a warning.)
+        with np.errstate(all="ignore"):
+            value = _hager_one_norm(lambda x: lu.solve(x / d, trans="T") / w, lambda x: lu.solve(x / w) / d, tr.size)
     except (RuntimeError, ValueError, np.linalg.LinAlgError):
         return math.inf
     return value if math.isfinite(value) else math.inf

@@ -1,0 +1,235 @@
+"""Error control: how far a discrete solution is from the ODE's, whether that estimate can be
+trusted, and the finer discretization that meets a requested ``accuracy``.
+
+A shooting solution ``z_h`` solves the discrete equations of a flow map with step ``h`` (or CVODES
+tolerances).  With a more accurate flow ``F_fine``, one linearized correction ``dz_fine =
+J⁻¹ r_fine(z_h)`` is ``z_h - z_fine``; with a less accurate one ``F_coarse`` (twice the step),
+``dz_coarse = z_h - z_coarse``.  For a method of order p in its asymptotic range both are
+multiples of the error ``e_h = z_h - z``: ``dz_fine = (1 - 2^-p) e_h`` and ``dz_coarse = (1 - 2^p)
+e_h``, so their ratio is ``2^p``.  The observed ratio checks the estimate: where it behaves like the
+method's order the estimate is trusted (and corrected to ``e_h``); where it does not -- too coarse a
+step, a solution that moves as the step changes because the problem has none, rounding -- it is not.
+
+Errors are measured as the project defines them: per state, relative to that state's largest |value|
+along the trajectory; unknown parameters (a period, an eigenvalue) relative to ``1 + |p|``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+DEFAULT_ACCURACY = 1e-8
+# Relative errors below a few hundred ulps cannot be certified in double precision.
+MIN_ACCURACY = 1e-13
+# Fixed-step methods' orders at the nodes (Gauss-Legendre collocation of degree s: 2s).
+ORDERS = {"rk4": 4, "rk8": 8}
+# The accuracy below which the eighth-order step is the cheaper default (see DEFAULT_H_OMEGA).
+RK8_BELOW = 1e-6
+# An observed order this far below the method's means the error is not in its asymptotic range.
+ORDER_SLACK = 1.5
+# Refinements solve() may take before it reports what limits the accuracy.
+MAX_REFINEMENTS = 8
+EPS = float(np.finfo(float).eps)
+# Tolerances 100 times looser must change CVODES' solution at least this many times more than
+# tolerances 100 times tighter do, for its estimate to be taken as converging.
+CVODES_MIN_RATIO = 4.0
+
+
+def order_of(flow) -> float | None:
+    """The order of the flow's global error in its step (None for CVODES: tolerance-controlled)."""
+    if flow.name in ORDERS:
+        return float(ORDERS[flow.name])
+    if flow.name == "collocation":
+        return 2.0 * flow.degree
+    return None
+
+
+def _steps(flow) -> int | None:
+    return getattr(flow, "steps_per_segment", getattr(flow, "elements", None))
+
+
+def expected_ratio(flow, coarse, p: float | None) -> float:
+    """|z_h - z_coarse| / |z_h - z_fine| for an error C·h^p: (k^p - 1) / (1 - 2^-p), k the coarsening
+    factor (2^p for an even step count); 100 for CVODES' tolerances."""
+    if p is None:
+        return 100.0
+    k = _steps(flow) / _steps(coarse)
+    return (k ** p - 1.0) / (1.0 - 2.0 ** -p)
+
+
+def _observed_order(flow, coarse, ratio: float) -> float | None:
+    """The order p whose expected ratio is the observed one (bisection: the ratio grows with p)."""
+    if not (math.isfinite(ratio) and ratio > 0):
+        return None
+    low, high = 1e-6, 40.0
+    if ratio <= expected_ratio(flow, coarse, low):
+        return 0.0
+    if ratio >= expected_ratio(flow, coarse, high):
+        return high
+    for _ in range(60):
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if expected_ratio(flow, coarse, middle) < ratio else (low, middle)
+    return 0.5 * (low + high)
+
+
+def coarsened(flow):
+    """The same kind of flow map on the same segments, less accurate: half the steps or elements
+    (rounded down), CVODES tolerances times 100; None when the flow has one step per segment."""
+    from ..integrators import CollocationFlow, CvodesFlow, RK4Flow
+
+    if isinstance(flow, RK4Flow):
+        if flow.steps_per_segment < 2:
+            return None
+        return type(flow)(flow.model, flow.t_nodes, flow.steps_per_segment // 2, flow.sens_index)
+    if isinstance(flow, CollocationFlow):
+        if flow.elements < 2:
+            return None
+        return CollocationFlow(flow.model, flow.t_nodes, flow.elements // 2, flow.degree, flow.sens_index)
+    if isinstance(flow, CvodesFlow):
+        return CvodesFlow(flow.model, flow.t_nodes, min(flow.rtol * 100, 1e-4), min(flow.atol * 100, 1e-4),
+                          flow.sens_index)
+    return None
+
+
+def _companion(tr, attribute: str, make):
+    """A refined or coarsened flow kept with the (cached) flow it belongs to, compiled like it."""
+    flow = tr.flow
+    other = flow.__dict__.get(attribute)
+    if other is None:
+        other = make(flow)
+        if other is not None and getattr(flow, "_jitted", False):
+            try:
+                other.jit()
+            except RuntimeError:
+                pass
+        flow.__dict__[attribute] = other
+    return other
+
+
+def state_scales(tr, Y: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Each state's largest |value| along the trajectory: the nodes, and between them where the
+    nodes are too few to show it (a single segment over half an oscillation)."""
+    scale = np.abs(Y).max(axis=1)
+    if tr.M < 50:
+        t = np.linspace(tr.t_nodes[0], tr.t_nodes[-1], 10 * tr.M + 1)
+        with np.errstate(all="ignore"):
+            dense = tr.flow.dense(Y, q, t)
+        if np.all(np.isfinite(dense)):
+            scale = np.maximum(scale, np.abs(dense).max(axis=1))
+    # A state that vanishes everywhere is measured against a millionth of the largest one.
+    return np.maximum(scale, max(1e-6 * float(scale.max(initial=0.0)), np.finfo(float).tiny))
+
+
+def _relative(tr, dz: np.ndarray, scale: np.ndarray, pu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    dY, dp = tr.unpack(dz)
+    with np.errstate(all="ignore"):
+        per_state = np.abs(dY).max(axis=1) / scale if dY.size else np.zeros(tr.n)
+        per_unknown = np.abs(dp) / (1.0 + np.abs(pu))
+    return per_state, per_unknown
+
+
+def _norm(per_state, per_unknown) -> float:
+    values = np.concatenate([per_state, per_unknown])
+    return float(values.max(initial=0.0)) if np.all(np.isfinite(values)) else math.inf
+
+
+def estimate(tr, z: np.ndarray, lu, accuracy: float, scale: np.ndarray | None = None) -> dict:
+    """The estimated global error of the discrete solution ``z`` and whether it is trusted.
+
+    Returns a dict with ``max`` (the estimate: per state relative to its largest value, unknowns
+    relative to 1 + |p|; the corrected estimate when trusted), ``per_state``, ``per_unknown``,
+    ``trusted``, ``observed_order`` and ``order`` (None for CVODES), ``ratio`` (coarse over fine
+    correction, 2^p expected), ``reason`` (why not trusted) and ``reference`` (the finer flow).
+    """
+    from ..integrators import refined
+
+    Y, pu = tr.unpack(z)
+    q = tr.q_of(pu)
+    scale = state_scales(tr, Y, q) if scale is None else scale
+    fine = _companion(tr, "_refined", refined)
+    corrections = {}
+    for label, flow in (("fine", fine), ("coarse", _companion(tr, "_coarsened", coarsened))):
+        if flow is None:
+            continue
+        with np.errstate(all="ignore"):
+            defects = flow.propagate(Y[:, :-1], q) - Y[:, 1:]
+        r = np.concatenate([defects.T.reshape(-1), np.zeros(tr.n_rows_bc)])
+        dz = lu.solve(r) if np.all(np.isfinite(r)) else np.full(tr.size, np.inf)
+        corrections[label] = _relative(tr, dz, scale, pu)
+    per_state, per_unknown = corrections["fine"]
+    fine_error = _norm(per_state, per_unknown)
+    p = order_of(tr.flow)
+    coarse_flow = tr.flow.__dict__.get("_coarsened")
+    out = {"max": fine_error, "per_state": per_state, "per_unknown": per_unknown, "trusted": False,
+           "order": p, "observed_order": None, "ratio": None, "reason": None, "reference": fine.describe()}
+    if not math.isfinite(fine_error):
+        out["reason"] = "the finer flow map is not finite at the solution (the flow blows up over a segment)"
+        return out
+    if "coarse" not in corrections:
+        out["reason"] = ("one step per segment leaves no coarser flow map to check the estimate against: "
+                         "use a smaller step or fewer segments")
+        return out
+    coarse_error = _norm(*corrections["coarse"])
+    # Two corrections at rounding level say nothing about the order, but that three discretizations
+    # agree to within the accuracy: the estimate then bounds the error.
+    expected = expected_ratio(tr.flow, coarse_flow, p)
+    ratio = coarse_error / fine_error if fine_error > 0 else math.inf
+    out["ratio"] = ratio
+    if p is not None:
+        out["observed_order"] = _observed_order(tr.flow, coarse_flow, ratio)
+    if not math.isfinite(coarse_error):
+        out["reason"] = "the coarser flow map is not finite at the solution: the step is near its stability limit"
+        return out
+    if coarse_error <= accuracy:
+        out.update(trusted=True, max=max(fine_error, coarse_error / expected))
+        return out
+    if p is not None and ratio >= expected_ratio(tr.flow, coarse_flow, p - ORDER_SLACK):
+        # Asymptotic: dz_fine = (1 - 2^-p) e_h, corrected to e_h itself.
+        out.update(trusted=True, max=fine_error / (1.0 - 2.0 ** -p))
+        return out
+    if p is None and ratio >= CVODES_MIN_RATIO:
+        # CVODES' error is not proportional to its tolerances; taking the reduction seen from the
+        # looser tolerances as the one to the tighter: dz_fine = (1 - 1/ratio) e_h.
+        out.update(trusted=True, max=fine_error / (1.0 - 1.0 / ratio))
+        return out
+    if p is not None:
+        observed = out["observed_order"]
+        observed = "none" if observed is None else f"{observed:.2g}"
+        out["reason"] = (f"halving the step changes the solution by {fine_error:.1e} and doubling it by "
+                         f"{coarse_error:.1e}: observed order {observed} where the method has {p:g}")
+    else:
+        out["reason"] = (f"tighter tolerances change the solution by {fine_error:.1e} and looser ones by "
+                         f"{coarse_error:.1e}: it does not converge as the tolerances tighten")
+    return out
+
+
+def rounding_floor(conditioning: float, max_residual: float, flow) -> float:
+    """The error rounding alone can cause: the conditioning times what the discrete equations can
+    be solved to (the residual reached, or the rounding of the steps of a segment)."""
+    steps = getattr(flow, "steps_per_segment", 1)
+    return conditioning * max(max_residual, 10.0 * EPS * math.sqrt(steps))
+
+
+def refined_settings(flow, error: float, accuracy: float) -> dict | None:
+    """Settings of the next solve: a step (fixed-step flows) or CVODES tolerances aimed at half the
+    accuracy by the method's order, or None when the flow cannot be refined any further."""
+    from ..integrators import MAX_TOTAL_STEPS
+
+    p = order_of(flow)
+    if p is None:
+        factor = min(0.1, max(1e-3, 0.5 * accuracy / error)) if math.isfinite(error) else 1e-2
+        rtol = max(flow.rtol * factor, 1e-14)
+        atol = max(flow.atol * factor, 1e-14)
+        if rtol == flow.rtol and atol == flow.atol:
+            return None
+        return {"rtol": rtol, "atol": atol}
+    factor = (0.5 * accuracy / error) ** (1.0 / p) if math.isfinite(error) and error > 0 else 0.5
+    factor = min(0.7, max(1.0 / 16.0, factor))
+    current = flow.H / (flow.steps_per_segment if hasattr(flow, "steps_per_segment") else flow.elements)
+    per_segment = math.ceil(flow.H / (current * factor) - 1e-9)
+    per_segment += per_segment % 2  # even: the check against half as many steps is then exactly 2^p
+    if per_segment * flow.n_segments > MAX_TOTAL_STEPS:
+        return None
+    return {"step": flow.H / per_segment}
