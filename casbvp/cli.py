@@ -33,11 +33,15 @@ def _parser() -> argparse.ArgumentParser:
 
     solve.add_argument("--method", choices=list(METHODS), help="solver (default: the file's, else newton)")
     solve.add_argument("--segments", type=int, help="number of shooting segments (default: from the linearization)")
-    solve.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="flow map of each segment (default rk4)")
+    solve.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="flow map of each segment (default: rk8 for an accuracy below 1e-6, rk4 otherwise or when a step is given)")
     solve.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
     solve.add_argument("--rtol", type=float, help="CVODES relative tolerance")
     solve.add_argument("--atol", type=float, help="CVODES absolute tolerance")
-    solve.add_argument("--tol", type=float, help="success tolerance on scaled residuals (default 1e-9)")
+    solve.add_argument("--tol", type=float, help="tolerance on the scaled residuals of the discrete equations "
+                                                  "(default 1e-9)")
+    solve.add_argument("--accuracy", type=float, help="target for the estimated global error, relative to each "
+                                                       "state's largest value (default 1e-8); the step is refined "
+                                                       "until it is met")
     solve.add_argument("--max-iter", type=int, dest="max_iter", help="iteration limit (default 50)")
     solve.add_argument("--guess", help="zeros | simulate | a number")
     solve.add_argument("--jit", action="store_true", default=None, help="compile the flow map to C (cached)")
@@ -274,7 +278,8 @@ def _solve(args) -> int:
     _check_out(args.out)
     bvp = load(args.file)
     solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
-                     rtol=args.rtol, atol=args.atol, tol=args.tol, max_iter=args.max_iter, guess=_guess(args.guess),
+                     rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy, max_iter=args.max_iter,
+                     guess=_guess(args.guess),
                      jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
                      fallback_budget=args.fallback_budget)
     return _report(solution, args, started)

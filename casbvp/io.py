@@ -29,7 +29,7 @@ _ODE_KEYS = {"kind", "states", "rhs", "pairs", "units", "inputs", "name"}
 _NAMED_KEYS = {"van_der_pol": {"kind", "mu"}, "rayleigh": {"kind", "mu"},
                "duffing": {"kind", "delta", "alpha", "beta", "gamma", "omega"}}
 SOLVER_KEYS = {"method": str, "segments": int, "integrator": str, "step": float, "rtol": float, "atol": float,
-               "tol": float, "max_iter": int, "guess": (str, float), "jit": bool, "objective": str,
+               "tol": float, "accuracy": float, "max_iter": int, "guess": (str, float), "jit": bool, "objective": str,
                "guess_file": str}
 
 
@@ -441,6 +441,13 @@ def _check_solver_values(options: dict) -> None:
     for key in ("step", "rtol", "atol", "tol"):
         if key in options and not options[key] > 0:
             raise ProblemFileError(f"[solver] `{key}` must be positive, got {options[key]}")
+    if "accuracy" in options:
+        from .solvers import check_accuracy
+
+        try:
+            check_accuracy(options["accuracy"])
+        except InputError as err:
+            raise ProblemFileError(f"[solver] {err}") from None
     guess = options.get("guess")
     if isinstance(guess, str) and guess not in ("zeros", "simulate"):
         raise ProblemFileError(f"[solver] `guess` must be \"zeros\", \"simulate\" or a number, got {guess!r}")

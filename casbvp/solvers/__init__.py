@@ -18,8 +18,8 @@ from .kalnins import kalnins_lestingi
 from .newton import newton
 from .scipy_bvp import scipy_bvp
 from ..stability import finite_time_growth
-from .accuracy import (DEFAULT_ACCURACY, MAX_REFINEMENTS, MIN_ACCURACY, RK8_BELOW, estimate, refined_settings,
-                       rounding_floor, state_scales)
+from .accuracy import (DEFAULT_ACCURACY, MAX_REFINEMENTS, MIN_ACCURACY, RK8_BELOW, SAFETY, conditioning_converges,
+                       estimate, refined_settings, rounding_floor, state_scales)
 from .shooting import Transcription, conditioning, default_segments, factorize, segment_blocks, simulate_nodes, verify
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
@@ -151,7 +151,9 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         raise InputError(f"`fallback_budget` must be a non-negative number of seconds, got {fallback_budget!r}")
     integrator = settings["integrator"]
     if integrator is None:
-        integrator = "rk4" if settings["step"] is not None or accuracy >= RK8_BELOW else "rk8"
+        # The thesis's method has its own RK4; a given step is an RK4 step unless said otherwise.
+        rk4 = name == "kalnins-lestingi" or settings["step"] is not None or accuracy >= RK8_BELOW
+        integrator = "rk4" if rk4 else "rk8"
     attempt = dict(segments=settings["segments"], integrator=integrator, step=settings["step"],
                    rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, accuracy=accuracy,
                    max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options)
@@ -213,7 +215,8 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
             what = "`rtol` and `atol`" if integrator == "cvodes" else "`step`"
             limit = f"{what} fixed by the caller (leave {what} free to let casbvp refine it)"
             break
-        if floor is not None and math.isfinite(error if error is not None else math.inf) and floor > 0.5 * accuracy:
+        # Rounding limits only where the estimate is down at its level; above it, refining still helps.
+        if floor is not None and error is not None and floor > 0.5 * accuracy and error <= 10.0 * floor:
             limit = (f"rounding: the conditioning {solution.conditioning:.2g} times what the discrete equations can "
                      f"be solved to gives errors of about {floor:.1e}; the answer is not determined to the accuracy "
                      "asked")
@@ -318,8 +321,17 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
             if estimate_error and status is Status.SOLVED:
                 error = estimate(tr, result.z, lu, accuracy, scale)
                 floor = rounding_floor(cond, check["max"], tr.flow)
-                if not (error["trusted"] and error["max"] <= accuracy):
+                if not (error["trusted"] and SAFETY * error["max"] <= accuracy):
                     status = Status.ACCURACY_NOT_REACHED
+                else:
+                    determined = conditioning_converges(tr, result.z, cond, scale)
+                    error["coarse_conditioning"] = determined["coarse"]
+                    if not determined["agrees"]:
+                        status = Status.ACCURACY_NOT_REACHED
+                        error["trusted"] = False
+                        error["reason"] = (f"the conditioning is {cond:.3g} with this step and {determined['coarse']:.3g} "
+                                           "with twice the step: it does not converge, so the conditions do not "
+                                           "determine the solution (or the step is far too coarse)")
         elif estimate_error and status is Status.SOLVED:
             status = Status.ACCURACY_NOT_REACHED  # a singular Jacobian at the solution determines nothing
     bvp = tr.bvp

@@ -29,12 +29,19 @@ ORDERS = {"rk4": 4, "rk8": 8}
 RK8_BELOW = 1e-6
 # An observed order this far below the method's means the error is not in its asymptotic range.
 ORDER_SLACK = 1.5
+# A solution is accepted when its estimate is within accuracy / SAFETY: the estimate is of the nodes
+# and, though checked against the order, not exact; refinements aim at TARGET times the accuracy.
+SAFETY = 2.0
+TARGET = 0.25
 # Refinements solve() may take before it reports what limits the accuracy.
 MAX_REFINEMENTS = 8
 EPS = float(np.finfo(float).eps)
 # Tolerances 100 times looser must change CVODES' solution at least this many times more than
 # tolerances 100 times tighter do, for its estimate to be taken as converging.
 CVODES_MIN_RATIO = 4.0
+# The conditioning with twice the step may differ from the solve's by this factor and still be
+# taken as converged (it changes by 2^p when the continuous problem is singular).
+CONDITIONING_RATIO = 1.5
 
 
 def order_of(flow) -> float | None:
@@ -118,8 +125,10 @@ def state_scales(tr, Y: np.ndarray, q: np.ndarray) -> np.ndarray:
             dense = tr.flow.dense(Y, q, t)
         if np.all(np.isfinite(dense)):
             scale = np.maximum(scale, np.abs(dense).max(axis=1))
-    # A state that vanishes everywhere is measured against a millionth of the largest one.
-    return np.maximum(scale, max(1e-6 * float(scale.max(initial=0.0)), np.finfo(float).tiny))
+    # A state that vanishes everywhere is measured against a millionth of the largest one; a
+    # solution that vanishes everywhere, in absolute terms.
+    largest = float(scale.max(initial=0.0))
+    return np.maximum(scale, 1e-6 * largest if largest > 0 else 1.0)
 
 
 def _relative(tr, dz: np.ndarray, scale: np.ndarray, pu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -205,6 +214,31 @@ def estimate(tr, z: np.ndarray, lu, accuracy: float, scale: np.ndarray | None = 
     return out
 
 
+def conditioning_converges(tr, z: np.ndarray, conditioning: float, scale: np.ndarray) -> dict:
+    """The conditioning of the same equations with the coarser flow map, and whether it agrees.
+
+    A problem whose conditions determine its solution has a conditioning that converges as the
+    step shrinks; one whose conditions do not (y'' = -y, y(0) = y(pi) = 0: every B sin t) has a
+    discrete problem that is only nearly singular, by the discretization error, so its
+    conditioning grows like h^-p.  Agreement within ``CONDITIONING_RATIO`` is required.
+    """
+    from scipy.sparse.linalg import splu
+
+    from .shooting import conditioning as conditioning_of
+
+    coarse = tr.flow.__dict__.get("_coarsened")
+    if coarse is None:
+        return {"coarse": None, "agrees": True}
+    _, J = tr.residual_and_jacobian(z, flow=coarse)
+    try:
+        value = conditioning_of(tr, z, lu=splu(J.tocsc()), scale=scale) if np.all(np.isfinite(J.data)) else math.inf
+    except RuntimeError:
+        value = math.inf
+    agrees = math.isfinite(value) and math.isfinite(conditioning) and \
+        max(value, conditioning) <= CONDITIONING_RATIO * min(value, conditioning)
+    return {"coarse": value, "agrees": bool(agrees)}
+
+
 def rounding_floor(conditioning: float, max_residual: float, flow) -> float:
     """The error rounding alone can cause: the conditioning times what the discrete equations can
     be solved to (the residual reached, or the rounding of the steps of a segment)."""
@@ -213,19 +247,19 @@ def rounding_floor(conditioning: float, max_residual: float, flow) -> float:
 
 
 def refined_settings(flow, error: float, accuracy: float) -> dict | None:
-    """Settings of the next solve: a step (fixed-step flows) or CVODES tolerances aimed at half the
-    accuracy by the method's order, or None when the flow cannot be refined any further."""
+    """Settings of the next solve: a step (fixed-step flows) or CVODES tolerances aimed at TARGET
+    times the accuracy by the method's order, or None when the flow cannot be refined any further."""
     from ..integrators import MAX_TOTAL_STEPS
 
     p = order_of(flow)
     if p is None:
-        factor = min(0.1, max(1e-3, 0.5 * accuracy / error)) if math.isfinite(error) else 1e-2
+        factor = min(0.1, max(1e-3, TARGET * accuracy / error)) if math.isfinite(error) else 1e-2
         rtol = max(flow.rtol * factor, 1e-14)
         atol = max(flow.atol * factor, 1e-14)
         if rtol == flow.rtol and atol == flow.atol:
             return None
         return {"rtol": rtol, "atol": atol}
-    factor = (0.5 * accuracy / error) ** (1.0 / p) if math.isfinite(error) and error > 0 else 0.5
+    factor = (TARGET * accuracy / error) ** (1.0 / p) if math.isfinite(error) and error > 0 else 0.5
     factor = min(0.7, max(1.0 / 16.0, factor))
     current = flow.H / (flow.steps_per_segment if hasattr(flow, "steps_per_segment") else flow.elements)
     per_segment = math.ceil(flow.H / (current * factor) - 1e-9)

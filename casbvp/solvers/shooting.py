@@ -179,14 +179,18 @@ class Transcription:
         g = self._bc_values(Y[:, 0], Y[:, -1], q[: len(self.bvp.model.param_names)])[0].reshape(-1)
         return np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g])
 
-    def residual_and_jacobian(self, z: np.ndarray):
+    def residual_and_jacobian(self, z: np.ndarray, flow=None):
+        """Residual and sparse Jacobian at z; with ``flow``, those of another flow map on the same
+        segments (not counted, not kept)."""
         from scipy.sparse import csc_matrix
 
-        self.n_residual_evaluations += 1
-        self.n_jacobian_evaluations += 1
+        other = flow is not None
+        if not other:
+            self.n_residual_evaluations += 1
+            self.n_jacobian_evaluations += 1
         Y, pu = self.unpack(z)
         q = self.q_of(pu)
-        end, S = self.flow.sensitivities(Y[:, :-1], q)
+        end, S = (flow if other else self.flow).sensitivities(Y[:, :-1], q)
         g, ga, gb, gp = self._bc_values(Y[:, 0], Y[:, -1], q[: len(self.bvp.model.param_names)])
         r = np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g.reshape(-1)])
         data = np.concatenate([
@@ -195,6 +199,8 @@ class Transcription:
             ga.reshape(-1), gb.reshape(-1), gp.reshape(-1),
         ])
         J = csc_matrix((data[self._csc_order], self._csc_indices, self._csc_indptr), shape=(self.size, self.size))
+        if other:
+            return r, J
         self._blocks_of = (J, S[:, : self.n, :])  # read back by segment_blocks without slicing J
         self._last_residual = (z.tobytes(), r)
         return r.copy(), J
