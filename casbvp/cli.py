@@ -13,6 +13,12 @@ import time
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        # `--seg 40` must not silently become `--segments 40`: a prefix that a later flag shares
+        # would change meaning without a word.  Every parser and subparser is built by this class.
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line and exit code 2, like every other bad input
         print(f"casbvp: error: {message}", file=sys.stderr)
         raise SystemExit(2)
@@ -34,12 +40,13 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--method", choices=list(METHODS), help="solver (default: the file's, else newton)")
     solve.add_argument("--segments", type=int, help="number of shooting segments (default: from the linearization)")
     solve.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="flow map of each segment (default rk4)")
-    solve.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    solve.add_argument("--step", type=float, help="fixed step in s (rk4, rk8, collocation)")
     solve.add_argument("--rtol", type=float, help="CVODES relative tolerance")
     solve.add_argument("--atol", type=float, help="CVODES absolute tolerance")
     solve.add_argument("--tol", type=float, help="success tolerance on scaled residuals (default 1e-9)")
     solve.add_argument("--max-iter", type=int, dest="max_iter", help="iteration limit (default 50)")
-    solve.add_argument("--guess", help="zeros | simulate | a number")
+    solve.add_argument("--guess", help="zeros | simulate | a number | a trajectory CSV file (t and one column per "
+                                       "state, e.g. the trajectory.csv of an earlier `solve --out`)")
     solve.add_argument("--jit", action="store_true", default=None, help="compile the flow map to C (cached)")
     solve.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                        help="direct solve only (by default a failed newton solve tries more segments, a simulated "
@@ -48,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="time the fallback steps may take together (default 300 s)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
-    solve.add_argument("-v", "--verbose", action="count", default=0)
+    solve.add_argument("-v", "--verbose", action="count", default=0,
+                       help="print Newton's iteration log and each fallback step on stderr")
 
     simulate = sub.add_parser("simulate", help="integrate the IVP from y(a) of a problem file")
     simulate.add_argument("file", help="problem file, or a bundled problem name (its model, parameters and interval)")
@@ -71,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
                          help="shooting segments of every run (default: from the linearization)")
     compare.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], default="rk4",
                          help="flow map of every run (default rk4)")
-    compare.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    compare.add_argument("--step", type=float, help="fixed step in s (rk4, rk8, collocation)")
     compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
     compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -83,14 +91,15 @@ def _parser() -> argparse.ArgumentParser:
     periodic.add_argument("--phase", help="poincare (default), integral, or STATE=VALUE (e.g. v1=0)")
     periodic.add_argument("--segments", type=int, help="shooting segments around the orbit (default ≥ 20)")
     periodic.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="default rk4")
-    periodic.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    periodic.add_argument("--step", type=float, help="fixed step in s (rk4, rk8, collocation)")
     periodic.add_argument("--rtol", type=float, help="CVODES relative tolerance")
     periodic.add_argument("--atol", type=float, help="CVODES absolute tolerance")
     periodic.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                           help="override a parameter, e.g. --param mu=3 (repeatable)")
     periodic.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png, multipliers.png")
     periodic.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
-    periodic.add_argument("-v", "--verbose", action="count", default=0)
+    periodic.add_argument("-v", "--verbose", action="count", default=0,
+                          help="print Newton's iteration log on stderr")
 
     stability = sub.add_parser("stability", help="equilibrium, eigenvalues and the linearized stability verdict")
     stability.add_argument("file", help="problem file (its model and parameters), or a bundled name")
@@ -171,7 +180,8 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--out", help="directory for trajectory.csv, summary.json and the figures")
     ctl.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     ctl.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
-    ctl.add_argument("-v", "--verbose", action="count", default=0)
+    ctl.add_argument("-v", "--verbose", action="count", default=0,
+                     help="print IPOPT's iteration log on stdout (not with --json)")
 
     rep = sub.add_parser("reproduce", help="solve every case of the thesis and write trajectories, figures and a summary",
                          epilog="Exit codes: 0 every selected case solved and verified, 1 some not, 2 bad input.")
@@ -191,11 +201,28 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     sub.add_parser("list", help="list the bundled problems with their titles")
+    parser.commands = sub.choices
     return parser
 
 
+def _unrecognized(parser, command, extras) -> str:
+    """argparse's message for unknown arguments, with the full flags an abbreviation stands for."""
+    message = f"unrecognized arguments: {' '.join(extras)}"
+    flags = [flag for action in parser.commands[command]._actions for flag in action.option_strings]
+    for token in extras:
+        prefix = token.partition("=")[0]
+        if prefix.startswith("--") and prefix not in flags:
+            matches = [flag for flag in flags if flag.startswith(prefix)]
+            if matches:
+                return message + f" (abbreviated flags are not accepted: did you mean {' or '.join(matches)}?)"
+    return message
+
+
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        parser.error(_unrecognized(parser, args.command, extras))
     from .errors import InputError, NotFoundError
 
     try:
@@ -232,7 +259,7 @@ def _list() -> int:
     return 0
 
 
-def _guess(text):
+def _guess(text, model):
     if text is None:
         return None
     if text in ("zeros", "simulate"):
@@ -240,9 +267,17 @@ def _guess(text):
     try:
         return float(text)
     except ValueError:
-        from .errors import InputError
+        pass
+    from pathlib import Path
 
-        raise InputError(f"--guess must be 'zeros', 'simulate' or a number, got {text!r}") from None
+    if Path(text).is_file():
+        from .solvers.stored import StoredGuess
+
+        return StoredGuess(text, model, label="--guess")
+    from .errors import InputError
+
+    raise InputError(f"--guess must be 'zeros', 'simulate', a number or a trajectory CSV file (t and one column "
+                     f"per state, as `solve --out` writes), got {text!r}: not a number, and no such file") from None
 
 
 def _check_out(path):
@@ -274,10 +309,24 @@ def _solve(args) -> int:
     _check_out(args.out)
     bvp = load(args.file)
     solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
-                     rtol=args.rtol, atol=args.atol, tol=args.tol, max_iter=args.max_iter, guess=_guess(args.guess),
+                     rtol=args.rtol, atol=args.atol, tol=args.tol, max_iter=args.max_iter, guess=_guess(args.guess, bvp.model),
                      jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
                      fallback_budget=args.fallback_budget)
+    changed = solution.stats.get("settings_changed")
+    if changed:
+        print(f"casbvp: note: {_changed_settings(changed)} (solved by the fallback; see stats.fallback)",
+              file=sys.stderr)
     return _report(solution, args, started)
+
+
+def _changed_settings(changed: dict) -> str:
+    """One clause per setting the fallback changed, e.g. 'segments 70 instead of the 1 asked for'."""
+    parts = []
+    for key, change in changed.items():
+        fmt = (lambda v: f"{v:d}") if key == "segments" else (lambda v: f"{v:.6g} s")
+        whose = "asked for" if change["requested"] is not None else "of the direct solve"
+        parts.append(f"{key} {fmt(change['used'])} instead of the {fmt(change['direct'])} {whose}")
+    return "; ".join(parts)
 
 
 def _simulate(args) -> int:
@@ -303,7 +352,8 @@ def _simulate(args) -> int:
     options.update({k: v for k, v in (("integrator", args.integrator), ("step", args.step), ("segments", args.segments))
                     if v is not None})
     solution = simulate(bvp.model, y0, bvp.interval, params={k: v for k, v in bvp.params.items()},
-                        inputs=dict(bvp.inputs), title=f"{bvp.title} (initial value problem)", **options)
+                        inputs=dict(bvp.inputs), title=f"{bvp.title} (initial value problem)", source=bvp.source,
+                        **options)
     return _report(solution, args, started)
 
 
@@ -817,18 +867,34 @@ def _report(solution, args, started) -> int:
     else:
         print(f"{solution.title}")
         print(f"  {solution.method}: {solution.message}")
-        print(f"  segments {summary['segments']}, iterations {summary['iterations']}, "
-              f"conditioning {_fmt(solution.conditioning)}, "
-              f"wall time {summary['wall_time']:.2f} s")
+        if solution.method == "simulate":  # an IVP has no iterations and no conditions to condition
+            print(f"  {_discretization(solution.stats)}, wall time {summary['wall_time']:.2f} s")
+        else:
+            print(f"  segments {summary['segments']}, iterations {summary['iterations']}, "
+                  f"conditioning {_fmt(solution.conditioning)}, "
+                  f"wall time {summary['wall_time']:.2f} s")
         width = max(len(s) for s in solution.states)
-        if not solution.success:
+        if not solution.success and solution.method != "simulate":
             print("  last iterate (NOT a solution):")
-        print(f"  {'state':{width}s} {'y(a)':>14s} {'y(b)':>14s}")
+        ends = ("y(a)", "y(b)")
+        if solution.method == "simulate":  # the start and the end of the trajectory, at their times
+            ends = tuple(f"y({t:g} s)" for t in (solution.t_nodes[0], solution.t_nodes[-1]))
+        print(f"  {'state':{width}s} {ends[0]:>14s} {ends[1]:>14s}")
         for name, ya, yb in zip(solution.states, solution.y_a, solution.y_b):
             print(f"  {name:{width}s} {ya:14.6g} {yb:14.6g}")
         if args.out:
             print(f"  wrote {', '.join(summary['files'].values())}")
     return 0 if solution.success else 1
+
+
+def _discretization(stats: dict) -> str:
+    """'segments 70, rk4 step 0.0595 s' or 'segments 20, cvodes rtol 1e-10 atol 1e-10'."""
+    text = f"segments {stats['segments']}, {stats['integrator']}"
+    if stats.get("step") is not None:
+        text += f" step {stats['step']:.4g} s"
+    if stats.get("rtol") is not None:
+        text += f" rtol {stats['rtol']:g} atol {stats['atol']:g}"
+    return text
 
 
 def _fmt(value: float) -> str:

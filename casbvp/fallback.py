@@ -19,6 +19,7 @@ its negated nodes solve s = 1.  Every step is recorded.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -80,6 +81,9 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
 
     def finish(solution, step):
         solution.stats["fallback"] = log
+        changed = _settings_changed(first, solution, attempt)
+        if changed:
+            solution.stats["settings_changed"] = changed
         solution.stats["wall_time"] = time.perf_counter() - started
         solution.message += f" (direct newton failed: {first.status.value}; solved by the fallback step '{step}')"
         return solution
@@ -129,6 +133,17 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
     tried = "; ".join(f"{e['step']}: {e['status']}" + (f" ({e['detail']})" if e.get("detail") else "") for e in log[1:])
     first.message += f" [fallback tried -- {tried}; the last iterate of the direct solve is kept]"
     return first
+
+
+def _settings_changed(first, solution, attempt) -> dict:
+    """The discretization settings in which the returned solution differs from the direct solve's:
+    a caller who asked for 40 segments must learn that the answer lives on 160."""
+    changed = {}
+    for key in ("segments", "step"):
+        before, after = first.stats.get(key), solution.stats.get(key)
+        if before is not None and after is not None and not math.isclose(before, after, rel_tol=1e-9):
+            changed[key] = {"requested": attempt[key], "direct": before, "used": after}
+    return changed
 
 
 def _continue(bvp, param, not_applicable, attempt, M, deadline, record, run, step):

@@ -186,8 +186,27 @@ class BVP:
             omega, growth = self.model.fastest_rate(self.a, np.zeros(self.n_states), self._p, self._u)
             object.__setattr__(self, "_horizon_rates", (omega, growth))
         if not math.isfinite(omega):
-            raise InputError("the model's Jacobian at y = 0 is not finite; give `step` and `segments` explicitly")
+            raise InputError(self._nonfinite_jacobian_message())
         return omega, growth
+
+    def _nonfinite_jacobian_message(self) -> str:
+        """Which equation of which file, and the part of it that is likely singular at 0."""
+        from .models.expr import singular_at_zero
+
+        model = self.model
+        rows = model.nonfinite_jacobian(self.a, np.zeros(self.n_states), self._p, self._u)
+        state, columns = next(iter(rows.items()))
+        text = model.equations.get(state)
+        where = f"in {self.source}, " if self.source else ""
+        equation = f"the equation of {state}" + (f" (`{text}`)" if text else "")
+        message = (f"{where}{equation}: its Jacobian at y = 0 is not finite "
+                   f"(d/d{', d/d'.join(columns)}{'; also in ' + ', '.join(list(rows)[1:]) if len(rows) > 1 else ''})")
+        suspects = singular_at_zero(text, model.states) if text else []
+        if suspects:
+            message += "; likely cause: " + ", ".join(f"`{part}` ({why})" for part, why in suspects)
+        else:
+            message += " (a power with a negative or fractional exponent, a sqrt, log or division of a state at 0?)"
+        return message + "; fix the expression, or if it is meant, give `step` and `segments` explicitly"
 
     def __repr__(self):
         return f"BVP({self.title!r}, interval=({self.a}, {self.b}), bc={self.bc!r}, unknowns={dict(self.unknowns)})"

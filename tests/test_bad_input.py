@@ -90,7 +90,7 @@ def test_bad_problem_file(tmp_path, capsys, label, text, fragment):
     (["solve", "table4-set1-fdv", "--tol", "0"], "`tol` must be a positive number"),
     (["solve", "no-such-problem"], "no such file or bundled problem"),
     (["solve", "table4-set1-fdv", "--method", "magic"], "invalid choice"),
-    (["solve", "table4-set1-fdv", "--guess", "banana"], "--guess must be"),
+    (["solve", "table4-set1-fdv", "--guess", "banana"], "got 'banana': not a number, and no such file"),
     (["simulate", "table4-set1-fdv", "--y0", "1,2"], "`y0` must have 4 entries"),
 ])
 def test_bad_command_line(tmp_path, capsys, argv, fragment):

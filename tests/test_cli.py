@@ -167,3 +167,85 @@ def test_bundled_problem_names_are_unique_by_file_name():
 
     stems = [name.split("/")[-1] for name in bundled_problems()]
     assert len(stems) == len(set(stems)), sorted(s for s in stems if stems.count(s) > 1)
+
+
+# -- the command line says what it does (issue 13, item 5) ---------------------------------------
+def test_abbreviated_flags_are_refused(capsys):
+    from casbvp.cli import _parser
+
+    parser = _parser()
+    assert not parser.allow_abbrev and all(not sub.allow_abbrev for sub in parser.commands.values())
+    with pytest.raises(SystemExit) as exit_:
+        main(["solve", "table4-set1-fdv", "--seg", "40", "--json"])
+    assert exit_.value.code == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.strip().splitlines() == [
+        "casbvp: error: unrecognized arguments: --seg 40 (abbreviated flags are not accepted: did you mean --segments?)"]
+
+
+def test_fallback_says_it_changed_the_segments(capsys):
+    assert main(["solve", "divergence-2dof", "--segments", "1", "--json"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    changed = summary["stats"]["settings_changed"]["segments"]
+    assert changed == {"requested": 1, "direct": 1, "used": summary["segments"]} and summary["segments"] > 1
+    notes = [line for line in captured.err.splitlines() if line.startswith("casbvp: note:")]
+    assert notes == [notes[0]] and f"segments {summary['segments']} instead of the 1 asked for" in notes[0]
+    # A direct solve changes nothing and says nothing.
+    assert main(["solve", "table4-set1-fdv", "--segments", "40", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "settings_changed" not in json.loads(captured.out)["stats"] and "note:" not in captured.err
+
+
+def test_guess_takes_a_trajectory_file(tmp_path, capsys):
+    out = tmp_path / "first"
+    assert main(["solve", "divergence-2dof", "--no-fallback", "--out", str(out), "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    # From its own (sampled) trajectory Newton needs fewer iterations than from zeros (4 on this
+    # nonlinear chain), and lands on the same verified solution.
+    assert main(["solve", "divergence-2dof", "--json", "--no-fallback", "--guess", str(out / "trajectory.csv")]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["success"] and again["iterations"] < first["iterations"]
+    for name, value in first["y_a"].items():
+        assert again["y_a"][name] == pytest.approx(value, rel=1e-7, abs=1e-9)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x1\n0,1\n100,2\n")
+    assert main(["solve", "divergence-2dof", "--guess", str(bad)]) == 2
+    assert capsys.readouterr().err.strip() == (f"casbvp: error: --guess {str(bad)!r} lacks column(s) "
+                                               "['v1', 'x2', 'v2']; expected t and x1, v1, x2, v2")
+
+
+def test_help_texts(capsys):
+    for command, flag, text in (("solve", "-v, --verbose", "print Newton's iteration log and each fallback step"),
+                                ("solve", "--step STEP", "fixed step in s (rk4, rk8, collocation)"),
+                                ("periodic", "-v, --verbose", "print Newton's iteration log"),
+                                ("control", "-v, --verbose", "print IPOPT's iteration log")):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        help_text = " ".join(capsys.readouterr().out.split())  # argparse wraps to the terminal's width
+        options = help_text[help_text.index("options:"):]  # past the usage line, which names flags too
+        entry = options[options.index(flag) + len(flag):]
+        assert entry.startswith(f" {text}"), (command, flag, entry[:80])
+
+
+def test_simulate_prints_what_an_ivp_has(capsys):
+    assert main(["simulate", "table4-set1-fdv", "--y0", "0.01,0.7,0.02,0.8", "--segments", "50"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert not any("iterations" in line or "conditioning" in line for line in lines)
+    assert lines[2].startswith("  segments 50, rk4 step ") and "wall time" in lines[2]
+    assert lines[3].split() == ["state", "y(0", "s)", "y(100", "s)"]
+
+
+def test_a_singular_expression_names_file_equation_and_cause(tmp_path, capsys):
+    path = tmp_path / "typo.toml"
+    path.write_text('[model]\nkind = "ode"\nstates = ["x1", "v1"]\n[model.rhs]\nx1 = "v1"\n'
+                    'v1 = "50*x1** - 0.5*v1"\n[interval]\na = 0.0\nb = 1.0\n[bc.a]\nx1 = 0.1\n[bc.b]\nx1 = 0.2\n')
+    for command in ("solve", "simulate"):
+        assert main([command, str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1
+        assert err[0].startswith(f"casbvp: error: in {path}, the equation of v1 (`50*x1** - 0.5*v1`): its Jacobian "
+                                 "at y = 0 is not finite")
+        # Python's grammar reads `x1** - 0.5*v1` as x1 ** (-0.5), times v1: the message shows that.
+        assert "likely cause: `x1 ** (-0.5)` (a power of a state with exponent -0.5" in err[0]

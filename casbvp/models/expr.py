@@ -140,3 +140,45 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
         return walk(tree)
     except (ArithmeticError, RecursionError, MemoryError) as err:
         raise ExpressionError(f"{where}: cannot evaluate {stripped[:60]!r}: {err.__class__.__name__}") from None
+
+
+def singular_at_zero(text: str, states) -> list[tuple[str, str]]:
+    """Parts of ``text`` whose derivative can be infinite where the states are 0, as (part, why)
+    pairs, the part written the way Python's grammar read it (fully parenthesised): a power of a
+    state expression whose exponent is below 1 (but not 0) or depends on the variables, ``sqrt`` or
+    ``log`` of one, and a division by one.  It names what to look at when a model's Jacobian at
+    y = 0 is not finite: ``50*x1** - 0.5*v1`` parses, as ``50 * x1 ** (-0.5) * v1``, which is
+    rarely what was meant."""
+    try:
+        tree = ast.parse(_caret_to_power(text.strip()), mode="eval")
+    except (SyntaxError, RecursionError, MemoryError):
+        return []
+    states = set(states)
+
+    def uses_state(node) -> bool:
+        return any(isinstance(n, ast.Name) and n.id in states for n in ast.walk(node))
+
+    def constant(node):
+        if any(isinstance(n, ast.Name) for n in ast.walk(node)):
+            return None
+        try:
+            return float(parse_expression(ast.unparse(node), {}))
+        except ExpressionError:
+            return None
+
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow) and uses_state(node.left):
+            exponent = constant(node.right)
+            if exponent is None:
+                found.append((ast.unparse(node), "a power whose exponent depends on the variables; its derivative "
+                                                 "holds the log of the base"))
+            elif exponent < 1 and exponent != 0:
+                found.append((ast.unparse(node), f"a power of a state with exponent {exponent:g}, whose derivative "
+                                                 "is infinite at 0"))
+        elif isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div) and uses_state(node.right):
+            found.append((ast.unparse(node), "a division by a state expression, 0 at y = 0"))
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("sqrt", "log")
+              and any(uses_state(arg) for arg in node.args)):
+            found.append((ast.unparse(node), f"{node.func.id} of a state expression, singular at 0"))
+    return found

@@ -120,6 +120,8 @@ class Model:
         self.p = ca.SX.sym("p", len(self.param_names))
         self.u = ca.SX.sym("u", len(self.inputs))
         self.f = self._build_rhs(rhs)
+        # The text of each equation when the model came from expressions: error messages quote it.
+        self.equations = {s: str(rhs[s]) for s in self.states} if isinstance(rhs, Mapping) else {}
 
         self.pairs = tuple((str(x), str(v)) for x, v in (pairs or ()))
         for x, v in self.pairs:
@@ -227,6 +229,12 @@ class Model:
         """Jacobian ``df/dy`` at a point, as a dense array."""
         u = np.zeros(len(self.inputs)) if u is None else u
         return np.array(self._jac_y(t, y, p, u))
+
+    def nonfinite_jacobian(self, t: float, y, p, u=None) -> dict[str, list[str]]:
+        """Each equation whose row of ``df/dy`` is not finite at (t, y), with the states in which."""
+        jac = self.jacobian(t, y, p, u)
+        return {state: [self.states[j] for j in np.flatnonzero(~np.isfinite(row))]
+                for state, row in zip(self.states, jac) if not np.all(np.isfinite(row))}
 
     def fastest_rate(self, t: float, y, p, u=None) -> tuple[float, float]:
         """(max |eigenvalue|, max real part) of the linearization at (t, y): sets step and segments."""

@@ -258,11 +258,12 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
 
 def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "rk4", step: float | None = None,
              rtol: float | None = None, atol: float | None = None, segments: int | None = None,
-             jit: bool = False, title: str | None = None) -> Solution:
+             jit: bool = False, title: str | None = None, source: str | None = None) -> Solution:
     """Integrate the initial value problem ``y(t_span[0]) = y0`` with the same models and integrators.
 
     Returns a Solution whose nodes are the segment ends; ``sol(t)`` re-integrates from them.
-    ``success`` means the trajectory stayed finite.
+    ``success`` means the trajectory stayed finite.  ``source``, the problem file the model came
+    from, is named in error messages.
     """
     from ..bc import LinearBC
 
@@ -274,7 +275,7 @@ def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "
         raise InputError("`y0` must be finite")
     # An IVP is the BVP with A = I, B = 0, C = y0; this reuses its validation and default segments.
     bvp = BVP(model, t_span, LinearBC(np.eye(model.n_states), np.zeros((model.n_states,) * 2), y0),
-              params=params, inputs=inputs, title=title or f"{model.name}: initial value problem")
+              params=params, inputs=inputs, title=title or f"{model.name}: initial value problem", source=source)
     if segments is None:
         segments = default_segments(bvp)
     tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
