@@ -554,7 +554,11 @@ def _continue(args) -> int:
         from .plotting import plot_bifurcation
 
         path = Path(args.out) / "bifurcation.png"
-        plot_bifurcation(branches, path, title=f"{system.title}: {args.param}")
+        kinds = list(dict.fromkeys(b.attrs["kind"] for b in branches))
+        what = (f"BVP solutions in {args.param}" if kinds == ["bvp"] else
+                f"{' and '.join(kinds)} branch{'es' if len(kinds) > 1 else ''} in {args.param}; solid: stable, "
+                "dashed: unstable")
+        plot_bifurcation(branches, path, title=f"{system.title}\n{what}")
         files = {"branch": str(Path(args.out) / "branch.csv"), "events": str(Path(args.out) / "events.json"),
                  "bifurcation": str(path)}
         if len(branches) > 1:

@@ -895,7 +895,10 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         earlier = json.loads((out_dir / "events.json").read_text()).get("events", [])
         events = [e for e in earlier if e.get("kind") not in ("target", "stopped")] + events
     frame = pd.DataFrame(rows)
-    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started)
+    model = family.bvp.model if hasattr(family, "bvp") else family.model
+    # Units of the model's names (a chain's x1 in m, beta[1] in N·s/m), for the axes of its figures.
+    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started,
+                       units=dict(model.units))
     if hasattr(family, "tr"):
         Y, pu = family.tr.unpack(engine.last.x)
         names = list(family.tr.bvp.unknowns)

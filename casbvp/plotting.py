@@ -38,11 +38,69 @@ def _finish(fig, path):
     return fig
 
 
+def _wrap(text: str, max_chars: int) -> list[str]:
+    """``text`` in as few lines of at most ``max_chars`` as it needs, of about equal length: a
+    title that needs two lines gets two halves, not a full line and an orphaned word."""
+    import math
+    import textwrap
+
+    if len(text) <= max_chars:
+        return [text]
+    count = math.ceil(len(text) / max_chars)
+    for width in range(math.ceil(len(text) / count), max_chars + 1):
+        lines = textwrap.wrap(text, width)
+        if len(lines) <= count:
+            return lines
+    return textwrap.wrap(text, max_chars)
+
+
+def _suptitle(fig, text: str, fontsize: float = 10):
+    """The figure's title, each line wrapped to the figure's width (never running off both edges,
+    as a 90-character title does over a 4-inch phase plane)."""
+    # About 0.55 em per character in DejaVu Sans; 0.6 leaves a margin at the edges.
+    max_chars = max(30, int(fig.get_figwidth() * 72 / (0.6 * fontsize)))
+    lines = [part for line in text.split("\n") for part in _wrap(line, max_chars)]
+    return fig.suptitle("\n".join(lines), fontsize=fontsize)
+
+
+# Above this many segments the shooting nodes on a curve read as scattered data points: they are
+# drawn as ticks along the time axis instead.
+_NODE_DOTS_UP_TO = 60
+
+
+def _draw_nodes(ax, t_nodes, y_nodes):
+    if len(t_nodes) - 1 <= _NODE_DOTS_UP_TO:
+        ax.plot(t_nodes, y_nodes, "o", ms=2.5, mfc="none", mew=0.7, color="tab:red", alpha=0.7,
+                label="shooting nodes")
+    else:
+        ax.plot(t_nodes, np.zeros_like(t_nodes), "|", ms=5, mew=0.5, color="0.45",
+                transform=ax.get_xaxis_transform(), clip_on=False, label=f"segment ends ({len(t_nodes) - 1})")
+
+
+def plot_times(solution, *, rtol: float = 5e-4, max_points: int = 100_000, rounds: int = 8):
+    """(t, y) for drawing a solution: the uniform sample of ``default_times`` refined where the curve
+    bends, until each midpoint lies within ``rtol`` of its state's range from the chord (well below
+    a pixel), so a fast transient is smooth and not a polygon."""
+    t = solution.default_times()
+    y = solution(t)
+    span = np.ptp(y, axis=1)
+    scale = np.where(np.isfinite(span) & (span > 0), span, 1.0)[:, None]
+    for _ in range(rounds):
+        middle = 0.5 * (t[:-1] + t[1:])
+        y_mid = solution(middle)
+        bent = np.any(np.abs(y_mid - 0.5 * (y[:, :-1] + y[:, 1:])) > rtol * scale, axis=0)
+        if not bent.any() or t.size + bent.sum() > max_points:
+            break
+        t_all = np.concatenate([t, middle[bent]])
+        order = np.argsort(t_all, kind="stable")
+        t, y = t_all[order], np.concatenate([y, y_mid[:, bent]], axis=1)[:, order]
+    return t, y
+
+
 def plot_xt(solution, path=None, *, t=None):
     """One panel per mass: displacement against time over the whole horizon."""
     plt = _pyplot()
-    t = solution.default_times() if t is None else np.asarray(t, dtype=float)
-    y = solution(t)
+    t, y = plot_times(solution) if t is None else (np.asarray(t, dtype=float), solution(t))
     model = solution.model
     panels = _panels(model)
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.2 + 1.8 * len(panels)), sharex=True, squeeze=False)
@@ -50,14 +108,14 @@ def plot_xt(solution, path=None, *, t=None):
         i = model.states.index(x_name)
         ax.plot(t, y[i], lw=0.9, color="tab:blue", label="trajectory")
         if solution.method != "simulate":
-            ax.plot(solution.t_nodes, solution.y_nodes[i], ".", ms=3, color="tab:red", label="shooting nodes")
+            _draw_nodes(ax, solution.t_nodes, solution.y_nodes[i])
         ax.set_ylabel(model.state_label(x_name))
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
     axes[-1, 0].set_xlabel("t (s)")
     # Outside the axes, so it never hides the end of a curve.
     axes[0, 0].legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, fontsize=8, frameon=False)
-    fig.suptitle(_title(solution), fontsize=10)
+    _suptitle(fig, _title(solution), 10)
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -65,8 +123,7 @@ def plot_xt(solution, path=None, *, t=None):
 def plot_phase(solution, path=None, *, t=None):
     """Phase plane of each mass: velocity against displacement, start and end marked."""
     plt = _pyplot()
-    t = solution.default_times() if t is None else np.asarray(t, dtype=float)
-    y = solution(t)
+    t, y = plot_times(solution) if t is None else (np.asarray(t, dtype=float), solution(t))
     model = solution.model
     pairs = list(model.pairs) or [(model.states[2 * j], model.states[2 * j + 1]) for j in range(model.n_states // 2)]
     fig, axes = plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 4.0), squeeze=False)
@@ -80,19 +137,12 @@ def plot_phase(solution, path=None, *, t=None):
         ax.set_ylabel(model.state_label(v_name))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(_title(solution), fontsize=10)
+    _suptitle(fig, _title(solution), 10)
     fig.tight_layout()
     return _finish(fig, path)
 
 
 def _title(solution) -> str:
-    import textwrap
-
-    # Long problem titles (the thesis's) wrap instead of running off the figure.
-    return "\n".join(textwrap.fill(line, 90) for line in _title_lines(solution).split("\n"))
-
-
-def _title_lines(solution) -> str:
     if solution.method == "simulate":
         return f"{solution.title}\ninitial value problem, {solution.stats.get('integrator', '')}"
     if not solution.success:
@@ -180,7 +230,7 @@ def plot_comparison(frame, path=None):
         title += " (reference NOT available: errors not measured)"
     if hidden:
         title += "; not drawn: " + ", ".join(hidden)
-    fig.suptitle(title, fontsize=10)
+    _suptitle(fig, title, 10)
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -234,6 +284,11 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     if isinstance(branches, pd.DataFrame):
         branches = [branches]
     param = branches[0].attrs.get("param")
+    units = branches[0].attrs.get("units", {})
+
+    def label(text, name):
+        return f"{text} ({units[name]})" if name in units else text
+
     periodic = [b for b in branches if b.attrs.get("kind") in ("periodic", "bvp")]
     fig, axes = plt.subplots(2 if periodic else 1, 1, figsize=(8, 6.5 if periodic else 4), sharex=True, squeeze=False)
     ax_amp = axes[0, 0]
@@ -256,12 +311,12 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
             states = [c[len("amplitude_"):] for c in branch.columns if c.startswith("amplitude_")]
             name = state if state in states else states[0]
             column = f"amplitude_{name}"
-            ylabel = f"amplitude of {name}"
+            ylabel = label(f"amplitude of {name}", name)
         elif kind == "equilibrium":
             states = [c for c in branch.columns if c not in (param, "point", "max_real", "eigenvalues", "stability",
                                                              "residual", "ds", "corrector_iterations", "event")]
             column = state if state in states else states[0]
-            ylabel = column
+            ylabel = label(column, column)
         else:
             column = "max_abs_state"
             ylabel = "max |state| over the nodes"
@@ -298,11 +353,9 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     handles, labels = ax_amp.get_legend_handles_labels()
     unique = dict(zip(labels, handles))
     ax_amp.legend(unique.values(), unique.keys(), fontsize=8, loc="best")
-    axes[-1, 0].set_xlabel(param)
+    axes[-1, 0].set_xlabel(label(param, param))
     what = "solid: stable, dashed: unstable" if any(b.attrs.get("kind") != "bvp" for b in branches) else "BVP solutions"
-    import textwrap
-
-    fig.suptitle("\n".join(textwrap.wrap(title or f"branch in {param} ({what})", 95)), fontsize=10)
+    _suptitle(fig, title or f"branch in {param} ({what})")
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -350,36 +403,40 @@ def plot_multipliers(orbit, path=None):
     ax_log.set_xlabel("multiplier (by decreasing modulus)")
     ax_log.set_ylabel("log10 |λ|")
     ax_log.grid(alpha=0.3)
-    fig.suptitle(f"Floquet multipliers: period {orbit.period:.8g} s, {orbit.stability}", fontsize=10)
+    _suptitle(fig, f"Floquet multipliers: period {orbit.period:.8g} s, {orbit.stability}", 10)
     fig.subplots_adjust(left=0.07, right=0.97, bottom=0.13, top=0.88)
     return _finish(fig, path)
 
 
 # -- control -----------------------------------------------------------------------------------------
 def _control_title(solution) -> str:
-    import textwrap
-
     if solution.success:
         state = (f"optimal control, {solution.grid.N} intervals x {solution.grid.substeps} RK4: cost "
                  f"{solution.cost:.6g} (re-simulated)")
     else:
         state = f"optimal control NOT solved ({solution.status.value}): last iterate shown"
-    return "\n".join(textwrap.fill(line, 90) for line in (solution.title, state))
+    return f"{solution.title}\n{state}"
 
 
-def _input_panel(ax, solution, t, label="optimal u", color="tab:blue", bounds=True):
+def _input_panel(ax, solution, t, label="optimal", color="tab:blue", bounds=True):
+    """u(t) of every input, named once ("optimal u1"; "optimal" alone for a single input, whose
+    name the axis carries), with the bounds dotted."""
+    model = solution.model
     u = solution.u(t)
-    for k, name in enumerate(solution.model.inputs):
+    for k, name in enumerate(model.inputs):
         style = ["-", "--", "-.", ":"][k % 4]
-        ax.plot(t, u[k], style, lw=1.0, color=color if len(solution.model.inputs) == 1 else None,
-                label=f"{label} {name}" if len(solution.model.inputs) > 1 else label, drawstyle="steps-post"
+        ax.plot(t, u[k], style, lw=1.0, color=color if len(model.inputs) == 1 else None,
+                label=f"{label} {name}" if len(model.inputs) > 1 else label, drawstyle="steps-post"
                 if solution.grid.control == "constant" else "default")
     if bounds:
         problem = solution.problem
-        for value in sorted(set(problem.lower[np.isfinite(problem.lower)].tolist()
-                                + problem.upper[np.isfinite(problem.upper)].tolist())):
-            ax.axhline(value, color="tab:red", lw=0.8, ls=":")
-    ax.set_ylabel("input")
+        values = sorted(set(problem.lower[np.isfinite(problem.lower)].tolist()
+                            + problem.upper[np.isfinite(problem.upper)].tolist()))
+        for value in values:
+            ax.axhline(value, color="tab:red", lw=0.8, ls=":", label="bound" if value == values[0] else None)
+    units = {model.units.get(name) for name in model.inputs}
+    unit = f" ({units.pop()})" if len(units) == 1 and None not in units else ""
+    ax.set_ylabel((model.inputs[0] if len(model.inputs) == 1 else "input") + unit)
     ax.grid(alpha=0.3)
 
 
@@ -406,9 +463,11 @@ def plot_control(solution, path=None, *, t=None):
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
     _input_panel(axes[-1, 0], solution, t)
+    if len(model.inputs) > 1:
+        axes[-1, 0].legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=3, fontsize=8, frameon=False)
     axes[-1, 0].set_xlabel("t (s)")
     axes[0, 0].legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, fontsize=8, frameon=False)
-    fig.suptitle(_control_title(solution), fontsize=10)
+    _suptitle(fig, _control_title(solution), 10)
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -420,8 +479,8 @@ def plot_control_input(solution, path=None, *, t=None):
     fig, ax = plt.subplots(figsize=(8, 3.2))
     _input_panel(ax, solution, t)
     ax.set_xlabel("t (s)")
-    ax.legend(fontsize=8)
-    fig.suptitle(_control_title(solution), fontsize=10)
+    ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=3, fontsize=8, frameon=False)
+    _suptitle(fig, _control_title(solution), 10)
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -446,13 +505,12 @@ def plot_lqr_comparison(comparison, path=None):
     ax = axes[-1, 0]
     u_lqr = lqr.u(t)
     for k, name in enumerate(model.inputs):
-        ax.plot(t, u_lqr[k], "--", lw=1.0, color="tab:orange" if k == 0 else "tab:brown", label=f"LQR {name}")
+        ax.plot(t, u_lqr[k], "--", lw=1.0, color="tab:orange" if k == 0 else "tab:brown", label="saturated LQR" if len(model.inputs) == 1 else f"saturated LQR {name}")
     _input_panel(ax, optimal, t, label="optimal")
     ax.set_xlabel("t (s)")
-    ax.legend(fontsize=8, ncol=2)
+    ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=4, fontsize=8, frameon=False)
     axes[0, 0].legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, fontsize=8, frameon=False)
-    fig.suptitle(f"{optimal.title}\nsame objective, horizon and bounds; terminal cost, no terminal condition",
-                 fontsize=10)
+    _suptitle(fig, f"{optimal.title}\nsame objective, horizon and bounds; terminal cost, no terminal condition")
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -476,8 +534,8 @@ def plot_design(result, path=None, *, points: int = 61):
             ax.contour(xs, ys, Z, levels=[result.margin], colors="k", linewidths=0.8, linestyles="--")
         ax.plot(*[result.baseline_values[n] for n in names], "o", color="tab:orange", label="given")
         ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"optimum ({result.abscissa:.4g})")
-        ax.set_xlabel(names[0])
-        ax.set_ylabel(names[1])
+        ax.set_xlabel(result.model.state_label(names[0]))
+        ax.set_ylabel(result.model.state_label(names[1]))
         ax.legend(fontsize=8, loc="upper right")
     else:
         amplitude = getattr(result, "objective", "abscissa") == "amplitude"
@@ -498,11 +556,11 @@ def plot_design(result, path=None, *, points: int = 61):
             if result.margin is not None:
                 ax.axhline(result.margin, color="k", lw=0.8, ls="--")
             ax.plot(best[j], result.abscissa, "*", ms=12, color="gold", mec="k")
-            ax.set_xlabel(name + ("" if len(names) == 1 else " (others at the optimum)"))
+            ax.set_xlabel(result.model.state_label(name) + ("" if len(names) == 1 else ", others at the optimum"))
             ax.set_ylabel("largest real part (1/s)")
             ax.grid(alpha=0.3)
-    fig.suptitle(f"{result.model.name}: stability margin of the equilibrium over the design box\n"
-                 "solid: 0 (stability boundary), dashed: required margin", fontsize=10)
+    _suptitle(fig, f"{result.model.name}: stability margin of the equilibrium over the design box\n"
+                 "solid: 0 (stability boundary), dashed: required margin", 10)
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -525,8 +583,6 @@ def _amplitude_panel(ax, result):
 def plot_decay(result, path=None):
     """The verification run of a design: |x| of every mass over the whole simulation on a log scale,
     where a decay at rate σ is a straight line of slope σ."""
-    import textwrap
-
     plt = _pyplot()
     check = result.verification
     model = result.model
@@ -540,12 +596,26 @@ def plot_decay(result, path=None):
     start = float(np.max(np.abs(distance[:, 0])))
     ax.semilogy(check["t"], start * np.exp(result.abscissa * (check["t"] - t0)), "k--", lw=0.9,
                 label=f"exp({result.abscissa:.4g} t): the designed margin")
-    ax.set_ylim(max(1e-16, 1e-12 * start), 10 * float(np.max(np.abs(distance))))
+    floor = max(1e-16, 1e-12 * start)
+    ax.set_ylim(floor, 10 * float(np.max(np.abs(distance))))
+    # The run goes on long after the motion has decayed below the floor: the axis ends a little
+    # after the last time any displacement is above it, and says so.
+    positions = [model.states.index(x_name) for x_name, _ in _panels(model)]
+    above = np.flatnonzero(np.any(np.abs(distance[positions]) > floor, axis=0))
+    t_end = float(check["t"][-1])
+    if above.size:
+        shown = min(t_end, t0 + 1.1 * (float(check["t"][above[-1]]) - t0))
+        if shown < 0.9 * t_end:
+            ax.set_xlim(t0, shown)
+            ax.text(0.01, 0.03, f"shown to t = {shown:.3g} s; the run goes on to {t_end:g} s, below {floor:.0e}",
+                    transform=ax.transAxes, ha="left", va="bottom", fontsize=8, color="0.3")
     ax.set_xlabel("t (s)")
-    ax.set_ylabel("distance from the equilibrium")
+    units = {model.units.get(model.states[i]) for i in positions}
+    unit = f" ({units.pop()})" if len(units) == 1 and None not in units else ""
+    ax.set_ylabel(f"distance from the equilibrium{unit}")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     values = ", ".join(f"{k} = {v:.4g}" for k, v in result.values.items())
-    fig.suptitle(textwrap.fill(f"{model.name} with {values}: {check['message']}", 100), fontsize=9)
+    _suptitle(fig, f"{model.name} with {values}: {check['message']}", 9)
     fig.tight_layout()
     return _finish(fig, path)

@@ -495,7 +495,7 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         frame = pd.concat([results[c] for c in sorted(results)], ignore_index=True) if results else pd.DataFrame()
     frame = frame.sort_values("point", kind="stable").reset_index(drop=True)
     seconds = time.perf_counter() - started
-    frame.attrs.update(what=what, params=names, seconds=seconds,
+    frame.attrs.update(what=what, params=names, seconds=seconds, units=_units(system),
                        points_per_second=(len(points) - sum(len(f) for c, f in chunks if c in done)) / max(seconds, 1e-9))
     return frame
 
@@ -665,11 +665,27 @@ def _merit_column(frame):
     return None
 
 
+def _units(system) -> dict:
+    """Units of the swept parameters and of the result columns, for the map's axes: the model's
+    own (a chain's), an eigenvalue's real part in 1/s and a period in s; a generic ODE's
+    parameters stay without."""
+    model = getattr(system, "model", system)
+    units = dict(getattr(model, "units", {}))
+    units.update({"max_real_eig": "1/s", "frequency": "rad/s", "period": "s"})
+    units.update({f"amplitude_{s}": units[s] for s in getattr(model, "states", ()) if s in units})
+    return units
+
+
+def _label(frame, name) -> str:
+    unit = frame.attrs.get("units", {}).get(name)
+    return f"{name} ({unit})" if unit else name
+
+
 def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     """Stability map: colour = the figure of merit over two swept parameters, the stability
     boundary as a contour (largest real part 0, multiplier modulus 1, growth 0), failed points
     marked; with one swept parameter, the figure of merit (and amplitude, period) against it."""
-    from .plotting import _finish, _pyplot
+    from .plotting import _finish, _pyplot, _suptitle
 
     plt = _pyplot()
     params = list(frame.attrs.get("params") or [c for c in frame.columns if c not in _RESERVED][:2])
@@ -688,10 +704,12 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
             twin.plot(order[x], order["period"], "s--", ms=3, color="tab:gray", label="period")
             twin.set_ylabel("period (s)")
         ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", label="failed")
-        ax.set_xlabel(x)
+        ax.set_xlabel(_label(frame, x))
+        if len(columns) == 1:
+            ax.set_ylabel(_label(frame, columns[0]))
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-        fig.suptitle(title or f"{frame.attrs.get('what', 'sweep')}: {', '.join(columns)} against {x}", fontsize=10)
+        _suptitle(fig, title or f"{frame.attrs.get('what', 'sweep')}: {', '.join(columns)} against {x}", 10)
         fig.tight_layout()
         return _finish(fig, path)
     y = y or params[1]
@@ -718,13 +736,13 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
         mesh = ax.scatter(data[x], data[y], c=values, cmap=cmap, norm=norm, s=18)
         if level is not None and finite.sum() >= 3 and values[finite].min() < level < values[finite].max():
             ax.tricontour(data[x][finite], data[y][finite], values[finite], levels=[level], colors="k", linewidths=1.6)
-    fig.colorbar(mesh, ax=ax, label=value)
+    fig.colorbar(mesh, ax=ax, label=_label(frame, value))
     if failed.any():
         ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label="failed")
         ax.legend(fontsize=8, loc="upper right")
-    ax.set_xlabel(x)
-    ax.set_ylabel(y)
-    fig.suptitle(title or f"{frame.attrs.get('what', 'sweep')} map: {value}", fontsize=10)
+    ax.set_xlabel(_label(frame, x))
+    ax.set_ylabel(_label(frame, y))
+    _suptitle(fig, title or f"{frame.attrs.get('what', 'sweep')} map: {value}", 10)
     fig.tight_layout()
     return _finish(fig, path)
 

@@ -20,7 +20,9 @@ from ..errors import InputError
 from .ode import Model
 
 ELEMENT_PARAMS = ("m", "k", "k3", "c", "c3", "alpha", "beta", "gamma")
-UNITS = {"m": "kg", "k": "N/m", "k3": "N/m^3", "c": "Ns/m", "c3": "Ns/m^3", "alpha": "N/m", "beta": "Ns/m", "gamma": "Ns/m^3"}
+# Units of the per-element parameters as axis labels print them (c3 multiplies dv·dx², gamma x²·v).
+UNITS = {"m": "kg", "k": "N/m", "k3": "N/m³", "c": "N·s/m", "c3": "N·s/m³", "alpha": "N/m", "beta": "N·s/m",
+         "gamma": "N·s/m³"}
 
 
 def _per_mass(name: str, value, n_dof: int | None) -> list[float]:
@@ -126,6 +128,9 @@ def chain(
     for i in range(1, n_dof + 1):
         units[f"x{i}"] = "m"
         units[f"v{i}"] = "m/s"
+        for key, unit in UNITS.items():
+            units[f"{key}[{i}]"] = unit
+    units.update({name: "N" for name in input_names})
     return Model(
         states,
         rhs,

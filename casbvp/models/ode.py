@@ -84,7 +84,8 @@ class Model:
     aliases : mapping, optional
         Extra names accepted for states (e.g. ``y1`` for ``x1``).
     units : mapping, optional
-        Units of states for axis labels (e.g. ``{"x1": "m", "v1": "m/s"}``).
+        Units of states, parameters and inputs for axis labels (e.g. ``{"x1": "m", "v1": "m/s",
+        "k[1]": "N/m"}``); names without one are labelled bare.
     """
 
     def __init__(
@@ -213,6 +214,7 @@ class Model:
             raise InputError(f"parameter {key!r} must be positive, got {value}")
 
     def state_label(self, name: str) -> str:
+        """``name (unit)`` for a state, parameter or input whose unit the model knows, else ``name``."""
         unit = self.units.get(name)
         return f"{name} ({unit})" if unit else name
 
