@@ -126,7 +126,7 @@ def plot_phase(solution, path=None, *, t=None):
     t, y = plot_times(solution) if t is None else (np.asarray(t, dtype=float), solution(t))
     model = solution.model
     pairs = list(model.pairs) or [(model.states[2 * j], model.states[2 * j + 1]) for j in range(model.n_states // 2)]
-    fig, axes = plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 4.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(pairs), figsize=(max(5.2, 4.2 * len(pairs)), 4.0), squeeze=False)
     for ax, (x_name, v_name) in zip(axes[0], pairs):
         i, j = model.states.index(x_name), model.states.index(v_name)
         ax.plot(y[i], y[j], lw=0.8, color="tab:blue")
@@ -399,6 +399,7 @@ def plot_multipliers(orbit, path=None):
         ax_log.annotate(f"|λ| = {abs(value):.3g}", (i, log), textcoords="offset points", xytext=(6, 4), fontsize=8)
     ax_log.set_xticks(index)
     ax_log.set_xlim(0.5, len(logs) + 0.9)
+    ax_log.margins(y=0.1)  # room for the labels above the top marker (|λ| = 1 ran into the frame)
     ax_log.legend(fontsize=8, loc="lower left")
     ax_log.set_xlabel("multiplier (by decreasing modulus)")
     ax_log.set_ylabel("log10 |λ|")
@@ -457,8 +458,11 @@ def plot_control(solution, path=None, *, t=None):
             ax.plot(t, controlled[i], lw=1.0, color="tab:blue",
                     label="controlled (re-simulated)" if solution.resimulated else "controlled (grid values)")
         scale = np.max(np.abs(controlled[i])) if controlled is not None else np.max(np.abs(y_free[i]))
+        free = np.max(np.abs(y_free[i][np.isfinite(y_free[i])]), initial=0.0)
         if np.isfinite(scale) and scale > 0:
-            ax.set_ylim(-2.5 * scale, 2.5 * scale)  # a growing uncontrolled run must not flatten the rest
+            # Both curves, but a growing uncontrolled run must not flatten the controlled one.
+            limit = 1.08 * min(max(scale, free), 2.5 * scale)
+            ax.set_ylim(-limit, limit)
         ax.set_ylabel(model.state_label(x_name))
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
