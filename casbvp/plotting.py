@@ -537,7 +537,9 @@ def plot_design(result, path=None, *, points: int = 61):
         if result.margin is not None:
             ax.contour(xs, ys, Z, levels=[result.margin], colors="k", linewidths=0.8, linestyles="--")
         ax.plot(*[result.baseline_values[n] for n in names], "o", color="tab:orange", label="given")
-        ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"optimum ({result.abscissa:.4g})")
+        # Unclipped: the optimum often sits on the box's edge or corner.
+        ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"optimum ({result.abscissa:.4g})",
+                clip_on=False, zorder=5)
         ax.set_xlabel(result.model.state_label(names[0]))
         ax.set_ylabel(result.model.state_label(names[1]))
         ax.legend(fontsize=8, loc="upper right")
