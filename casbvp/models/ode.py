@@ -84,7 +84,8 @@ class Model:
     aliases : mapping, optional
         Extra names accepted for states (e.g. ``y1`` for ``x1``).
     units : mapping, optional
-        Units of states for axis labels (e.g. ``{"x1": "m", "v1": "m/s"}``).
+        Units of states, parameters and inputs for axis labels (e.g. ``{"x1": "m", "v1": "m/s",
+        "k[1]": "N/m"}``); names without one are labelled bare.
     """
 
     def __init__(
@@ -120,6 +121,8 @@ class Model:
         self.p = ca.SX.sym("p", len(self.param_names))
         self.u = ca.SX.sym("u", len(self.inputs))
         self.f = self._build_rhs(rhs)
+        # The text of each equation when the model came from expressions: error messages quote it.
+        self.equations = {s: str(rhs[s]) for s in self.states} if isinstance(rhs, Mapping) else {}
 
         self.pairs = tuple((str(x), str(v)) for x, v in (pairs or ()))
         for x, v in self.pairs:
@@ -211,6 +214,7 @@ class Model:
             raise InputError(f"parameter {key!r} must be positive, got {value}")
 
     def state_label(self, name: str) -> str:
+        """``name (unit)`` for a state, parameter or input whose unit the model knows, else ``name``."""
         unit = self.units.get(name)
         return f"{name} ({unit})" if unit else name
 
@@ -227,6 +231,12 @@ class Model:
         """Jacobian ``df/dy`` at a point, as a dense array."""
         u = np.zeros(len(self.inputs)) if u is None else u
         return np.array(self._jac_y(t, y, p, u))
+
+    def nonfinite_jacobian(self, t: float, y, p, u=None) -> dict[str, list[str]]:
+        """Each equation whose row of ``df/dy`` is not finite at (t, y), with the states in which."""
+        jac = self.jacobian(t, y, p, u)
+        return {state: [self.states[j] for j in np.flatnonzero(~np.isfinite(row))]
+                for state, row in zip(self.states, jac) if not np.all(np.isfinite(row))}
 
     def fastest_rate(self, t: float, y, p, u=None) -> tuple[float, float]:
         """(max |eigenvalue|, max real part) of the linearization at (t, y): sets step and segments."""
