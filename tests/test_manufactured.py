@@ -31,8 +31,10 @@ def test_table10_set1_rk4_consistency(combination, case, method):
     for pattern, at_a in PATTERNS_2DOF.items():
         bvp, _ = manufactured(model, YA_2DOF, 0.0, 100.0, at_a, step=0.02, segments=50)
         for guess in (None, "simulate"):
-            sol = casbvp.solve(bvp, method, segments=50, step=0.02, guess=guess)
-            assert sol.success and sol.max_residual <= 1e-9
+            # The discrete solution at the IVP's own step is what consistency is about; that step is
+            # far too coarse for the default accuracy, which the verdict says (accuracy_not_reached).
+            sol = casbvp.solve(bvp, method, segments=50, step=0.02, guess=guess, throw=False)
+            assert sol.discretely_solved and sol.max_residual <= 1e-9
             assert relative_error(sol, YA_2DOF) < 1e-8, (pattern, guess)
 
 
@@ -42,12 +44,15 @@ def test_table12_3dof_rk4_consistency(combination, case, method):
     model = thesis_chain(TABLE12, combination, case)
     for pattern, at_a in PATTERNS_3DOF.items():
         bvp, _ = manufactured(model, YA_3DOF, 0.0, 50.0, at_a, step=0.02, segments=25)
-        sol = casbvp.solve(bvp, method, segments=25, step=0.02, guess="simulate")
-        assert sol.success and sol.max_residual <= 1e-9
+        sol = casbvp.solve(bvp, method, segments=25, step=0.02, guess="simulate", throw=False)
+        assert sol.discretely_solved and sol.max_residual <= 1e-9
         assert relative_error(sol, YA_3DOF) < 1e-8, pattern
 
 
 CVODES = dict(integrator="cvodes", rtol=1e-12, atol=1e-12)
+# CVODES at 1e-12 over these horizons is good to a few 1e-9 (its estimate says so): the accuracy these
+# tests ask of it, and check against the manufactured y(a).
+CVODES_ACCURACY = 1e-7
 
 
 @pytest.mark.parametrize("method", ["newton", "ipopt"])
@@ -55,7 +60,7 @@ CVODES = dict(integrator="cvodes", rtol=1e-12, atol=1e-12)
 def test_table10_set1_cvodes(combination, case, method):
     model = thesis_chain(TABLE10[1], combination, case)
     bvp, _ = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], segments=50, **CVODES)
-    sol = casbvp.solve(bvp, method, segments=50, **CVODES)
+    sol = casbvp.solve(bvp, method, segments=50, accuracy=CVODES_ACCURACY, **CVODES)
     assert sol.success
     assert relative_error(sol, YA_2DOF) < 1e-7
 
@@ -65,7 +70,7 @@ def test_table10_set1_cvodes(combination, case, method):
 def test_table12_3dof_cvodes(combination, method):
     model = thesis_chain(TABLE12, combination, "d")
     bvp, _ = manufactured(model, YA_3DOF, 0.0, 50.0, PATTERNS_3DOF["table11"], segments=25, **CVODES)
-    sol = casbvp.solve(bvp, method, segments=25, **CVODES)
+    sol = casbvp.solve(bvp, method, segments=25, accuracy=CVODES_ACCURACY, **CVODES)
     assert sol.success
     assert relative_error(sol, YA_3DOF) < 1e-7
 
@@ -78,7 +83,7 @@ def test_table10_set2_error_is_bounded_by_conditioning(combination, case):
     # step selection makes the flow non-smooth at ~1e-13) and must stay within conditioning x residual.
     model = thesis_chain(TABLE10[2], combination, case)
     bvp, ivp = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], segments=50, **CVODES)
-    sol = casbvp.solve(bvp, segments=50, **CVODES)
+    sol = casbvp.solve(bvp, segments=50, accuracy=CVODES_ACCURACY, **CVODES)
     assert sol.success
     exact = ivp.y_nodes
     scaled_error = np.max(np.abs(sol.y_nodes - exact) / (1 + np.abs(exact)))

@@ -244,6 +244,11 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
         if not candidate.discretely_solved:
             limit = (f"the finer discretization ({_describe_settings(settings)}) did not solve: "
                      f"{candidate.status.value}")
+            if error is None or not error < LARGE_ERROR:
+                shown = "none" if error is None else f"{error:.2g}"
+                limit += (f", from an estimate of {shown}: the solution moves with the step, so the problem may "
+                          "have no solution, one that blows up inside the interval, or one its conditions do not "
+                          "determine")
             break
         solution = candidate
     solution.stats["refinements"] = history
@@ -251,6 +256,10 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
     if limit is not None:
         solution.message += f"; limited by {limit}"
     return solution
+
+
+# An estimated relative error this large is no discretization error of a solution that exists.
+LARGE_ERROR = 0.01
 
 
 def _describe_settings(settings: dict) -> str:
