@@ -44,8 +44,11 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                        help="direct solve only (by default a failed newton solve tries more segments, a simulated "
                             "guess and continuation)")
-    solve.add_argument("--fallback-budget", type=float, default=300.0, dest="fallback_budget", metavar="SECONDS",
-                       help="time the fallback steps may take together (default 300 s)")
+    solve.add_argument("--fallback-budget", type=float, dest="fallback_budget", metavar="SECONDS",
+                       help="wall-clock limit on the fallback steps together (default: none; the outcome is decided "
+                            "by --fallback-steps, so a slow machine gives the same answer, only later)")
+    solve.add_argument("--fallback-steps", type=int, dest="fallback_steps", metavar="N",
+                       help="continuation steps the fallback may take together (default 20000)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     solve.add_argument("-v", "--verbose", action="count", default=0)
@@ -180,8 +183,9 @@ def _parser() -> argparse.ArgumentParser:
                                                              "summary.csv and summary.md")
     rep.add_argument("--only", metavar="GLOB", help="comma-separated patterns of case ids, e.g. 'table4-*,table12-comb1-*'")
     rep.add_argument("--workers", type=int, help="local worker processes (default: the machine's cores)")
-    rep.add_argument("--budget", type=float, default=120.0, metavar="SECONDS",
-                     help="fallback time per case (default 120 s)")
+    rep.add_argument("--budget", type=float, metavar="SECONDS",
+                     help="wall-clock limit on each case's fallback (default: none; the fallback's budget of "
+                          "continuation steps decides, so the verdicts do not depend on the machine's speed)")
     rep.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     rep.add_argument("--resume", action="store_true", help="keep the cases an earlier run into --out finished (same "
                                                            "problem file and casbvp source); solve the rest")
@@ -276,7 +280,7 @@ def _solve(args) -> int:
     solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
                      rtol=args.rtol, atol=args.atol, tol=args.tol, max_iter=args.max_iter, guess=_guess(args.guess),
                      jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
-                     fallback_budget=args.fallback_budget)
+                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps)
     return _report(solution, args, started)
 
 
@@ -575,7 +579,7 @@ def _reproduce(args) -> int:
     _check_out(args.out)
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be a positive integer, got {args.workers}")
-    if not args.budget >= 0:
+    if args.budget is not None and not args.budget >= 0:
         raise InputError(f"--budget must be a non-negative number of seconds, got {args.budget:g}")
     select(args.only)  # a bad selection is said before any work
     frame = reproduce(args.out, only=args.only, workers=args.workers, budget=args.budget, progress=not args.quiet,

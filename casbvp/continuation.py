@@ -231,6 +231,8 @@ class Engine:
         Returns the list of events (dicts) and the reason the run stopped.
         """
         s = self.s
+        self.steps = 0  # attempted steps, accepted or not: the work a run is budgeted in
+        self.limit = None  # "steps" or "time" when max_steps or the deadline ended the run
         direction = 1.0 if s.to >= x0[-1] else -1.0
         x0 = self.family.accept(x0)
         if tangent0 is None:
@@ -262,9 +264,11 @@ class Engine:
             return events, "target reached"
         for _ in range(s.max_steps):
             if s.deadline is not None and time.perf_counter() > s.deadline:
-                stop = f"time budget used up at {self.family.name} = {current.x[-1]:.8g}"
+                stop = f"time limit reached at {self.family.name} = {current.x[-1]:.8g}"
+                self.limit = "time"
                 events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
                 break
+            self.steps += 1
             ds = current.ds
             if s.arclength:
                 x_pred = current.x + ds * current.tangent
@@ -354,6 +358,8 @@ class Engine:
                                "detail": f"{self.family.name} = {goal:g} reached"})
                 stop = "target reached" if goal == s.to else "mirror target reached"
                 break
+        else:
+            self.limit = "steps"
         self.last = current
         return events, stop
 
@@ -826,7 +832,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     resume : bool
         Continue from ``out``'s last point instead of starting again.
     deadline : float, optional
-        ``time.perf_counter()`` value after which no new step is started.
+        ``time.perf_counter()`` value after which no new step is started: a wall-clock limit the
+        caller sets (``max_steps`` is the budget that does not depend on the machine's speed).
     grow : bool
         Start in the direction in which the solution grows rather than towards ``to`` (for the
         small orbit born at a Hopf point, which exists on one side only).
@@ -842,7 +849,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     Returns
     -------
     pandas.DataFrame
-        One row per point (``attrs``: ``events``, ``stop``, ``kind``, ``param``).
+        One row per point (``attrs``: ``events``, ``stop``, ``kind``, ``param``, ``steps`` -- the
+        steps attempted, accepted or not --, and ``limit``: ``"steps"`` when ``max_steps``, ``"time"``
+        when ``deadline`` ended the run, else None).
     """
     import pandas as pd
 
@@ -895,7 +904,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         earlier = json.loads((out_dir / "events.json").read_text()).get("events", [])
         events = [e for e in earlier if e.get("kind") not in ("target", "stopped")] + events
     frame = pd.DataFrame(rows)
-    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, seconds=time.perf_counter() - started)
+    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, steps=engine.steps,
+                       limit=engine.limit, seconds=time.perf_counter() - started)
     if hasattr(family, "tr"):
         Y, pu = family.tr.unpack(engine.last.x)
         names = list(family.tr.bvp.unknowns)

@@ -1,6 +1,9 @@
 """What :func:`casbvp.solve` tries when the direct Newton solve fails (``fallback="auto"``).
 
-In order, each within what is left of the time budget:
+In order, each within what is left of the budget -- counted in work, ``max_steps`` continuation
+steps for all continuations together (each direct solve is bounded by its own ``max_iter``), so the
+same problem gets the same verdict on a slow machine, only later; a wall-clock limit in seconds
+applies only when the caller sets one:
 
 1. more segments: four times as many, and at least the default count from the linearization
    (shorter segments keep the sensitivities moderate);
@@ -14,7 +17,9 @@ In order, each within what is left of the time budget:
 A continuation that reaches s = 1 hands its last point to a final direct solve of the original
 BVP, so the result is verified exactly like any other solve.  For an odd model (f(-y) = -f(y), as
 every chain of springs, dampers and self-excited forces) with linear conditions, s = -1 is as good:
-its negated nodes solve s = 1.  Every step is recorded.
+its negated nodes solve s = 1.  Every step is recorded, and ``stats["fallback_limit"]`` says which
+limit, if any, stopped the fallback before it had tried every step: ``"steps"`` (the continuation
+step budget) or ``"time"`` (the caller's wall-clock limit).
 """
 
 from __future__ import annotations
@@ -64,12 +69,22 @@ def _applicable_nonlinear_homotopy(bvp) -> str | None:
     return None
 
 
-def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: float, solve_once):
-    deadline = time.perf_counter() + budget
+# Continuation steps (attempted, accepted or not) the fallback may take by default, all its
+# continuations together: the hardest bundled case that solves (table10-set2-comb3-b) needs 2728,
+# every other one at most about 1000; eight times the hardest leaves room for harder problems.
+MAX_STEPS = 20_000
+
+
+def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_steps: int, started: float,
+                 solve_once):
+    """The fallback steps in turn, until one solves; ``budget`` seconds (None: no wall-clock limit)
+    and ``max_steps`` continuation steps bound them together."""
+    deadline = None if budget is None else time.perf_counter() + budget
     M = len(first.t_nodes) - 1
     log = [{"step": "direct", "segments": M, "status": first.status.value,
             "seconds": round(time.perf_counter() - started, 3)}]
     verbose = attempt["verbose"]
+    spent = {"steps": 0, "limit": None}
 
     def record(step, outcome, t0, **extra):
         entry = {"step": step, "status": outcome, "seconds": round(time.perf_counter() - t0, 3), **extra}
@@ -78,9 +93,14 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
             print(f"fallback: {step}: {outcome}" + (f" ({extra['detail']})" if extra.get("detail") else ""),
                   file=sys.stderr)
 
-    def finish(solution, step):
+    def keep_stats(solution):
         solution.stats["fallback"] = log
+        solution.stats["fallback_steps"] = spent["steps"]
+        solution.stats["fallback_limit"] = spent["limit"]
         solution.stats["wall_time"] = time.perf_counter() - started
+
+    def finish(solution, step):
+        keep_stats(solution)
         solution.message += f" (direct newton failed: {first.status.value}; solved by the fallback step '{step}')"
         return solution
 
@@ -95,6 +115,9 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
         record(step, solution.status.value, t0, segments=segments)
         return solution if solution.success else None
 
+    def follow(param, not_applicable, segments, step):
+        return _continue(bvp, param, not_applicable, attempt, segments, deadline, max_steps, spent, record, run, step)
+
     try:
         default = default_segments(bvp)
     except InputError:
@@ -107,57 +130,65 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float, started: fl
     if not (isinstance(guess, str) and guess == "simulate"):
         steps.append(("simulated guess", lambda: run("simulated guess", M, "simulate")))
     steps.append(("continuation in the conditions' values",
-                  lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, steady, deadline,
-                                    record, run, "continuation in the conditions' values")))
+                  lambda: follow("homotopy:bc", _applicable_bc_homotopy(bvp), steady,
+                                 "continuation in the conditions' values")))
     if more > steady:
         # Shorter segments keep the large-amplitude solutions of a branch within the corrector's reach.
         steps.append((f"continuation in the conditions' values on {more} segments",
-                      lambda: _continue(bvp, "homotopy:bc", _applicable_bc_homotopy(bvp), attempt, more, deadline,
-                                        record, run, f"continuation in the conditions' values on {more} segments")))
+                      lambda: follow("homotopy:bc", _applicable_bc_homotopy(bvp), more,
+                                     f"continuation in the conditions' values on {more} segments")))
     steps.append(("continuation in the nonlinear terms",
-                  lambda: _continue(bvp, "homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), attempt, steady,
-                                    deadline, record, run, "continuation in the nonlinear terms")))
+                  lambda: follow("homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), steady,
+                                 "continuation in the nonlinear terms")))
     for step, action in steps:
-        if time.perf_counter() > deadline:
-            log.append({"step": step, "status": "skipped", "detail": f"time budget of {budget:g} s used up"})
+        if deadline is not None and time.perf_counter() > deadline:
+            spent["limit"] = "time"
+            log.append({"step": step, "status": "skipped", "detail": f"time limit of {budget:g} s used up"})
+            continue
+        if step.startswith("continuation") and spent["steps"] >= max_steps:
+            spent["limit"] = "steps"
+            log.append({"step": step, "status": "skipped",
+                        "detail": f"budget of {max_steps} continuation steps used up"})
             continue
         solution = action()
         if solution is not None:
             return finish(solution, step)
-    first.stats["fallback"] = log
-    first.stats["wall_time"] = time.perf_counter() - started
+    keep_stats(first)
     tried = "; ".join(f"{e['step']}: {e['status']}" + (f" ({e['detail']})" if e.get("detail") else "") for e in log[1:])
     first.message += f" [fallback tried -- {tried}; the last iterate of the direct solve is kept]"
     return first
 
 
-def _continue(bvp, param, not_applicable, attempt, M, deadline, record, run, step):
+def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent, record, run, step):
     from .continuation import continuation
 
     t0 = time.perf_counter()
     if not_applicable:
         record(step, "not applicable", t0, detail=not_applicable)
         return None
-    left = deadline - time.perf_counter()
     # For an odd model (f(-y) = -f(y)) and linear conditions, (y, s) -> (-y, -s) maps the branch onto
     # itself: reaching s = -1 gives the solution -y, and the branch may wander to either side.
     symmetric = param == "homotopy:bc" and not bvp.unknowns and _odd(bvp)
     try:
         branch = continuation(bvp, param, to=1.0, segments=M, integrator=attempt["integrator"], step=attempt["step"],
                               rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
-                              max_steps=1_000_000, ds=0.01, deadline=time.perf_counter() + left,
+                              max_steps=max_steps - spent["steps"], ds=0.01, deadline=deadline,
                               mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5))
     except InputError as err:
         record(step, "failed", t0, detail=str(err))
         return None
+    spent["steps"] += branch.attrs["steps"]
+    limit = branch.attrs.get("limit")
+    if limit is not None:
+        spent["limit"] = limit
     folds = sum(1 for e in branch.attrs["events"] if e["kind"] == "fold")
     if branch.attrs["stop"] not in ("target reached", "mirror target reached"):
         record(step, "failed", t0, detail=f"{branch.attrs['stop']} after {len(branch)} points, {folds} fold(s)",
-               points=len(branch))
+               points=len(branch), continuation_steps=branch.attrs["steps"])
         return None
     mirrored = branch.attrs["stop"] == "mirror target reached"
     record(step, "branch reached s = -1 (the mirror image of s = 1)" if mirrored else "branch reached s = 1", t0,
-           points=len(branch), folds=folds)
+           points=len(branch), folds=folds, continuation_steps=branch.attrs["steps"])
     nodes = -branch.attrs["last_nodes"] if mirrored else branch.attrs["last_nodes"]
     unknowns = branch.attrs["last_unknowns"]
     guess = _NodeGuess(nodes, unknowns)

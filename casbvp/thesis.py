@@ -309,8 +309,9 @@ def select(only: str | None) -> list[str]:
     return chosen
 
 
-def reproduce_case(case_id: str, out: str, budget: float, stored_guesses: bool = False) -> dict:
-    """Solve one case, write its trajectory and figures; the summary row.  A problem file's stored
+def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_guesses: bool = False) -> dict:
+    """Solve one case, write its trajectory and figures; the summary row.  ``budget``: an optional
+    wall-clock limit in seconds on each fallback (by default its work budget alone decides).  A problem file's stored
     guess (``[solver] guess_file``) is used only with ``stored_guesses``: the report's counts come
     from runs without them."""
     from .io import load, problems_dir
@@ -337,6 +338,8 @@ def reproduce_case(case_id: str, out: str, budget: float, stored_guesses: bool =
     # How it was solved is the first solve's story (a refinement starts from its solution).
     steps = sol.stats.get("fallback") or []
     solved_by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct" if sol.success else "")
+    # Which limit, if any, stopped the fallback: "steps" (its work budget) or "time" (--budget).
+    row.update(fallback_steps=int(sol.stats.get("fallback_steps", 0)), fallback_limit=sol.stats.get("fallback_limit"))
     sol, refinements, restarted = _refine(bvp, sol, budget=budget)
     row["step_refinements"] = refinements
     if restarted:
@@ -454,7 +457,7 @@ def _long_time(model, bvp, y0, positions, horizon) -> str:
 TARGET_ERROR = 1e-4
 
 
-def _refine(bvp, sol, max_refinements: int = 3, budget: float = 120.0):
+def _refine(bvp, sol, max_refinements: int = 3, budget: float | None = None):
     """Re-solve with a smaller RK4 step while the estimated discretization error exceeds
     TARGET_ERROR: large-amplitude solutions need finer steps than the linearization's h·ω = 0.1.
     The step follows RK4's h⁴ law; each solve starts from the previous solution.  When that fails,
@@ -486,13 +489,15 @@ def _better(candidate, current) -> bool:
                 and candidate.error_estimate < current.error_estimate)
 
 
-def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float = 120.0,
+def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float | None = None,
               progress: bool = True, resume: bool = False, stored_guesses: bool = False):
     """Solve the selected cases; returns the summary DataFrame (also written as CSV and Markdown).
 
     Every finished case leaves its summary row in ``out/.rows/<case>.json``, keyed by the problem
     file's content and casbvp's source; with ``resume`` a case whose row matches is not solved again,
-    so an interrupted run continues where it stopped.
+    so an interrupted run continues where it stopped.  Every fallback is bounded by its work budget
+    (continuation steps, Newton iterations), so the verdicts do not depend on the machine's speed;
+    ``budget`` adds a wall-clock limit in seconds per fallback (None: none).
     """
     import pandas as pd
 
@@ -611,8 +616,18 @@ def summary_markdown(frame) -> str:
     unsolved = frame[~frame["solved"]]
     if len(unsolved):
         lines += ["", "## Not solved", ""]
-        lines += [f"- **{r['case']}**: {r.get('message', '')} {r.get('branch', '')}" for r in unsolved.to_dict("records")]
+        lines += [f"- **{r['case']}**: {r.get('message', '')} {r.get('branch', '')}" + _stopped_by(r)
+                  for r in unsolved.to_dict("records")]
     return "\n".join(lines) + "\n"
+
+
+def _stopped_by(record) -> str:
+    limit = record.get("fallback_limit")
+    if limit == "time":
+        return " (stopped by the wall-clock limit --budget)"
+    if limit == "steps":
+        return f" (stopped by the fallback's budget of continuation steps, {record.get('fallback_steps')} taken)"
+    return ""
 
 
 def _cell(value):

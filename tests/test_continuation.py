@@ -179,3 +179,33 @@ def test_an_odd_model_reaches_its_solution_through_the_mirror_image():
     assert sol.success
     np.testing.assert_allclose(sol.y_a[[0, 2]], [0.01, 0.02], atol=1e-12)
     np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)
+
+
+def test_the_fallback_verdict_does_not_depend_on_the_speed_of_the_machine(monkeypatch):
+    # van der Pol, mu = 1 (Table 1): direct Newton and more segments blow up, the continuation in the
+    # conditions' values solves it in some 80 steps.  On a machine 1000 times slower (a clock that
+    # runs 1000 times fast, where the former 300 s time budget ran out inside the continuation) the
+    # fallback takes the same steps to the same verdict: by default it is bounded by work
+    # (continuation steps, Newton iterations), not by seconds.
+    import time
+
+    bvp = casbvp.load("table1-mu100")
+    normal = casbvp.solve(bvp, throw=False)
+    real = time.perf_counter
+    monkeypatch.setattr(time, "perf_counter", lambda: 1000.0 * real())
+    slow = casbvp.solve(bvp, throw=False)
+    assert normal.success and slow.success
+    assert slow.stats["fallback_steps"] == normal.stats["fallback_steps"] > 0
+    assert [(e["step"], e["status"]) for e in slow.stats["fallback"]] == \
+        [(e["step"], e["status"]) for e in normal.stats["fallback"]]
+    assert normal.stats["fallback_limit"] is None and slow.stats["fallback_limit"] is None
+    np.testing.assert_allclose(slow.y_a, normal.y_a, rtol=1e-9, atol=1e-12)
+    # The fast clock is in effect: a wall-clock limit the user sets, 1 s (1 ms at this speed, where
+    # the continuation takes over a second), stops the fallback, and the stats say which limit did.
+    limited = casbvp.solve(bvp, throw=False, fallback_budget=1.0)
+    assert not limited.success and limited.stats["fallback_limit"] == "time"
+    assert any(e["status"] == "skipped" or "time limit" in e.get("detail", "") for e in limited.stats["fallback"])
+    # The work budget on any clock: ten continuation steps are not enough, and exactly ten are taken.
+    few = casbvp.solve(bvp, throw=False, fallback_max_steps=10)
+    assert not few.success and few.stats["fallback_limit"] == "steps" and few.stats["fallback_steps"] == 10
+    assert "10 steps made" in few.message

@@ -34,8 +34,8 @@ _SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": "rk4", "s
 def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, integrator: str | None = None,
           step: float | None = None, rtol: float | None = None, atol: float | None = None, tol: float | None = None,
           max_iter: int | None = None, guess=None, jit: bool | None = None, throw: bool = True, verbose: int = 0,
-          estimate_error: bool = True, fallback: str | None = "auto", fallback_budget: float = 300.0,
-          **method_options) -> Solution:
+          estimate_error: bool = True, fallback: str | None = "auto", fallback_budget: float | None = None,
+          fallback_max_steps: int | None = None, **method_options) -> Solution:
     """Solve a BVP by multiple shooting.
 
     Keywords left at ``None`` take the BVP's ``solver_options`` (a problem file's ``[solver]``
@@ -79,8 +79,15 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         C = 0 (where y ≡ 0 solves that problem), and continuation in the nonlinear terms from the
         linear problem; each step is recorded in ``stats["fallback"]``, and the result is verified
         like any other.  ``None``: the direct solve only.
-    fallback_budget : float
-        Seconds the fallback steps may take together.
+    fallback_budget : float, optional
+        A wall-clock limit in seconds on the fallback steps together; None (default): none.  What
+        decides the outcome by default is work, not time (``fallback_max_steps``), so a slow machine
+        gives the same verdict, only later.
+    fallback_max_steps : int, optional
+        Continuation steps (attempted, accepted or not) the fallback's continuations may take
+        together (default 20000; each direct solve is bounded by ``max_iter``).
+        ``stats["fallback_limit"]`` says which limit, if any, stopped the fallback: ``"steps"``
+        or ``"time"``; ``stats["fallback_steps"]`` the continuation steps taken.
     **method_options
         Method-specific options, e.g. ``objective``, ``bounds``, ``ipopt_options`` for IPOPT.
 
@@ -129,16 +136,23 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
 
     if fallback not in ("auto", None):
         raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
-    if not (_is_number(fallback_budget) and fallback_budget >= 0 and math.isfinite(fallback_budget)):
-        raise InputError(f"`fallback_budget` must be a non-negative number of seconds, got {fallback_budget!r}")
+    if fallback_budget is not None and not (_is_number(fallback_budget) and fallback_budget >= 0
+                                            and math.isfinite(fallback_budget)):
+        raise InputError(f"`fallback_budget` must be None or a non-negative number of seconds, got {fallback_budget!r}")
+    if fallback_max_steps is not None and (isinstance(fallback_max_steps, bool)
+                                           or not isinstance(fallback_max_steps, (int, np.integer))
+                                           or fallback_max_steps < 1):
+        raise InputError(f"`fallback_max_steps` must be a positive integer, got {fallback_max_steps!r}")
     attempt = dict(segments=settings["segments"], integrator=settings["integrator"], step=settings["step"],
                    rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, max_iter=max_iter,
                    verbose=verbose, estimate_error=estimate_error, method_options=method_options)
     solution = _solve_once(bvp, name, settings["guess"], started=started, **attempt)
     if not solution.success and fallback == "auto" and name == "newton":
-        from ..fallback import run_fallback
+        from ..fallback import MAX_STEPS, run_fallback
 
-        solution = run_fallback(bvp, solution, attempt, settings["guess"], budget=float(fallback_budget),
+        solution = run_fallback(bvp, solution, attempt, settings["guess"],
+                                budget=None if fallback_budget is None else float(fallback_budget),
+                                max_steps=MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps),
                                 started=started, solve_once=_solve_once)
     if verbose:
         import sys
