@@ -64,9 +64,10 @@ def _parser() -> argparse.ArgumentParser:
     simulate.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
 
     compare = sub.add_parser("compare", help="solve a problem with several methods and compare them with a reference",
-                             epilog="Exit codes: 0 every method solved, 1 some did not, 2 bad input.")
+                             epilog="Exit codes: 0 the reference solved and every method meets --accuracy against "
+                                    "it, 1 not, 2 bad input.")
     compare.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
-    from .comparison import DEFAULT_METHODS
+    from .comparison import DEFAULT_ACCURACY, DEFAULT_METHODS
 
     compare.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                          help=f"comma-separated, of: {', '.join(METHODS)} (default {','.join(DEFAULT_METHODS)})")
@@ -74,7 +75,12 @@ def _parser() -> argparse.ArgumentParser:
                          help="shooting segments of every run (default: from the linearization)")
     compare.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], default="rk4",
                          help="flow map of every run (default rk4)")
-    compare.add_argument("--step", type=float, help="fixed step in s (rk4, collocation)")
+    compare.add_argument("--step", type=float, help="fixed step in s (rk4, rk8, collocation)")
+    compare.add_argument("--accuracy", type=float, default=DEFAULT_ACCURACY,
+                         help="largest error against the reference (relative to each state's largest value) a "
+                              f"method may have to meet the accuracy (default {DEFAULT_ACCURACY:g})")
+    compare.add_argument("--no-fallback", action="store_true", dest="no_fallback",
+                         help="direct newton only (by default a failed newton run falls back as in `solve`)")
     compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
     compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -313,13 +319,14 @@ def _simulate(args) -> int:
 
 def _compare(args) -> int:
     from . import load
-    from .comparison import compare, format_table, to_json, write_comparison
+    from .comparison import all_meet_accuracy, compare, format_table, to_json, write_comparison
 
     started = time.perf_counter()
     _check_out(args.out)
     bvp = load(args.file)
     methods = [name.strip() for name in args.methods.split(",")]
-    frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step)
+    frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step,
+                    accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
     files = {}
     if args.out:
         try:
@@ -338,7 +345,7 @@ def _compare(args) -> int:
         print(f"wall time {time.perf_counter() - started:.1f} s")
         if files:
             print(f"wrote {', '.join(files.values())}")
-    return 0 if bool(frame["success"].all()) else 1
+    return 0 if all_meet_accuracy(frame) else 1
 
 
 def _vector(text, n, flag):

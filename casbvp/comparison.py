@@ -1,9 +1,11 @@
 """Several methods on one BVP, side by side, judged against one reference trajectory.
 
-Every method solves the same BVP with the same segments, integrator, step and ``tol``; each run's
-trajectory is then compared with a reference computed independently of the methods compared
-(ARCHITECTURE, "Verification"): the same BVP re-solved by ``newton`` with CVODES at
-``rtol = atol = 1e-12``.  With ``isolate=True`` every run (the reference too) happens in a fresh
+Every method solves the same BVP with the same segments, integrator, step and ``tol`` (newton with
+the fallback, as :func:`casbvp.solve`); each run's trajectory is then compared with a reference
+computed independently of the methods compared (ARCHITECTURE, "Verification"): the same BVP solved
+the way ``solve`` would (the problem file's guesses, the fallback) and re-solved by ``newton`` with
+CVODES at ``rtol = atol = 1e-12``.  Each row is judged by its error against that reference: it meets
+the ``accuracy`` asked for or the ``reason`` column says why not.  With ``isolate=True`` every run (the reference too) happens in a fresh
 Python process of its own, so its peak memory is its own and a crash ends only that run.
 
 Only plain data cross a process boundary: the child is given the problem file's path, the BVP's
@@ -30,8 +32,12 @@ from .errors import InputError
 DEFAULT_METHODS = ("newton", "ipopt", "kalnins-lestingi", "scipy")
 N_POINTS = 2001
 REFERENCE_TOL = 1e-12  # CVODES rtol and atol of the reference
-COLUMNS = ("method", "success", "status", "message", "segments", "max_residual", "error", "error_estimate",
-           "conditioning", "iterations", "build_seconds", "compile_seconds", "solve_seconds", "wall_seconds",
+# The accuracy a row must meet by default: the matched accuracy of the project's benchmarks.
+DEFAULT_ACCURACY = 1e-6
+# The reference must be this much more accurate than the accuracy it judges.
+REFERENCE_MARGIN = 10.0
+COLUMNS = ("method", "success", "status", "message", "segments", "max_residual", "error", "meets_accuracy", "reason",
+           "error_estimate", "conditioning", "iterations", "build_seconds", "compile_seconds", "solve_seconds", "wall_seconds",
            "peak_rss_mb", "isolated")
 # Keywords that compare sets itself and a method's options may not replace.
 _RESERVED = {"bvp", "method", "throw"}
@@ -78,8 +84,8 @@ def _frozen(array) -> np.ndarray:
     return array
 
 
-def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", step=None, tol=1e-9, isolate=True,
-            reference=None, method_options=None):
+def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", step=None, tol=1e-9,
+            accuracy=DEFAULT_ACCURACY, fallback="auto", isolate=True, reference=None, method_options=None):
     """Solve one BVP with several methods and measure each against a common reference.
 
     Parameters
@@ -95,16 +101,24 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         RK4 step / collocation element length in s (default: from the linearization).
     tol : float
         casbvp's success tolerance on every scaled defect and condition row.
+    accuracy : float
+        The error against the reference (``error`` below) a run must not exceed to meet the
+        accuracy (column ``meets_accuracy``); default 1e-6.
+    fallback : "auto" or None
+        As in :func:`casbvp.solve`: a failed direct newton run falls back to more segments, a
+        simulated guess and continuation (the other methods have no fallback).  None: direct only.
     isolate : bool
         Run every solve (the reference too) in a Python process of its own and measure that
         process's peak resident memory.  Needs the problem's file (``bvp.source``, set by
         :func:`casbvp.load`) and a model and conditions that still match it; otherwise the runs
         happen in this process, ``peak_rss_mb`` is NaN and ``frame.attrs["notes"]`` says why.
     reference : Solution, callable or ndarray, optional
-        The trajectory to measure against.  Default: the same BVP re-solved by ``newton`` with
+        The trajectory to measure against.  Default: the same BVP solved by ``newton`` with
         ``integrator="cvodes"``, ``rtol = atol = 1e-12`` and as many segments as the most of the
-        runs and of the default (or the problem file's) segment count; it keeps only ``guess``
-        and ``max_iter`` of the file's ``[solver]`` section.  A callable ``t -> y`` (a
+        runs and of the default (or the problem file's) segment count, from the guess of the
+        file's ``[solver]`` section (``guess`` or ``guess_file``; its ``max_iter`` too); when that
+        direct solve fails, from the solution :func:`casbvp.solve` finds with the file's settings
+        and its fallback (``frame.attrs["reference"]["how"]`` says which).  A callable ``t -> y`` (a
         Solution is one) or an array of shape (n_states, 2001) sampled on the comparison grid
         (``frame.attrs["trajectories"].reference`` of an earlier comparison) are used as given.
     method_options : mapping, optional
@@ -126,7 +140,14 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
             max over states of ``max_t |y(t) - y_ref(t)| / max_t |y_ref(t)|`` on 2001 uniform
             points of [a, b] (a state whose reference is identically zero counts absolutely);
             NaN without a reference or a finite trajectory.  A run that did not solve is
-            measured too (its last iterate): read ``success`` first.
+            measured too (its last iterate).
+        ``meets_accuracy, reason``
+            the row's verdict: True when the reference is available (solved, and its own
+            estimated error ten times below ``accuracy``) and ``error <= accuracy``, whatever
+            ``success`` says (casbvp's residual check on the run's own nodes at ``tol``: a
+            collocation run may miss ``tol`` there and still be accurate); otherwise ``reason``
+            says why not (no reference, no finite trajectory, or the error above the accuracy).
+            ``reason`` is empty for a row that meets it.
         ``error_estimate``
             the run's own estimate of its discretization error (``Solution.error_estimate``).
         ``conditioning, iterations``
@@ -161,6 +182,10 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
     methods = _check_methods(methods, METHODS)
     common = _check_settings(segments=segments, integrator=integrator, step=step, tol=tol)
+    accuracy = _check_accuracy(accuracy)
+    if fallback not in ("auto", None):
+        raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
+    common["fallback"] = fallback
     per_method = _check_method_options(method_options, methods)
     if not isinstance(isolate, bool):
         raise InputError(f"`isolate` must be True or False, got {isolate!r}")
@@ -194,6 +219,7 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         abs_errors[name] = dict(zip(bvp.model.states, absolute.tolist()))
         rel_errors[name] = dict(zip(bvp.model.states, relative.tolist()))
         row["error"] = float(np.max(relative)) if np.all(np.isfinite(relative)) else math.nan
+        row["meets_accuracy"], row["reason"] = _verdict(row["error"], result, ref_info, accuracy)
         rows.append(row)
 
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
@@ -202,8 +228,8 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
     for column in ("max_residual", "error", "error_estimate", "conditioning", "build_seconds", "compile_seconds",
                    "solve_seconds", "wall_seconds", "peak_rss_mb"):
         frame[column] = frame[column].astype(float)
-    frame["success"] = frame["success"].astype(bool)
-    frame["isolated"] = frame["isolated"].astype(bool)
+    for column in ("success", "meets_accuracy", "isolated"):
+        frame[column] = frame[column].astype(bool)
     model = bvp.model
     frame.attrs = {
         "title": bvp.title,
@@ -213,7 +239,8 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         "abs_errors": abs_errors,
         "rel_errors": rel_errors,
         "settings": {"methods": list(methods), "segments": segments, "integrator": integrator, "step": step,
-                     "tol": tol, "isolate": isolate, "points": N_POINTS},
+                     "tol": tol, "accuracy": accuracy, "fallback": fallback, "isolate": isolate,
+                     "points": N_POINTS},
         "notes": notes,
         "trajectories": Trajectories(t=times, reference=ref_samples,
                                      samples={name: results[name].get("samples") for name in methods},
@@ -264,6 +291,30 @@ def _check_settings(*, segments, integrator, step, tol) -> dict:
     if tol < MIN_TOL:
         raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
     return {"segments": segments, "integrator": integrator, "step": step, "tol": float(tol)}
+
+
+def _check_accuracy(accuracy) -> float:
+    if isinstance(accuracy, bool) or not isinstance(accuracy, (int, float, np.floating)) \
+            or not (accuracy > 0 and math.isfinite(accuracy)):
+        raise InputError(f"`accuracy` must be a positive number (a relative error, e.g. 1e-6), got {accuracy!r}")
+    return float(accuracy)
+
+
+def _verdict(error, result, ref_info, accuracy) -> tuple[bool, str]:
+    """Whether a row meets the accuracy against the reference, and if not, why not."""
+    if not ref_info.get("success"):
+        return False, "no reference to measure against (see the reference line)"
+    ref_error = ref_info.get("error_estimate")
+    if ref_error is not None and not ref_error * REFERENCE_MARGIN <= accuracy:
+        return False, (f"the reference's estimated error {ref_error:.1e} is not {REFERENCE_MARGIN:g} times below the "
+                       f"accuracy {accuracy:g}: it cannot judge it")
+    if result.get("samples") is None:
+        return False, f"no trajectory to measure ({result.get('status')})"
+    if not math.isfinite(error):
+        return False, f"its trajectory is not finite ({result.get('status')})"
+    if error > accuracy:
+        return False, f"error {error:.1e} > accuracy {accuracy:g}"
+    return True, ""
 
 
 def _check_method_options(method_options, methods) -> dict:
@@ -356,17 +407,19 @@ def _same_model_and_conditions(bvp, fresh) -> bool:
 
 
 # -- runs -----------------------------------------------------------------------------------------------
-def _run(bvp, source, method, options, times, notes) -> dict:
-    """One solve: in a child process when ``source`` is given (and the options can be sent), else here."""
+def _run(bvp, source, method, options, times, notes, task="solve") -> dict:
+    """One solve (``task="reference"``: the reference's, :func:`run_reference`): in a child process
+    when ``source`` is given (and the options can be sent), else here."""
     if source is not None:
-        request = {"source": source, "values": _values(bvp), "method": method, "options": options, "times": times}
+        request = {"source": source, "values": _values(bvp), "method": method, "options": options, "times": times,
+                   "task": task}
         try:
             payload = pickle.dumps(request)
         except (pickle.PicklingError, TypeError, AttributeError) as err:
             notes.append(f"{method}: runs in this process (its options cannot be sent to another: {err})")
         else:
             return _run_isolated(payload, method)
-    result = run_solve(bvp, method, options, times)
+    result = run_reference(bvp, options, times) if task == "reference" else run_solve(bvp, method, options, times)
     result["isolated"] = False
     result["peak_rss_mb"] = math.nan
     return result
@@ -428,8 +481,54 @@ def run_solve(bvp, method, options, times) -> dict:
     """
     from .solvers import solve
 
+    return _guarded(method, lambda: solve(bvp, method, throw=False, **{"fallback": None, **options}), times)
+
+
+def run_reference(bvp, options, times) -> dict:
+    """The reference, solved the way :func:`casbvp.solve` would and then as accurately as asked.
+
+    ``options`` are the precise settings (newton, CVODES, its tolerances, segments).  First
+    :func:`casbvp.solve` with the problem file's own settings (its guesses, ``guess_file`` too) and
+    the fallback, as ``casbvp solve FILE`` (but always newton): cheap at the file's fixed step; the
+    precise solve starts from what it finds.  When it finds nothing, the precise solve starts from
+    the file's guess.  The result says how (``how``).
+    """
+    from .solvers import solve
+
+    file_options = dict(bvp.solver_options)
+    # Of the file's [solver] section only what makes the problem solvable (its guesses, its
+    # iteration limit) serves the precise solve; no method or backend option.
+    kept = bvp.replace(solver_options={key: file_options[key] for key in ("guess", "guess_file", "max_iter")
+                                       if key in file_options})
+    how = {}
+
+    def reference():
+        own = {key: value for key, value in file_options.items() if key != "method"}
+        rough = solve(bvp.replace(solver_options=own), "newton", throw=False, fallback="auto", estimate_error=False)
+        if rough.success:
+            steps = rough.stats.get("fallback") or []
+            by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct newton")
+            segments = max(int(options.get("segments") or 1), len(rough.t_nodes) - 1)
+            precise = solve(kept, "newton", throw=False, **{**options, "segments": segments, "guess": rough,
+                                                            "fallback": None})
+            how["how"] = f"from the solution `solve` finds with the file's settings ({by})"
+            if precise.success:
+                return precise
+        guessed = "guess" in file_options or "guess_file" in file_options
+        direct = solve(kept, "newton", throw=False, **{**options, "fallback": None})
+        how["how"] = ("from the problem file's guess" if guessed else "from zeros") + (
+            "" if rough.success else f" (`solve` with the file's settings did not solve it: {rough.status.value})")
+        return direct
+
+    result = _guarded("newton", reference, times)
+    result["how"] = how.get("how", "")
+    return result
+
+
+def _guarded(method, call, times) -> dict:
+    """``call()``'s Solution reduced to plain data; its exceptions become rows, not crashes."""
     try:
-        sol = solve(bvp, method, throw=False, **{"fallback": None, **options})
+        sol = call()
     except InputError as err:
         result = _failed_result(method, "error", f"bad input: {err}", isolated=False)
         result["input_error"] = str(err)
@@ -467,6 +566,8 @@ def run_request(request: dict) -> dict:
     except CasbvpError as err:
         return _failed_result(request["method"], "error", f"cannot rebuild the BVP from {request['source']}: {err}",
                               isolated=True)
+    if request.get("task") == "reference":
+        return run_reference(bvp, request["options"], request["times"])
     return run_solve(bvp, request["method"], request["options"], request["times"])
 
 
@@ -490,14 +591,11 @@ def _reference(bvp, source, results, segments, times, notes):
     count = int(max([default, segments or 1, *counts]))
     options = {"segments": count, "integrator": "cvodes", "rtol": REFERENCE_TOL, "atol": REFERENCE_TOL,
                "tol": 1e-9, "step": None}
-    # Independent of the compared methods: of the file's [solver] section only what makes the
-    # problem solvable (its guess, its iteration limit) is kept, no method or backend option.
-    kept = {key: bvp.solver_options[key] for key in ("guess", "max_iter") if key in bvp.solver_options}
-    ref_bvp = bvp.replace(solver_options=kept)
-    result = _run(ref_bvp, source, "newton", options, times, notes)
+    result = _run(bvp, source, "newton", options, times, notes, task="reference")
     info = {"source": "computed", "method": "newton", "integrator": "cvodes", "rtol": REFERENCE_TOL,
-            "atol": REFERENCE_TOL, "segments": count, "success": bool(result["success"]), "status": result["status"],
-            "message": result["message"], "max_residual": result["max_residual"],
+            "atol": REFERENCE_TOL, "segments": result.get("segments") or count, "success": bool(result["success"]),
+            "status": result["status"], "message": result["message"], "how": result.get("how", ""),
+            "max_residual": result["max_residual"], "error_estimate": _finite_or_none(result.get("error_estimate")),
             "peak_rss_mb": result["peak_rss_mb"], "wall_seconds": result["wall_seconds"]}
     samples = result.get("samples")
     if not result["success"]:
@@ -508,6 +606,10 @@ def _reference(bvp, source, results, segments, times, notes):
                     message="the reference trajectory is not finite on the comparison grid; errors are NaN")
         return None, info
     return samples, info
+
+
+def _finite_or_none(value):
+    return float(value) if value is not None and math.isfinite(value) else None
 
 
 def _deviation(samples, reference, n_states: int):
@@ -529,6 +631,7 @@ _TABLE = [  # column, header, format
     ("segments", "segments", "{}"),
     ("max_residual", "max_residual", "{:.1e}"),
     ("error", "error", "{:.1e}"),
+    ("meets_accuracy", "meets_accuracy", "{}"),
     ("error_estimate", "error_estimate", "{:.1e}"),
     ("conditioning", "conditioning", "{:.3g}"),
     ("iterations", "iterations", "{}"),
@@ -571,9 +674,10 @@ def _reference_line(frame) -> str:
         head = (f"reference: {ref.get('method')}, {ref.get('integrator')} rtol = atol = {ref.get('rtol'):g}, "
                 f"{ref.get('segments')} segments")
     if ref.get("success"):
-        residual = ref.get("max_residual")
-        known = residual is not None and math.isfinite(residual)
-        tail = "solved" + (f" (max residual {residual:.1e})" if known else "")
+        residual, estimate = ref.get("max_residual"), ref.get("error_estimate")
+        facts = [f"max residual {residual:.1e}" if residual is not None and math.isfinite(residual) else "",
+                 f"estimated error {estimate:.1e}" if estimate is not None else "", ref.get("how") or ""]
+        tail = "solved" + (f" ({'; '.join(f for f in facts if f)})" if any(facts) else "")
     else:
         tail = f"NOT available: {ref.get('message')}"
     return f"{head}: {tail}"
@@ -593,13 +697,21 @@ def format_table(frame) -> str:
     lines.append(line(headers))
     lines.extend(line(r) for r in rows)
     lines.append("error: max over states of max_t |y - y_ref| / max_t |y_ref| on "
-                 f"{frame.attrs.get('settings', {}).get('points', N_POINTS)} points; times in seconds; "
-                 "peak_rss_mb: peak resident memory of the run's own process in MiB")
+                 f"{frame.attrs.get('settings', {}).get('points', N_POINTS)} points; " + _accuracy_legend(frame)
+                 + "; times in seconds; peak_rss_mb: peak resident memory of the run's own process in MiB")
     for record in frame.to_dict("records"):
+        if not record["meets_accuracy"]:
+            lines.append(f"{record['method']}: does not meet the accuracy: {record['reason']}")
         if not record["success"]:
             lines.append(f"{record['method']}: {record['message']}")
     lines.extend(f"note: {note}" for note in frame.attrs.get("notes", []))
     return "\n".join(lines)
+
+
+def _accuracy_legend(frame) -> str:
+    accuracy = frame.attrs.get("settings", {}).get("accuracy", DEFAULT_ACCURACY)
+    return (f"meets_accuracy: error <= {accuracy:g} (the row's verdict); success: casbvp's residual check at tol "
+            "on the run's own nodes")
 
 
 def _escape(text) -> str:
@@ -621,8 +733,8 @@ def to_markdown(frame) -> str:
     lines += table(headers, rows)
     points = frame.attrs.get("settings", {}).get("points", N_POINTS)
     lines += ["", (f"`error`: max over states of max_t |y(t) - y_ref(t)| / max_t |y_ref(t)| on {points} uniform "
-                   "points of [a, b]; times in seconds; peak_rss_mb: peak resident memory of the run's own process "
-                   "in MiB."), ""]
+                   f"points of [a, b]; {escape(_accuracy_legend(frame))}; times in seconds; peak_rss_mb: peak "
+                   "resident memory of the run's own process in MiB."), ""]
     states = frame.attrs.get("states", [])
     abs_errors = frame.attrs.get("abs_errors", {})
     if states:
@@ -631,7 +743,9 @@ def to_markdown(frame) -> str:
         lines += table(["method", *states], body)
         lines.append("")
     lines += ["## Messages", ""]
-    lines += [f"- **{escape(r['method'])}**: {escape(r['message'])}" for r in frame.to_dict("records")]
+    lines += [f"- **{escape(r['method'])}**: {escape(r['message'])}"
+              + ("" if r["meets_accuracy"] else f" Does not meet the accuracy: {escape(r['reason'])}.")
+              for r in frame.to_dict("records")]
     for note in frame.attrs.get("notes", []):
         lines.append(f"- note: {escape(note)}")
     return "\n".join(lines) + "\n"
@@ -652,9 +766,17 @@ def to_json(frame) -> dict:
         entry["rel_errors"] = frame.attrs.get("rel_errors", {}).get(record["method"], {})
         methods.append(entry)
     return _jsonable({"title": frame.attrs.get("title"), "source": frame.attrs.get("source"),
-                      "all_solved": bool(frame["success"].all()), "reference": frame.attrs.get("reference"),
+                      "all_solved": bool(frame["success"].all()), "all_meet_accuracy": all_meet_accuracy(frame),
+                      "accuracy": frame.attrs.get("settings", {}).get("accuracy"),
+                      "reference": frame.attrs.get("reference"),
                       "settings": frame.attrs.get("settings"), "notes": frame.attrs.get("notes", []),
                       "methods": methods})
+
+
+def all_meet_accuracy(frame) -> bool:
+    """The comparison's verdict (``casbvp compare`` exits 0 on it): the reference is available and
+    every method's row meets the accuracy."""
+    return bool(frame.attrs.get("reference", {}).get("success") and frame["meets_accuracy"].all())
 
 
 def write_comparison(frame, directory) -> dict:

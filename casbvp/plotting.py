@@ -144,7 +144,8 @@ def plot_comparison(frame, path=None):
         drawable = y is not None and bool(np.all(np.isfinite(y))) and (
             record["success"] or (error == error and error <= 1.0))  # error == error: not NaN
         if not drawable:
-            hidden.append(f"{record['method']} ({record['status']})")
+            why = (f"error {error:.1e}, over 100 %" if y is not None and error == error else "no finite trajectory")
+            hidden.append(f"{record['method']} ({record['status']}: {why})")
             continue
         color, style = _COMPARISON_STYLES[k % len(_COMPARISON_STYLES)]
         if not record["success"]:
@@ -172,9 +173,20 @@ def plot_comparison(frame, path=None):
         for a in (ax, dev):
             a.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
+    if len(hidden) == len(frame):
+        # Nothing to compare: say so where the curves would be, not with empty axes.
+        why = "every method failed; nothing to draw:\n" + "\n".join(hidden)
+        for ax, dev in axes:
+            ax.text(0.5, 0.5, why, transform=ax.transAxes, ha="center", va="center", color="0.3", wrap=True)
+            if ref is not None:
+                dev.set_yscale("linear")
+                dev.set_yticks([])
+                dev.text(0.5, 0.5, "no deviation to show", transform=dev.transAxes, ha="center", va="center",
+                         color="0.4")
     axes[-1, 0].set_xlabel("t (s)")
     axes[-1, 1].set_xlabel("t (s)")
-    axes[0, 0].legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, fontsize=8, frameon=False)
+    if axes[0, 0].get_legend_handles_labels()[0]:  # a legend without entries is a matplotlib warning
+        axes[0, 0].legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, fontsize=8, frameon=False)
     title = f"{data.title}\nmethods against the reference"
     if reference.get("success") is False:
         title += " (reference NOT available: errors not measured)"

@@ -69,10 +69,11 @@ def test_a_failing_method_keeps_its_row_next_to_a_solved_one():
     # One segment over 100 s cannot carry modes growing by e^160: newton fails (non_finite);
     # kalnins-lestingi on 80 segments (its own option) solves in the same comparison.
     frame = casbvp.compare(casbvp.load("divergence-2dof"), ("newton", "kalnins-lestingi"), segments=1,
-                           method_options={"kalnins-lestingi": {"segments": 80}})
+                           fallback=None, method_options={"kalnins-lestingi": {"segments": 80}})
     newton, kalnins = (row for _, row in frame.iterrows())
     assert newton["method"] == "newton" and not newton["success"] and newton["status"] == "non_finite"
     assert "more segments" in newton["message"] and newton["segments"] == 1
+    assert not newton["meets_accuracy"] and newton["reason"]
     assert kalnins["success"] and kalnins["segments"] == 80 and kalnins["error"] < 1e-4
     # The reference is not weakened by the failing run's single segment.
     assert frame.attrs["reference"]["success"] and frame.attrs["reference"]["segments"] >= 80
@@ -160,11 +161,79 @@ def test_scipy_is_compared_like_the_others():
     assert scipy_row["error"] < 1e-3
 
 
+def test_each_row_is_judged_by_its_error_against_the_reference():
+    if "scipy" not in casbvp.METHODS:
+        pytest.skip("method 'scipy' is not registered")
+    # Table 4 set i on 20 segments: newton's RK4 at the default step (h*omega_max = 0.1) is 9e-5 off
+    # the reference (RK4's error at that step), scipy's collocation (its tolerance 1e-6) 1e-5 off,
+    # though casbvp's residual check at tol = 1e-9 on scipy's nodes fails.  An accuracy of 3e-5, a
+    # factor 3 from either error, is met by scipy and not by newton: the verdict follows the error.
+    frame = casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton", "scipy"), segments=20, accuracy=3e-5)
+    newton, scipy_row = (row for _, row in frame.iterrows())
+    assert newton["success"] and 5e-5 < newton["error"] < 2e-4
+    assert not newton["meets_accuracy"] and newton["reason"] == f"error {newton['error']:.1e} > accuracy 3e-05"
+    assert not scipy_row["success"] and scipy_row["status"] == "residual_above_tol"
+    assert scipy_row["error"] < 1e-5 and scipy_row["meets_accuracy"] and scipy_row["reason"] == ""
+    assert frame.attrs["settings"]["accuracy"] == 3e-5 and not comparison.all_meet_accuracy(frame)
+    summary = comparison.to_json(frame)
+    assert summary["all_meet_accuracy"] is False and summary["methods"][1]["meets_accuracy"] is True
+    text = comparison.format_table(frame)
+    assert "meets_accuracy" in text and "newton: does not meet the accuracy: error" in text
+
+
+def test_the_reference_is_solved_the_way_solve_would():
+    # Van der Pol, mu = 1, over 100 s (Table 1): direct newton does not converge (non_finite), the
+    # fallback's continuation does; the CVODES reference starts from what `solve` finds.  The
+    # reference is CVODES at 1e-12 on at least the default segments: its own estimated error is far
+    # below any accuracy a comparison asks for.
+    frame = casbvp.compare(casbvp.load("table1-mu100"), ("kalnins-lestingi",), isolate=False)
+    reference = frame.attrs["reference"]
+    assert reference["success"] and "continuation" in reference["how"]
+    assert reference["error_estimate"] < 1e-8 and reference["max_residual"] <= 1e-9
+    # kalnins-lestingi has no fallback: from zeros its iterate blows up, and the row says so.
+    row = frame.iloc[0]
+    assert not row["success"] and not row["meets_accuracy"]
+    status = row["status"]
+    assert np.isnan(row["error"]) and status == "non_finite"
+    assert row["reason"] in (f"no trajectory to measure ({status})", f"its trajectory is not finite ({status})")
+
+
+def test_a_stored_guess_serves_the_rows_and_the_reference(tmp_path):
+    # The guess a problem file stores (guess_file) is where `solve` starts, for the rows and for the
+    # reference alike: newton then converges directly, without the fallback.
+    bvp = casbvp.load("table1-mu100")
+    solved = casbvp.solve(bvp, estimate_error=False)
+    solved.save(tmp_path / "earlier")
+    source = (casbvp.io.problems_dir() / "thesis" / "table1-mu100.toml").read_text()
+    problem = tmp_path / "stored.toml"
+    problem.write_text(source + '\n[solver]\nguess_file = "earlier/trajectory.csv"\n')
+    frame = casbvp.compare(casbvp.load(problem), ("newton",), fallback=None, isolate=False)
+    newton, reference = frame.iloc[0], frame.attrs["reference"]
+    assert newton["success"] and "fallback" not in newton["message"]
+    assert reference["success"] and reference["how"] == "from the solution `solve` finds with the file's settings " \
+                                                         "(direct newton)"
+    # The reference (CVODES 1e-12) and newton (RK4 at the default step) solve the same BVP: they
+    # agree to RK4's error there, which the run's own estimate bounds within a factor 10.
+    assert newton["error"] <= 10 * max(newton["error_estimate"], 1e-9)
+
+
+def test_a_figure_with_every_method_failed_says_so_without_warnings(recwarn):
+    bvp = casbvp.load("divergence-2dof")
+    frame = casbvp.compare(bvp, ("newton",), segments=1, fallback=None, isolate=False,
+                           reference=np.zeros((bvp.n_states, comparison.N_POINTS)))
+    assert not frame["success"].any() and not frame["meets_accuracy"].any()
+    fig = plot_comparison(frame)
+    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+    assert any(t.startswith("every method failed; nothing to draw:") and "newton (non_finite" in t for t in texts)
+    assert not [w for w in recwarn if "matplotlib" in str(w.filename) or "legend" in str(w.message).lower()]
+
+
 # -- command line ---------------------------------------------------------------------------------------
 def test_cli_writes_the_three_files(tmp_path, capsys):
     out = tmp_path / "cmp"
+    # RK4 at the default step is 9e-5 off the reference here: an accuracy of 1e-3 is met.
     code = main(["compare", "table4-set1-fdv", "--methods", "newton,kalnins-lestingi", "--segments", "20",
-                 "--out", str(out)])
+                 "--accuracy", "1e-3", "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0
     assert "reference: newton, cvodes" in text and "kalnins-lestingi" in text and "solved" in text
@@ -174,16 +243,30 @@ def test_cli_writes_the_three_files(tmp_path, capsys):
     assert {"abs_error_x1", "abs_error_v2"} <= set(table.columns) and (table["error"] < 1e-3).all()
     markdown = (out / "comparison.md").read_text()
     assert "| method | success | status |" in markdown and "| --- |" in markdown
-    assert "| newton | yes | solved |" in markdown
+    assert "| newton | yes | solved |" in markdown and "meets_accuracy" in markdown
+    assert table["meets_accuracy"].all() and (table["reason"].isna() | (table["reason"] == "")).all()
     png = (out / "comparison.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
 
 def test_cli_exit_code_1_when_a_method_does_not_solve(capsys):
-    code = main(["compare", "divergence-2dof", "--methods", "newton", "--segments", "1", "--json"])
+    code = main(["compare", "divergence-2dof", "--methods", "newton", "--segments", "1", "--no-fallback", "--json"])
     summary = json.loads(capsys.readouterr().out)  # one JSON object on stdout
-    assert code == 1 and summary["all_solved"] is False
+    assert code == 1 and summary["all_solved"] is False and summary["all_meet_accuracy"] is False
     assert summary["methods"][0]["status"] == "non_finite" and summary["reference"]["success"] is True
+    assert summary["methods"][0]["meets_accuracy"] is False and summary["methods"][0]["reason"]
+
+
+def test_cli_accuracy_must_be_a_positive_number(tmp_path, capsys):
+    out = tmp_path / "never"
+    for value in ("0", "-1e-6", "nan"):
+        code = main(["compare", "table4-set1-fdv", f"--accuracy={value}", "--out", str(out)])
+        captured = capsys.readouterr()
+        assert code == 2 and captured.out == "" and captured.err.count("\n") == 1
+        assert "`accuracy` must be a positive number" in captured.err
+    assert not out.exists()
+    with pytest.raises(casbvp.InputError, match="`accuracy` must be a positive number"):
+        casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton",), accuracy=True)
 
 
 def test_cli_unknown_method_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys):
