@@ -70,8 +70,9 @@ def _applicable_nonlinear_homotopy(bvp) -> str | None:
 
 
 # Continuation steps (attempted, accepted or not) the fallback may take by default, all its
-# continuations together: the hardest bundled case that solves (table10-set2-comb3-b) needs 2728,
-# every other one at most about 1000; eight times the hardest leaves room for harder problems.
+# continuations together.  The hardest bundled cases need 2775 (table10-set2-comb3-a) and 2728
+# (table10-set2-comb3-b), table12-comb4-a with its 39 folds 1028; seven times the hardest leaves
+# room for harder problems while bounding an unsolvable one (a few minutes of continuation).
 MAX_STEPS = 20_000
 
 
