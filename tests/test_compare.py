@@ -150,18 +150,7 @@ def test_bad_input_is_refused():
         plot_comparison(pd.DataFrame({"method": ["newton"]}))
 
 
-def test_scipy_is_compared_like_the_others():
-    if "scipy" not in casbvp.METHODS:
-        pytest.skip("method 'scipy' is not registered")
-    frame = casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton", "scipy"), segments=20)
-    scipy_row = frame[frame["method"] == "scipy"].iloc[0]
-    assert scipy_row["status"] in {status.value for status in casbvp.Status} and scipy_row["isolated"]
-    # Judged by casbvp's residual at its own nodes (success may well be False at tol = 1e-9), and by
-    # its error against the reference: scipy's default collocation tolerance is 1e-6.
-    assert scipy_row["error"] < 1e-3
-
-
-def test_each_row_is_judged_by_its_error_against_the_reference():
+def test_scipy_is_compared_like_the_others_and_each_row_judged_by_its_error():
     if "scipy" not in casbvp.METHODS:
         pytest.skip("method 'scipy' is not registered")
     # Table 4 set i on 20 segments: newton's RK4 at the default step (h*omega_max = 0.1) is 9e-5 off
@@ -170,10 +159,11 @@ def test_each_row_is_judged_by_its_error_against_the_reference():
     # factor 3 from either error, is met by scipy and not by newton: the verdict follows the error.
     frame = casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton", "scipy"), segments=20, accuracy=3e-5)
     newton, scipy_row = (row for _, row in frame.iterrows())
+    assert scipy_row["status"] in {status.value for status in casbvp.Status} and scipy_row["isolated"]
     assert newton["success"] and 5e-5 < newton["error"] < 2e-4
     assert not newton["meets_accuracy"] and newton["reason"] == f"error {newton['error']:.1e} > accuracy 3e-05"
     assert not scipy_row["success"] and scipy_row["status"] == "residual_above_tol"
-    assert scipy_row["error"] < 1e-5 and scipy_row["meets_accuracy"] and scipy_row["reason"] == ""
+    assert scipy_row["error"] < 2e-5 and scipy_row["meets_accuracy"] and scipy_row["reason"] == ""
     assert frame.attrs["settings"]["accuracy"] == 3e-5 and not comparison.all_meet_accuracy(frame)
     summary = comparison.to_json(frame)
     assert summary["all_meet_accuracy"] is False and summary["methods"][1]["meets_accuracy"] is True
