@@ -5,8 +5,9 @@ the fallback, as :func:`casbvp.solve`); each run's trajectory is then compared w
 computed independently of the methods compared (ARCHITECTURE, "Verification"): the same BVP solved
 the way ``solve`` would (the problem file's guesses, the fallback) and re-solved by ``newton`` with
 CVODES at ``rtol = atol = 1e-12``.  Each row is judged by its error against that reference: it meets
-the ``accuracy`` asked for or the ``reason`` column says why not.  With ``isolate=True`` every run (the reference too) happens in a fresh
-Python process of its own, so its peak memory is its own and a crash ends only that run.
+the ``accuracy`` asked for or the ``reason`` column says why not.  With ``isolate=True`` every run
+(the reference too) happens in a fresh Python process of its own, so its peak memory is its own and
+a crash ends only that run.
 
 Only plain data cross a process boundary: the child is given the problem file's path, the BVP's
 values (interval, parameters, unknowns, inputs) and the solve options; it sends back numbers,
@@ -37,8 +38,8 @@ DEFAULT_ACCURACY = 1e-6
 # The reference must be this much more accurate than the accuracy it judges.
 REFERENCE_MARGIN = 10.0
 COLUMNS = ("method", "success", "status", "message", "segments", "max_residual", "error", "meets_accuracy", "reason",
-           "error_estimate", "conditioning", "iterations", "build_seconds", "compile_seconds", "solve_seconds", "wall_seconds",
-           "peak_rss_mb", "isolated")
+           "error_estimate", "conditioning", "iterations", "build_seconds", "compile_seconds", "solve_seconds",
+           "wall_seconds", "peak_rss_mb", "isolated")
 # Keywords that compare sets itself and a method's options may not replace.
 _RESERVED = {"bvp", "method", "throw"}
 
