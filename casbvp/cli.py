@@ -57,8 +57,11 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                        help="direct solve only (by default a failed newton solve tries more segments, a simulated "
                             "guess and continuation)")
-    solve.add_argument("--fallback-budget", type=float, default=300.0, dest="fallback_budget", metavar="SECONDS",
-                       help="time the fallback steps may take together (default 300 s)")
+    solve.add_argument("--fallback-budget", type=float, dest="fallback_budget", metavar="SECONDS",
+                       help="wall-clock limit on the fallback steps together (default: none; the outcome is decided "
+                            "by --fallback-steps, so a slow machine gives the same answer, only later)")
+    solve.add_argument("--fallback-steps", type=int, dest="fallback_steps", metavar="N",
+                       help="continuation steps the fallback may take together (default 20000)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     solve.add_argument("-v", "--verbose", action="count", default=0,
@@ -75,9 +78,10 @@ def _parser() -> argparse.ArgumentParser:
     simulate.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
 
     compare = sub.add_parser("compare", help="solve a problem with several methods and compare them with a reference",
-                             epilog="Exit codes: 0 every method solved, 1 some did not, 2 bad input.")
+                             epilog="Exit codes: 0 the reference solved and every method meets --accuracy against "
+                                    "it, 1 not, 2 bad input.")
     compare.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
-    from .comparison import DEFAULT_METHODS
+    from .comparison import DEFAULT_ACCURACY, DEFAULT_METHODS
 
     compare.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                          help=f"comma-separated, of: {', '.join(METHODS)} (default {','.join(DEFAULT_METHODS)})")
@@ -86,6 +90,11 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], default="rk4",
                          help="flow map of every run (default rk4)")
     compare.add_argument("--step", type=float, help="fixed step in s (rk4, rk8, collocation)")
+    compare.add_argument("--accuracy", type=float, default=DEFAULT_ACCURACY,
+                         help="largest error against the reference (relative to each state's largest value) a "
+                              f"method may have to meet the accuracy (default {DEFAULT_ACCURACY:g})")
+    compare.add_argument("--no-fallback", action="store_true", dest="no_fallback",
+                         help="direct newton only (by default a failed newton run falls back as in `solve`)")
     compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
     compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -196,8 +205,9 @@ def _parser() -> argparse.ArgumentParser:
                                                              "summary.csv and summary.md")
     rep.add_argument("--only", metavar="GLOB", help="comma-separated patterns of case ids, e.g. 'table4-*,table12-comb1-*'")
     rep.add_argument("--workers", type=int, help="local worker processes (default: the machine's cores)")
-    rep.add_argument("--budget", type=float, default=120.0, metavar="SECONDS",
-                     help="fallback time per case (default 120 s)")
+    rep.add_argument("--budget", type=float, metavar="SECONDS",
+                     help="wall-clock limit on each case's fallback (default: none; the fallback's budget of "
+                          "continuation steps decides, so the verdicts do not depend on the machine's speed)")
     rep.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     rep.add_argument("--resume", action="store_true", help="keep the cases an earlier run into --out finished (same "
                                                            "problem file and casbvp source); solve the rest")
@@ -318,7 +328,7 @@ def _solve(args) -> int:
                      rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy, max_iter=args.max_iter,
                      guess=_guess(args.guess, bvp.model),
                      jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
-                     fallback_budget=args.fallback_budget)
+                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps)
     changed = solution.stats.get("settings_changed")
     if changed:
         print(f"casbvp: note: {_changed_settings(changed)} (solved by the fallback; see stats.fallback)",
@@ -366,13 +376,14 @@ def _simulate(args) -> int:
 
 def _compare(args) -> int:
     from . import load
-    from .comparison import compare, format_table, to_json, write_comparison
+    from .comparison import all_meet_accuracy, compare, format_table, to_json, write_comparison
 
     started = time.perf_counter()
     _check_out(args.out)
     bvp = load(args.file)
     methods = [name.strip() for name in args.methods.split(",")]
-    frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step)
+    frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step,
+                    accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
     files = {}
     if args.out:
         try:
@@ -391,7 +402,7 @@ def _compare(args) -> int:
         print(f"wall time {time.perf_counter() - started:.1f} s")
         if files:
             print(f"wrote {', '.join(files.values())}")
-    return 0 if bool(frame["success"].all()) else 1
+    return 0 if all_meet_accuracy(frame) else 1
 
 
 def _vector(text, n, flag):
@@ -636,7 +647,7 @@ def _reproduce(args) -> int:
     _check_out(args.out)
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be a positive integer, got {args.workers}")
-    if not args.budget >= 0:
+    if args.budget is not None and not args.budget >= 0:
         raise InputError(f"--budget must be a non-negative number of seconds, got {args.budget:g}")
     select(args.only)  # a bad selection is said before any work
     frame = reproduce(args.out, only=args.only, workers=args.workers, budget=args.budget, progress=not args.quiet,
