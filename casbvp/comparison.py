@@ -4,7 +4,7 @@ Every method solves the same BVP with the same segments, integrator, step and ``
 the fallback, as :func:`casbvp.solve`); each run's trajectory is then compared with a reference
 computed independently of the methods compared (ARCHITECTURE, "Verification"): the same BVP solved
 the way ``solve`` would (the problem file's guesses, the fallback) and re-solved by ``newton`` with
-CVODES at ``rtol = atol = 1e-12``.  Each row is judged by its error against that reference: it meets
+CVODES to a tenth of the accuracy asked of the runs (its tolerances tightened until it gets there).  Each row is judged by its error against that reference: it meets
 the ``accuracy`` asked for or the ``reason`` column says why not.  With ``isolate=True`` every run
 (the reference too) happens in a fresh Python process of its own, so its peak memory is its own and
 a crash ends only that run.
@@ -29,10 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .solvers import check_accuracy
+from .solvers.accuracy import MIN_ACCURACY
 
 DEFAULT_METHODS = ("newton", "ipopt", "kalnins-lestingi", "scipy")
 N_POINTS = 2001
-REFERENCE_TOL = 1e-12  # CVODES rtol and atol of the reference
 # The accuracy a row must meet by default: the matched accuracy of the project's benchmarks.
 DEFAULT_ACCURACY = 1e-6
 # The reference must be this much more accurate than the accuracy it judges.
@@ -115,7 +116,7 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         happen in this process, ``peak_rss_mb`` is NaN and ``frame.attrs["notes"]`` says why.
     reference : Solution, callable or ndarray, optional
         The trajectory to measure against.  Default: the same BVP solved by ``newton`` with
-        ``integrator="cvodes"``, ``rtol = atol = 1e-12`` and as many segments as the most of the
+        ``integrator="cvodes"`` to a tenth of ``accuracy`` and as many segments as the most of the
         runs and of the default (or the problem file's) segment count, from the guess of the
         file's ``[solver]`` section (``guess`` or ``guess_file``; its ``max_iter`` too); when that
         direct solve fails, from the solution :func:`casbvp.solve` finds with the file's settings
@@ -183,10 +184,12 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
     methods = _check_methods(methods, METHODS)
     common = _check_settings(segments=segments, integrator=integrator, step=step, tol=tol)
-    accuracy = _check_accuracy(accuracy)
+    accuracy = check_accuracy(accuracy)
     if fallback not in ("auto", None):
         raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
     common["fallback"] = fallback
+    # Every method is tuned to the accuracy it is judged by (scipy's collocation through its own tol).
+    common["accuracy"] = accuracy
     per_method = _check_method_options(method_options, methods)
     if not isinstance(isolate, bool):
         raise InputError(f"`isolate` must be True or False, got {isolate!r}")
@@ -201,6 +204,8 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
     results = {}
     for name in methods:
         options = {**common, **per_method.get(name, {})}
+        if name == "scipy":
+            options.setdefault("scipy_tol", accuracy / 10)
         result = _run(bvp, source, name, options, times, notes)
         if result.get("input_error"):
             raise InputError(f"method {name!r}: {result['input_error']}")
@@ -209,7 +214,7 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
     if given_reference is not None:
         ref_samples, ref_info = given_reference
     else:
-        ref_samples, ref_info = _reference(bvp, source, results, segments, times, notes)
+        ref_samples, ref_info = _reference(bvp, source, results, segments, times, notes, accuracy)
 
     rows, abs_errors, rel_errors = [], {}, {}
     for name in methods:
@@ -292,13 +297,6 @@ def _check_settings(*, segments, integrator, step, tol) -> dict:
     if tol < MIN_TOL:
         raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
     return {"segments": segments, "integrator": integrator, "step": step, "tol": float(tol)}
-
-
-def _check_accuracy(accuracy) -> float:
-    if isinstance(accuracy, bool) or not isinstance(accuracy, (int, float, np.floating)) \
-            or not (accuracy > 0 and math.isfinite(accuracy)):
-        raise InputError(f"`accuracy` must be a positive number (a relative error, e.g. 1e-6), got {accuracy!r}")
-    return float(accuracy)
 
 
 def _verdict(error, result, ref_info, accuracy) -> tuple[bool, str]:
@@ -543,7 +541,8 @@ def _guarded(method, call, times) -> dict:
         "error_estimate": _float(sol.error_estimate), "conditioning": _float(sol.conditioning),
         "iterations": int(stats.get("iterations", 0)), "build_seconds": _float(stats.get("build_seconds")),
         "compile_seconds": _float(stats.get("compile_seconds")), "solve_seconds": _float(stats.get("solve_seconds")),
-        "wall_seconds": _float(stats.get("wall_time")), "t_nodes": np.array(sol.t_nodes),
+        "wall_seconds": _float(stats.get("wall_time")), "rtol": stats.get("rtol"), "atol": stats.get("atol"),
+        "t_nodes": np.array(sol.t_nodes),
         "y_nodes": np.array(sol.y_nodes), "unknowns": {k: float(v) for k, v in sol.unknowns.items()},
         "samples": None, "input_error": None,
     }
@@ -576,8 +575,9 @@ def _float(value) -> float:
     return math.nan if value is None else float(value)
 
 
-def _reference(bvp, source, results, segments, times, notes):
-    """The CVODES reference: newton, rtol = atol = 1e-12, at least as many segments as any run."""
+def _reference(bvp, source, results, segments, times, notes, accuracy=None):
+    """The CVODES reference: newton, at a tenth of the runs' accuracy, at least as many segments as any run."""
+    accuracy = DEFAULT_ACCURACY if accuracy is None else accuracy
     from .solvers.shooting import default_segments
 
     # "Enough" segments: never fewer than the default count (or the file's), which keeps every
@@ -590,11 +590,14 @@ def _reference(bvp, source, results, segments, times, notes):
         except InputError:
             default = 1
     count = int(max([default, segments or 1, *counts]))
-    options = {"segments": count, "integrator": "cvodes", "rtol": REFERENCE_TOL, "atol": REFERENCE_TOL,
-               "tol": 1e-9, "step": None}
+    # CVODES' tolerances are left to the accuracy control, which starts loose and tightens them until
+    # the reference is REFERENCE_MARGIN times more accurate than the runs are asked to be.
+    accuracy = max(MIN_ACCURACY, accuracy / REFERENCE_MARGIN)
+    options = {"segments": count, "integrator": "cvodes", "tol": 1e-9, "step": None, "accuracy": accuracy}
     result = _run(bvp, source, "newton", options, times, notes, task="reference")
-    info = {"source": "computed", "method": "newton", "integrator": "cvodes", "rtol": REFERENCE_TOL,
-            "atol": REFERENCE_TOL, "segments": result.get("segments") or count, "success": bool(result["success"]),
+    info = {"source": "computed", "method": "newton", "integrator": "cvodes", "rtol": result.get("rtol"),
+            "atol": result.get("atol"), "accuracy": accuracy, "segments": result.get("segments") or count,
+            "success": bool(result["success"]),
             "status": result["status"], "message": result["message"], "how": result.get("how", ""),
             "max_residual": result["max_residual"], "error_estimate": _finite_or_none(result.get("error_estimate")),
             "peak_rss_mb": result["peak_rss_mb"], "wall_seconds": result["wall_seconds"]}
