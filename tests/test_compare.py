@@ -42,7 +42,9 @@ def test_shooting_methods_agree_with_the_cvodes_reference(table4):
     assert np.ptp(frame["error"]) <= 1e-6 * frame["error"].max()
     assert frame["isolated"].all() and (frame["peak_rss_mb"] > 20).all()
     reference = frame.attrs["reference"]
-    assert reference["success"] and reference["integrator"] == "cvodes" and reference["rtol"] == 1e-12
+    # Its CVODES tolerances are tightened until it is ten times more accurate than the runs are asked to be.
+    assert reference["success"] and reference["integrator"] == "cvodes" and reference["rtol"] <= 1e-10
+    assert reference["error_estimate"] * 10 <= frame.attrs["settings"]["accuracy"]
     assert reference["segments"] >= 20
     # The single number is the max over states of the relative errors kept per state.
     for name, error in zip(frame["method"], frame["error"]):
@@ -124,7 +126,7 @@ def test_a_bvp_without_a_file_runs_in_process_and_a_changed_one_keeps_its_values
     changed = casbvp.load("table4-set1-fdv").replace(params={"alpha[1]": 0.2}, interval=(0.0, 20.0))
     isolated = casbvp.compare(changed, ("newton",), segments=10)
     assert isolated["isolated"].iloc[0] and isolated["success"].iloc[0]
-    here = casbvp.solve(changed, segments=10, integrator="rk4")
+    here = casbvp.solve(changed, segments=10, integrator="rk4", accuracy=frame.attrs["settings"]["accuracy"])
     np.testing.assert_allclose(isolated.attrs["trajectories"].samples["newton"][:, -1], here.y_b, rtol=0, atol=1e-12)
 
 
@@ -153,14 +155,18 @@ def test_bad_input_is_refused():
 def test_scipy_is_compared_like_the_others_and_each_row_judged_by_its_error():
     if "scipy" not in casbvp.METHODS:
         pytest.skip("method 'scipy' is not registered")
-    # Table 4 set i on 20 segments: newton's RK4 at the default step (h*omega_max = 0.1) is 9e-5 off
-    # the reference (RK4's error at that step), scipy's collocation (its tolerance 1e-6) 1e-5 off,
-    # though casbvp's residual check at tol = 1e-9 on scipy's nodes fails.  An accuracy of 3e-5, a
-    # factor 3 from either error, is met by scipy and not by newton: the verdict follows the error.
-    frame = casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton", "scipy"), segments=20, accuracy=3e-5)
+    # Table 4 set i on 20 segments: newton's RK4 held at the default step (h*omega_max = 0.1, 0.0195 s)
+    # is 9e-5 off the reference (RK4's error at that step), scipy's collocation held at tolerance 1e-6
+    # 1e-5 off, though casbvp's residual check at tol = 1e-9 on scipy's nodes fails.  An accuracy of
+    # 3e-5, a factor 3 from either error, is met by scipy and not by newton: the verdict follows the
+    # error (left free, each would be tuned to the accuracy and meet it).
+    held = {"newton": {"step": 100.0 / 20 / 256}, "scipy": {"scipy_tol": 1e-6}}
+    frame = casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton", "scipy"), segments=20, accuracy=3e-5,
+                           method_options=held)
     newton, scipy_row = (row for _, row in frame.iterrows())
     assert scipy_row["status"] in {status.value for status in casbvp.Status} and scipy_row["isolated"]
-    assert newton["success"] and 5e-5 < newton["error"] < 2e-4
+    # newton's own verdict agrees: its held step is too coarse for the accuracy asked.
+    assert newton["status"] == "accuracy_not_reached" and 5e-5 < newton["error"] < 2e-4
     assert not newton["meets_accuracy"] and newton["reason"] == f"error {newton['error']:.1e} > accuracy 3e-05"
     assert not scipy_row["success"] and scipy_row["status"] == "residual_above_tol"
     assert scipy_row["error"] < 2e-5 and scipy_row["meets_accuracy"] and scipy_row["reason"] == ""
@@ -179,7 +185,7 @@ def test_the_reference_is_solved_the_way_solve_would():
     frame = casbvp.compare(casbvp.load("table1-mu100"), ("kalnins-lestingi",), isolate=False)
     reference = frame.attrs["reference"]
     assert reference["success"] and "continuation" in reference["how"]
-    assert reference["error_estimate"] < 1e-8 and reference["max_residual"] <= 1e-9
+    assert reference["error_estimate"] * 10 <= frame.attrs["settings"]["accuracy"] and reference["max_residual"] <= 1e-9
     # kalnins-lestingi has no fallback: from zeros its iterate blows up, and the row says so.
     row = frame.iloc[0]
     assert not row["success"] and not row["meets_accuracy"]
@@ -253,9 +259,9 @@ def test_cli_accuracy_must_be_a_positive_number(tmp_path, capsys):
         code = main(["compare", "table4-set1-fdv", f"--accuracy={value}", "--out", str(out)])
         captured = capsys.readouterr()
         assert code == 2 and captured.out == "" and captured.err.count("\n") == 1
-        assert "`accuracy` must be a positive number" in captured.err
+        assert "`accuracy` must be a number between 0 and 1" in captured.err
     assert not out.exists()
-    with pytest.raises(casbvp.InputError, match="`accuracy` must be a positive number"):
+    with pytest.raises(casbvp.InputError, match="`accuracy` must be a number between 0 and 1"):
         casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton",), accuracy=True)
 
 
