@@ -19,7 +19,7 @@ from .bc import LinearBC
 from .errors import InputError, NotFoundError, SolveError
 from .models.ode import Model
 from .problem import BVP
-from .solution import Solution
+from .solution import Solution, Status
 from .stability import Verdict, floquet_multipliers, liouville_checked, orbit_verdict
 
 # At least this many segments around an orbit: the monodromy matrix is then a product of
@@ -138,6 +138,17 @@ class PeriodicSolution(Solution):
         ``log|λ|`` of each, exact even where |λ| underflows.
     trivial_multiplier : complex
         The multiplier of the flow direction, 1 in exact arithmetic: an accuracy check.
+    period_error : float or None
+        Estimated global error of T relative to 1 + T (the solve's estimate for its unknown; 0 for
+        a given forcing period; None when not estimated).
+    amplitude_error : dict
+        Estimated error of each amplitude relative to it: the trajectory's estimate at the nodes
+        (relative to that state's largest value, so an upper bound relative to the amplitude) plus
+        what the finer flow map changes at the maximum between the nodes (None when not estimated).
+    multiplier_accuracy : dict
+        What the multipliers' accuracy is checked by, not bounded by: ``trivial``, |λ_trivial - 1|
+        (None for a forced response), and ``liouville``, |Σ log|λ| - ∫ tr ∂f/∂y dt|, the error of
+        log |Π λ|.
     stability : str
         "stable", "unstable" or "inconclusive"; ``stability_reason`` says why.
     liouville : dict
@@ -168,6 +179,9 @@ class PeriodicSolution(Solution):
             "stability": self.stability,
             "stability_reason": self.stability_reason,
             "liouville": {k: (float(v) if v is not None else None) for k, v in self.liouville.items()},
+            "period_error": self.period_error,
+            "amplitude_error": dict(self.amplitude_error),
+            "multiplier_accuracy": dict(self.multiplier_accuracy),
         })
         return out
 
@@ -183,10 +197,10 @@ class PeriodicSolution(Solution):
 
 
 def periodic(model: Model, *, guess=None, params=None, inputs=None, period: float | None = None, phase="poincare",
-             segments: int | None = None, integrator: str = "rk4", step: float | None = None, rtol=None, atol=None,
-             method: str = "newton", tol: float = 1e-9, max_iter: int = 50, jit: bool = False, throw: bool = True,
-             verbose: int = 0, transient: float | None = None, estimate_error: bool = True,
-             title: str | None = None) -> PeriodicSolution:
+             segments: int | None = None, integrator: str | None = None, step: float | None = None, rtol=None,
+             atol=None, method: str = "newton", tol: float = 1e-9, accuracy: float | None = None, max_iter: int = 50,
+             jit: bool = False, throw: bool = True, verbose: int = 0, transient: float | None = None,
+             estimate_error: bool = True, title: str | None = None) -> PeriodicSolution:
     """A periodic orbit of ``model``, its period, amplitude and Floquet multipliers.
 
     Parameters
@@ -205,7 +219,14 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         the guess ŷ (see :func:`integral_phase_model`); ``{"v1": 0.0}``: that state has that value
         at t = 0 (a point condition).
     segments, integrator, step, rtol, atol, method, tol, max_iter, jit, verbose
-        As in :func:`casbvp.solve`; ``step`` in seconds of physical time.
+        As in :func:`casbvp.solve`; ``step`` in seconds of physical time.  By default the
+        integrator is solve's choice (rk8 for an accuracy below 1e-6, rk4 when a step is given).
+    accuracy : float, optional
+        Target for the estimated global error of the orbit (default: solve's, 1e-8): the
+        trajectory per state relative to its largest value, the period relative to 1 + T, and the
+        amplitudes relative to themselves.  The step is refined until it is met; a step or
+        tolerances given are kept and the status says when they do not reach it.  The
+        multipliers' accuracy is reported (``multiplier_accuracy``), not controlled.
     transient : float, optional
         Length of simulation (s) before the period is measured; by default chosen until the
         oscillation settles.
@@ -228,6 +249,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
                                    and math.isfinite(period) and period > 0):
         raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
     _check_grid(segments, step)
+    if accuracy is not None:
+        from .solvers import check_accuracy
+
+        accuracy = check_accuracy(accuracy)  # before the simulation of the guess, not after it
     p = model.param_values(params)
     u = model.input_values(inputs)
     shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient)
@@ -272,8 +297,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     tau = np.linspace(0.0, 1.0, segments + 1)
     Y0 = shape(tau)
     inner = solve(bvp, method, segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
-                  max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose, estimate_error=estimate_error,
-                  fallback=None)
+                  accuracy=accuracy, max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose,
+                  estimate_error=estimate_error, fallback=None)
     solution = _finish(model, inner, name, autonomous, phase_note, started)
     if throw and not solution.success:
         raise SolveError(solution)
@@ -350,7 +375,12 @@ def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, sta
     trivial, verdict = -1, Verdict("inconclusive", "the orbit was not found")
     liouville = {"sum_log": None, "trace_integral": None, "difference": None}
     amplitude = {s: math.nan for s in model.states}
-    if inner.success:
+    period_error = None if inner.stats.get("error_per_unknown") is None else (
+        float(inner.stats["error_per_unknown"][name]) if autonomous else 0.0)
+    amplitude_error = {s: None for s in model.states}
+    # An orbit whose discrete equations hold is measured even when its accuracy is not shown: the
+    # status says so, and the errors say by how much.
+    if inner.discretely_solved:
         Y = inner.y_nodes
         _, S = inner._flow.sensitivities(Y[:, :-1], inner._q)
         multipliers = floquet_multipliers(S[:n, :n, :])
@@ -366,6 +396,7 @@ def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, sta
             verdict = Verdict("inconclusive", f"the orbit is not isolated (conditioning {inner.conditioning:.2g}): "
                               "a family of periodic orbits (a center) passes through it, and this is one of them")
         amplitude = _amplitudes(solution)
+        amplitude_error = _amplitude_errors(solution, amplitude, inner.stats.get("error_per_state"))
         stats["multiplier_sweeps"] = multipliers.sweeps
         stats["multipliers_converged"] = multipliers.converged
     solution.multipliers = values
@@ -375,11 +406,61 @@ def _finish(model, inner: Solution, name: str, autonomous: bool, phase_note, sta
     solution.stability_reason = verdict.reason
     solution.liouville = liouville
     solution.amplitude = amplitude
+    solution.period_error = period_error
+    solution.amplitude_error = amplitude_error
+    solution.multiplier_accuracy = {
+        "trivial": float(abs(solution.trivial_multiplier - 1.0)) if trivial >= 0 else None,
+        "liouville": abs(liouville["difference"]) if liouville["difference"] is not None else None}
     stats["wall_time"] = time.perf_counter() - started
     solution.stats = stats
-    if inner.success:
+    from .solvers.accuracy import SAFETY
+
+    accuracy = inner.stats.get("accuracy")
+    worst = max((v for v in amplitude_error.values() if v is not None), default=None)
+    if solution.success and accuracy is not None and worst is not None and not SAFETY * worst <= accuracy:
+        # The solve checked the nodes; the maximum between them is the amplitude's own check.
+        solution.status = Status.ACCURACY_NOT_REACHED
+        solution.message = solution.message.replace(Status.SOLVED.value, solution.status.value, 1)
+        solution.message += (f"; limited by the amplitude: its estimated error {worst:.1e} between the nodes is above "
+                             f"the accuracy {accuracy:g} (use more segments)")
+    if inner.discretely_solved:
         solution.message += f"; period {T:.10g} s, {verdict.verdict} ({verdict.reason})"
+        if period_error is not None:
+            solution.message += f"; estimated errors: period {period_error:.1e} (relative to 1 + T)"
+        if worst is not None:
+            solution.message += f", amplitude {worst:.1e}"
+        checks = solution.multiplier_accuracy
+        if checks["trivial"] is not None:
+            solution.message += f"; multipliers checked by |λ_trivial - 1| = {checks['trivial']:.1e}"
+        if checks["liouville"] is not None:
+            solution.message += f" and Liouville's formula to {checks['liouville']:.1e}"
     return solution
+
+
+def _amplitude_errors(solution, amplitude: dict, node_errors: dict | None) -> dict:
+    """Each amplitude's estimated error relative to it: the nodes' estimate (relative to the state's
+    largest node value, at most the amplitude) plus the change the solve's finer flow map makes
+    to the maximum from the same nodes -- the error made inside the segment the maximum lies in,
+    corrected by the method's order like the nodes' estimate."""
+    from .solvers.accuracy import order_of
+
+    fine = solution._flow.__dict__.get("_refined")
+    if node_errors is None or fine is None:
+        return {s: None for s in amplitude}
+    nodes, q, T, n = getattr(solution, "_dense_nodes", solution.y_nodes), solution._q, solution.period, \
+        solution.model.n_states
+
+    def finer(t):
+        return fine.dense(nodes, q, np.clip(np.asarray(t) / T, 0.0, 1.0))[:n]
+
+    refined = refined_amplitudes(finer, T, solution.states, max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
+    p = order_of(solution._flow)
+    shrink = 1.0 - 2.0 ** -p if p is not None else 1.0
+    out = {}
+    for state, value in amplitude.items():
+        within = abs(refined[state] - value) / shrink
+        out[state] = float(node_errors[state] + within / value) if value > 0 else math.inf
+    return out
 
 
 def _forced_verdict(values: np.ndarray) -> Verdict:
@@ -501,9 +582,14 @@ def _phase_start(orbit, T, phase):
 
 
 def _ivp_functions(model, p, u):
-    f = ca.Function("ivp_rhs", [model.t, model.y], [model.rhs_function(model.t, model.y, p, u)])
-    jac = ca.Function("ivp_jacobian", [model.t, model.y], [ca.jacobian(model.rhs_function(model.t, model.y, p, u), model.y)])
-    return (lambda t, y: np.array(f(t, y)).reshape(-1)), (lambda t, y: np.array(jac(t, y)))
+    from ._numeric_call import NumericCall
+
+    # The simulations call these once per step: on buffers, not through CasADi's DM conversion
+    # (about 120 µs a call, most of the time of finding an orbit).
+    f = NumericCall(ca.Function("ivp_rhs", [model.t, model.y], [model.rhs_function(model.t, model.y, p, u)]))
+    jac = NumericCall(ca.Function("ivp_jacobian", [model.t, model.y],
+                                  [ca.jacobian(model.rhs_function(model.t, model.y, p, u), model.y)]))
+    return (lambda t, y: f(t, y)[0].reshape(-1)), (lambda t, y: jac(t, y)[0])
 
 
 def _time_scale(model, y0, p, u) -> float:
