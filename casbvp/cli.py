@@ -96,10 +96,14 @@ def _parser() -> argparse.ArgumentParser:
     periodic.add_argument("--period", type=float, help="first guess of the period (s); for a forced model the forcing period")
     periodic.add_argument("--phase", help="poincare (default), integral, or STATE=VALUE (e.g. v1=0)")
     periodic.add_argument("--segments", type=int, help="shooting segments around the orbit (default ≥ 20)")
-    periodic.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="default rk4")
+    periodic.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"],
+                          help="default: rk8 for an accuracy below 1e-6, rk4 otherwise or when a step is given")
     periodic.add_argument("--step", type=float, help="fixed step in s (rk4, rk8, collocation)")
     periodic.add_argument("--rtol", type=float, help="CVODES relative tolerance")
     periodic.add_argument("--atol", type=float, help="CVODES absolute tolerance")
+    periodic.add_argument("--accuracy", type=float, help="target for the estimated error of the orbit, its period "
+                                                          "(relative to 1 + T) and amplitudes (default 1e-8); the step "
+                                                          "is refined until it is met")
     periodic.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                           help="override a parameter, e.g. --param mu=3 (repeatable)")
     periodic.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png, multipliers.png")
@@ -451,7 +455,7 @@ def _periodic(args) -> int:
     guess = options.pop("guess", None)
     if args.guess is not None:
         guess = _vector(args.guess, system.model.n_states, "--guess")
-    for key in ("period", "segments", "integrator", "step", "rtol", "atol"):
+    for key in ("period", "segments", "integrator", "step", "rtol", "atol", "accuracy"):
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
     phase = _phase(args.phase)
@@ -463,11 +467,15 @@ def _periodic(args) -> int:
     solution = periodic(system.model, guess=guess, params=params, inputs=system.inputs, throw=False,
                         verbose=args.verbose, title=title, **options)
     code = _report(solution, args, started)
-    if not args.json and solution.success:
-        print(f"  period {solution.period:.12g} s; {solution.stability}: {solution.stability_reason}")
-        print("  amplitude " + ", ".join(f"{k} {v:.10g}" for k, v in solution.amplitude.items()))
+    if not args.json and solution.discretely_solved:
+        error = "" if solution.period_error is None else f" (estimated error {solution.period_error:.1e} of 1 + T)"
+        print(f"  period {solution.period:.12g} s{error}; {solution.stability}: {solution.stability_reason}")
+        print("  amplitude " + ", ".join(f"{k} {v:.10g}" + ("" if solution.amplitude_error[k] is None else
+                                                            f" (±{solution.amplitude_error[k]:.1e} relative)")
+                                         for k, v in solution.amplitude.items()))
+        trivial = solution.multiplier_accuracy["trivial"]
         print("  multipliers " + ", ".join(_complex(v) for v in solution.multipliers)
-              + f"; trivial one {abs(solution.trivial_multiplier - 1):.1e} from 1")
+              + ("" if trivial is None else f"; trivial one {trivial:.1e} from 1"))
         lv = solution.liouville
         print(f"  Liouville: Σ log|λ| = {lv['sum_log']:.10g}, ∫ tr J dt = {lv['trace_integral']:.10g}")
     return code

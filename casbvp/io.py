@@ -23,7 +23,8 @@ CONTROL_KEYS = {"start", "horizon", "umax", "bounds", "objective", "Q", "R", "te
                 "control", "initial", "terminal", "state_bounds", "A", "B", "C", "bisect_low"}
 DESIGN_KEYS = {"params", "margin", "objective", "verify", "starts", "orbit_start", "amplitude_state", "max_evaluations"}
 PERIODIC_KEYS = {"guess": list, "period": float, "phase": (str, dict), "segments": int, "step": float,
-                 "integrator": str, "rtol": float, "atol": float, "transient": float, "method": str}
+                 "integrator": str, "rtol": float, "atol": float, "transient": float, "method": str,
+                 "accuracy": float}
 _CHAIN_KEYS = {"kind", "m", "k", "k3", "c", "c3", "alpha", "beta", "gamma", "inputs"}
 _ODE_KEYS = {"kind", "states", "rhs", "pairs", "units", "inputs", "name"}
 _NAMED_KEYS = {"van_der_pol": {"kind", "mu"}, "rayleigh": {"kind", "mu"},
@@ -287,6 +288,13 @@ def _periodic(section: dict, model: Model) -> dict:
                 out[key] = {state: _number(number, f"periodic.phase.{state}")}
             else:
                 raise ProblemFileError(f"[periodic] `phase` must be \"poincare\" or a table with one state, got {value!r}")
+        elif key == "accuracy":
+            from .solvers import check_accuracy
+
+            try:
+                out[key] = check_accuracy(_number(value, "periodic.accuracy"))
+            except InputError as err:
+                raise ProblemFileError(f"[periodic] {err}") from None
         elif PERIODIC_KEYS[key] is float:
             out[key] = _number(value, f"periodic.{key}")
             if not out[key] > 0:
