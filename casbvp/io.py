@@ -291,8 +291,9 @@ def _periodic(section: dict, model: Model) -> dict:
         elif key == "accuracy":
             from .solvers import check_accuracy
 
+            number = _number(value, "periodic.accuracy")
             try:
-                out[key] = check_accuracy(_number(value, "periodic.accuracy"))
+                out[key] = check_accuracy(number)
             except InputError as err:
                 raise ProblemFileError(f"[periodic] {err}") from None
         elif PERIODIC_KEYS[key] is float:

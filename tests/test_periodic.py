@@ -13,8 +13,8 @@ from scipy.optimize import brentq
 import casbvp
 from casbvp.stability import floquet_multipliers
 
-# Van der Pol at mu = 1 (published to 14 digits, e.g. in the limit-cycle literature and AUTO demos).
-VDP1_PERIOD = 6.6632868593231
+# Van der Pol at mu = 1 (published to 16 and 15 digits, e.g. in the limit-cycle literature and AUTO demos).
+VDP1_PERIOD = 6.663286859323130
 VDP1_AMPLITUDE = 2.00861986087484
 
 
@@ -143,12 +143,17 @@ def test_floquet_multipliers_of_a_known_product():
 def test_a_coarse_orbit_fails_liouville_and_a_center_is_not_isolated():
     # mu = 20 with the default step: the sensitivities miss the relaxation jumps, and Liouville's
     # check says so; the verdict is withheld.
-    coarse = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 20.0}, segments=40)
+    # (RK4 at h = 5 ms, fixed: the step is kept, and the orbit is not accurate to 1e-8 either.)
+    coarse = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 20.0}, segments=40, integrator="rk4", step=5e-3,
+                             throw=False)
+    assert coarse.status is casbvp.Status.ACCURACY_NOT_REACHED and "`step` fixed by the caller" in coarse.message
     assert abs(coarse.liouville["difference"]) > 1e-2 * abs(coarse.liouville["trace_integral"])
     assert coarse.stability == "inconclusive" and "Liouville's check is off" in coarse.stability_reason
-    # mu = 0 is the harmonic oscillator: every circle is periodic, none is a limit cycle.
+    # mu = 0 is the harmonic oscillator: every circle is periodic, none is a limit cycle, and none
+    # is determined by the conditions: not solved.
     circle = (lambda t: np.vstack([np.cos(t), -np.sin(t)]), 2 * np.pi)
-    center = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 0.0}, guess=circle)
+    center = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 0.0}, guess=circle, throw=False)
+    assert center.status is casbvp.Status.ACCURACY_NOT_REACHED
     assert center.stability == "inconclusive" and "not isolated" in center.stability_reason
 
 
@@ -193,3 +198,136 @@ def test_integral_phase_condition_gives_the_same_orbit_and_branch(vdp1):
     assert branch.attrs["stop"] == "target reached"
     direct = casbvp.periodic(model, params={"mu": 2.0}, step=1e-3, segments=40)
     assert branch["period"].iloc[-1] == pytest.approx(direct.period, rel=1e-9)
+
+
+# -- accuracy -------------------------------------------------------------------------------------
+# The DOP853 references below are reproducible to about this (relative): rtol = 1e-13 and 2.3e-14
+# agree to 3e-14 in period and amplitude, but the sharp velocity peak of mu = 10 moves by ~3e-12
+# between integrations from different starts (rounding in the jump).
+REFERENCE_ACCURACY = 5e-12
+
+
+def _dop853_orbit(mu: float) -> dict:
+    """Period and amplitudes of van der Pol's limit cycle from a long DOP853 simulation at
+    rtol = atol = 1e-13: the period from successive upward crossings of x = 0 (dense output and
+    brentq), each amplitude as the largest |state| over the last period (dense output and a bounded
+    scalar optimizer)."""
+    from scipy.optimize import minimize_scalar
+
+    def f(t, y):
+        return [y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]]
+
+    rough = 6.3 + 1.7 * mu  # above the period for every mu here
+    # From (2, 0), next to the cycle: the transient decays like the non-trivial multiplier per
+    # period (0.04 at mu = 0.5, below 1e-7 from mu = 2); the settledness is checked below.
+    periods = 10 if mu < 1 else 2
+    settle = solve_ivp(f, (0.0, periods * rough), [2.0, 0.0], method="DOP853", rtol=1e-13, atol=1e-13)
+    run = solve_ivp(f, (0.0, 3.5 * rough), settle.y[:, -1], method="DOP853", rtol=1e-13, atol=1e-13,
+                    dense_output=True)
+    x = run.y[0]
+    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    times = np.array([brentq(lambda s: run.sol(s)[0], run.t[j], run.t[j + 1], xtol=1e-15, rtol=1e-15) for j in up])
+    spacing = np.diff(times)
+    assert len(spacing) >= 2 and abs(spacing[-1] - spacing[-2]) < 1e-12 * spacing[-1]  # settled
+    grid = np.linspace(times[-2], times[-1], 20001)
+    values = np.abs(run.sol(grid))
+    amplitude = {}
+    for k, state in enumerate(("x", "v")):
+        j = int(np.argmax(values[k]))
+        found = minimize_scalar(lambda s: -abs(run.sol(s)[k]), bounds=(grid[max(j - 1, 0)], grid[min(j + 1, 20000)]),
+                                method="bounded", options={"xatol": 1e-14})
+        amplitude[state] = max(float(-found.fun), float(values[k, j]))
+    return {"period": float(spacing[-1]), "amplitude": amplitude}
+
+
+@pytest.fixture(scope="module")
+def dop853_orbits():
+    return {mu: _dop853_orbit(mu) for mu in (0.5, 2.0, 5.0, 10.0)}
+
+
+def _assert_honest(orbit, period: float, amplitude: dict, slack: float) -> None:
+    """The reported estimates bound the true errors (within a factor 3 of them or above) and meet
+    the accuracy asked (solve accepts at half of it)."""
+    accuracy = orbit.stats["accuracy"]
+    true_period = abs(orbit.period - period) / (1.0 + period)  # the period is measured relative to 1 + T
+    assert true_period <= 3.0 * orbit.period_error + slack
+    assert orbit.period_error <= accuracy / 2
+    for state, value in amplitude.items():
+        assert abs(orbit.amplitude[state] / value - 1.0) <= 3.0 * orbit.amplitude_error[state] + slack
+        assert orbit.amplitude_error[state] <= accuracy / 2
+
+
+def test_defaults_give_van_der_pol_to_the_default_accuracy():
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0})
+    assert orbit.success and orbit.stats["accuracy"] == 1e-8 and orbit.stats["integrator"] == "rk8"
+    assert orbit.period == pytest.approx(VDP1_PERIOD, rel=1e-8)
+    assert orbit.amplitude["x"] == pytest.approx(VDP1_AMPLITUDE, rel=1e-8)
+    # The published values are rounded at 1e-15 relative.
+    _assert_honest(orbit, VDP1_PERIOD, {"x": VDP1_AMPLITUDE}, 1e-14)
+    assert orbit.multiplier_accuracy["trivial"] == pytest.approx(abs(orbit.trivial_multiplier - 1.0))
+    assert orbit.multiplier_accuracy["liouville"] == pytest.approx(abs(orbit.liouville["difference"]))
+    summary = orbit.summary()
+    assert summary["period_error"] == orbit.period_error and summary["amplitude_error"] == orbit.amplitude_error
+
+
+def test_a_tighter_accuracy_gives_ten_digits_and_the_trivial_multiplier():
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0}, accuracy=1e-11)
+    assert orbit.success and orbit.stats["accuracy"] == 1e-11
+    assert orbit.period == pytest.approx(VDP1_PERIOD, rel=1e-10)
+    assert orbit.amplitude["x"] == pytest.approx(VDP1_AMPLITUDE, rel=1e-10)
+    assert abs(orbit.trivial_multiplier - 1.0) < 1e-9
+    _assert_honest(orbit, VDP1_PERIOD, {"x": VDP1_AMPLITUDE}, 1e-14)
+
+
+@pytest.mark.parametrize("mu", [0.5, 2.0, 5.0, 10.0])
+def test_default_accuracy_against_long_dop853_simulations(mu, dop853_orbits):
+    reference = dop853_orbits[mu]
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": mu})
+    assert orbit.success
+    assert orbit.period == pytest.approx(reference["period"], rel=1e-8)
+    for state in ("x", "v"):  # v's sharp peak at mu = 10 lies between the nodes
+        assert orbit.amplitude[state] == pytest.approx(reference["amplitude"][state], rel=1e-8)
+    _assert_honest(orbit, reference["period"], reference["amplitude"], REFERENCE_ACCURACY)
+
+
+def test_a_fixed_step_is_kept_and_its_errors_are_reported(vdp1):
+    # RK4 with h = 0.05 s (a step given: rk4, kept): about 1e-6 off, said, and measured honestly.
+    coarse = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0}, guess=vdp1, step=0.05, segments=40,
+                             throw=False)
+    assert coarse.status is casbvp.Status.ACCURACY_NOT_REACHED and "`step` fixed by the caller" in coarse.message
+    assert coarse.stats["integrator"] == "rk4" and len(coarse.stats["refinements"]) == 1
+    true_period = abs(coarse.period - VDP1_PERIOD) / (1.0 + VDP1_PERIOD)
+    assert true_period > 1e-8  # the accuracy is really not reached
+    assert coarse.period_error / 3.0 <= true_period <= 3.0 * coarse.period_error
+    assert abs(coarse.amplitude["x"] / VDP1_AMPLITUDE - 1.0) <= 3.0 * coarse.amplitude_error["x"]
+    with pytest.raises(casbvp.SolveError, match="accuracy_not_reached"):
+        casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0}, guess=vdp1, step=0.05, segments=40)
+
+
+def test_periodic_accuracy_in_problem_files_and_on_the_command_line(tmp_path, capsys, vdp1):
+    import json
+
+    from casbvp.cli import main
+
+    def problem(accuracy) -> str:
+        path = tmp_path / f"vdp-{len(list(tmp_path.iterdir()))}.toml"
+        path.write_text(f'[model]\nkind = "van_der_pol"\nmu = 1.0\n[periodic]\nguess = [2.0, 0.0]\n'
+                        f"segments = 20\naccuracy = {accuracy}\n")
+        return str(path)
+
+    assert casbvp.load_system(problem("1e-10")).periodic["accuracy"] == 1e-10
+    for value, message in (("0.0", "between 0 and 1"), ("1e-20", "cannot be certified"), ("nan", "must be finite"),
+                           ('"tight"', "must be a number")):
+        with pytest.raises(casbvp.ProblemFileError, match=r"accuracy.* " + message):
+            casbvp.load_system(problem(value))
+    with pytest.raises(casbvp.InputError, match="`accuracy` must be a number between 0 and 1"):
+        casbvp.periodic(casbvp.van_der_pol(), accuracy=1.5)
+    out = tmp_path / "out"
+    assert main(["periodic", problem("1e-10"), "--accuracy", "-1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "`accuracy`" in err and not out.exists()
+    # The command line's accuracy overrides the file's.
+    assert main(["periodic", problem("1e-6"), "--accuracy", "1e-10", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["stats"]["accuracy"] == 1e-10 and summary["period_error"] <= 5e-11
+    assert summary["period"] == pytest.approx(VDP1_PERIOD, rel=1e-9)
