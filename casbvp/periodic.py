@@ -453,7 +453,7 @@ def _amplitude_errors(solution, amplitude: dict, node_errors: dict | None) -> di
     def finer(t):
         return fine.dense(nodes, q, np.clip(np.asarray(t) / T, 0.0, 1.0))[:n]
 
-    refined = refined_amplitudes(finer, T, solution.states, max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
+    refined = _amplitudes(solution, finer)
     p = order_of(solution._flow)
     shrink = 1.0 - 2.0 ** -p if p is not None else 1.0
     out = {}
@@ -502,8 +502,10 @@ def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:
     return total
 
 
-def _amplitudes(solution) -> dict:
-    return refined_amplitudes(solution, solution.period, solution.states, max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
+def _amplitudes(solution, evaluate=None) -> dict:
+    """The orbit's amplitudes, on its own trajectory or on ``evaluate(t)`` (another flow's)."""
+    return refined_amplitudes(evaluate or solution, solution.period, solution.states,
+                              max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
 
 
 def refined_amplitudes(evaluate, T: float, states, samples: int) -> dict:
