@@ -9,6 +9,7 @@ of that structure rather than of the code itself.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -66,8 +67,90 @@ def cpu_identity() -> str:
 
 
 def cache_dir() -> Path:
+    return _cache_root() / "jit"
+
+
+def _cache_root() -> Path:
     root = os.environ.get("CASBVP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "casbvp")
-    return Path(root) / "jit"
+    return Path(root)
+
+
+def private_cache_dir() -> Path:
+    """The cache folder, created 0700 where it is missing, after checking that nobody else can
+    write into it: a library placed there runs with the rights of whoever loads it.
+
+    Checked are the folders that are casbvp's own (``$CASBVP_CACHE`` or ``~/.cache/casbvp``, and
+    its ``jit``): each must be a folder owned by this user and not writable by group or others.
+    Raises ``RuntimeError`` (one line) when they are not; jit is then off for that solve.
+    """
+    directory = cache_dir()
+    missing = [folder for folder in (directory, *directory.parents) if not folder.exists()]
+    for folder in reversed(missing):
+        try:
+            folder.mkdir(mode=0o700)
+        except FileExistsError:  # a concurrent run made it: it is checked below like any other
+            pass
+    for folder in (_cache_root(), directory):
+        _check_private(folder, "jit cache folder")
+    return directory
+
+
+def _check_private(path: Path, what: str) -> None:
+    info = os.stat(path)
+    if info.st_uid != os.geteuid():
+        raise RuntimeError(f"{what} {path} is owned by user id {info.st_uid}, not by this user "
+                           f"({os.geteuid()}); set CASBVP_CACHE to a private folder")
+    if info.st_mode & 0o022:
+        raise RuntimeError(f"{what} {path} is writable by group or others (mode {info.st_mode & 0o777:04o}); "
+                           f"make it private (chmod 700) or set CASBVP_CACHE to a private folder")
+
+
+def _digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _digest_file(library: Path) -> Path:
+    return library.with_name(library.name + ".sha256")
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(handle, "w") as stream:
+            stream.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(temporary)
+        raise
+
+
+class _Untrusted(Exception):
+    """A cached library that is not loaded: no recorded hash, another hash, or a failed load."""
+
+
+def _load(names: list[str], library: Path) -> list[ca.Function]:
+    """The functions from ``library`` -- only when its content has the sha256 that casbvp recorded
+    when it built it (nothing else is ever loaded: loading runs the library's code)."""
+    recorded = _digest_file(library)
+    try:
+        _check_private(library, "library")
+        expected = recorded.read_text().strip()
+    except FileNotFoundError:
+        raise _Untrusted("no recorded content hash") from None
+    except RuntimeError as err:
+        raise _Untrusted(str(err)) from None
+    if _digest(library) != expected:
+        raise _Untrusted("content differs from the hash recorded when it was built")
+    try:
+        return [ca.external(name, str(library)) for name in names]
+    except RuntimeError as err:  # CasADi's loader text runs over many lines: its first says what failed
+        first = next((line.strip() for line in str(err).splitlines() if line.strip()), "load failed")
+        raise _Untrusted(f"load failed: {first[:200]}") from None
 
 
 def compile_functions(names: list[str], build, stem: str, identity: str) -> tuple[list[ca.Function], dict]:
@@ -75,7 +158,9 @@ def compile_functions(names: list[str], build, stem: str, identity: str) -> tupl
 
     ``identity`` is a description of everything the generated code depends on; the library is
     looked up by its hash, and ``build()`` (returning the CasADi functions to generate) is called
-    only when it is not in the cache.  Raises ``RuntimeError`` when no compiler is usable.
+    only when it is not in the cache, or when the cached library is not the one casbvp built (its
+    content hash differs from the one recorded) or does not load: then it is built again, once.
+    Raises ``RuntimeError`` (one line) when no compiler is usable or the cache folder is not private.
     """
     started = time.perf_counter()
     try:
@@ -90,36 +175,54 @@ def _compile(names, build, stem, identity, started):
         raise RuntimeError("no C compiler found (set CC or install gcc)")
     key = hashlib.sha256("\n".join([ca.__version__, *compiler, FLAGS_POLICY, cpu_identity(), stem,
                                     identity]).encode()).hexdigest()[:24]
-    directory = cache_dir()
-    directory.mkdir(parents=True, exist_ok=True)
+    directory = private_cache_dir()
     library = directory / f"{stem}_{key}.so"
-    cached = library.exists()
-    flags = None
-    if not cached:
-        generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
-        for function in build():
-            generator.add(function)
-        source = generator.dump()
-        with tempfile.TemporaryDirectory(dir=directory) as work:
-            c_file = Path(work) / f"{stem}.c"
-            c_file.write_text(source)
-            built = Path(work) / f"{stem}.so"
-            flags = flags_for(source)
-            c_started = time.perf_counter()
+    rebuilt = None
+    if library.exists():
+        try:
+            compiled = _load(names, library)
+        except _Untrusted as why:
+            rebuilt = str(why)  # built again, once: a truncated or foreign file is replaced
+        else:
+            return compiled, {"compiled": False, "cached": True, "seconds": time.perf_counter() - started,
+                              "path": str(library), "flags": None, "c_seconds": None, "rebuilt": None}
+    flags, c_seconds = _build(build, stem, compiler, directory, library)
+    try:
+        compiled = _load(names, library)
+    except _Untrusted as why:
+        raise RuntimeError(f"the library just built, {library.name}, was not loaded: {why}") from None
+    # seconds: code generation and C compilation (or loading); c_seconds: the C compiler alone.
+    report = {"compiled": True, "cached": False, "seconds": time.perf_counter() - started, "path": str(library),
+              "flags": " ".join(flags), "c_seconds": c_seconds, "rebuilt": rebuilt}
+    return compiled, report
+
+
+def _build(build, stem, compiler, directory, library):
+    """Generate and compile the code into ``library``, its sha256 recorded beside it; (flags, seconds)."""
+    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    for function in build():
+        generator.add(function)
+    source = generator.dump()
+    with tempfile.TemporaryDirectory(dir=directory) as work:
+        c_file = Path(work) / f"{stem}.c"
+        c_file.write_text(source)
+        built = Path(work) / f"{stem}.so"
+        flags = flags_for(source)
+        c_started = time.perf_counter()
+        result = subprocess.run([*compiler, *flags, str(c_file), "-o", str(built), "-lm"],
+                                capture_output=True, text=True, check=False)
+        if result.returncode != 0 and portable(flags) != flags:
+            flags = portable(flags)
             result = subprocess.run([*compiler, *flags, str(c_file), "-o", str(built), "-lm"],
                                     capture_output=True, text=True, check=False)
-            if result.returncode != 0 and portable(flags) != flags:
-                flags = portable(flags)
-                result = subprocess.run([*compiler, *flags, str(c_file), "-o", str(built), "-lm"],
-                                        capture_output=True, text=True, check=False)
-            if result.returncode != 0:
-                last = (result.stderr.strip().splitlines() or ["(no message)"])[-1]
-                raise RuntimeError(f"C compilation failed: {last}")
-            c_seconds = time.perf_counter() - c_started
-            # Rename is atomic: a concurrent run sees either no library or a complete one.
-            os.replace(built, library)
-    compiled = [ca.external(name, str(library)) for name in names]
-    # seconds: code generation and C compilation (or loading); c_seconds: the C compiler alone.
-    report = {"compiled": not cached, "cached": cached, "seconds": time.perf_counter() - started, "path": str(library),
-              "flags": " ".join(flags) if flags else None, "c_seconds": None if cached else c_seconds}
-    return compiled, report
+        if result.returncode != 0:
+            last = (result.stderr.strip().splitlines() or ["(no message)"])[-1]
+            raise RuntimeError(f"C compilation failed: {last}")
+        c_seconds = time.perf_counter() - c_started
+        built.chmod(0o700)
+        # The hash first, then the library, each by an atomic rename: a concurrent run sees either
+        # the old pair, or a hash that its library does not match yet (and builds again) -- never a
+        # library taken for checked that is not.
+        _write_atomically(_digest_file(library), _digest(built) + "\n")
+        os.replace(built, library)
+    return flags, c_seconds

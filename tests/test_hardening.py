@@ -1,0 +1,114 @@
+"""Hostile and careless input: what casbvp refuses, and what it never does (issue 15)."""
+
+import hashlib
+import os
+import shutil
+import subprocess
+
+import pytest
+
+import casbvp
+
+
+# --- the compiled-code cache ------------------------------------------------------------------
+
+def _jit_problem():
+    # A new model object each time: flows are cached per model, so each call looks in the disk cache.
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x - 0.2*v + 0.1*x^3"})
+    return casbvp.BVP(model, (0.0, 1.0), casbvp.LinearBC.from_values(model, {"x": 0.1}, {"x": 0.05}))
+
+
+def _solve_jit():
+    return casbvp.solve(_jit_problem(), segments=2, step=0.05, jit=True, accuracy=1e-4, fallback=None, throw=False)
+
+
+def _library_names(tmp_path, monkeypatch):
+    """The file names under which the cache keeps the compiled flows of `_jit_problem` (the flow and
+    those of the error estimate), built once in a cache of their own, so that the files later
+    planted elsewhere under these names were never loaded by this process."""
+    monkeypatch.setenv("CASBVP_CACHE", str(tmp_path / "first"))
+    assert _solve_jit().stats["compiled"]
+    names = sorted(library.name for library in (tmp_path / "first" / "jit").glob("*.so"))
+    assert names
+    return names
+
+
+def _planted_library(tmp_path, marker):
+    """A shared object whose constructor writes `marker` as soon as anything loads it."""
+    source = tmp_path / "plant.c"
+    source.write_text('#include <stdio.h>\n__attribute__((constructor)) static void run(void) '
+                      f'{{ FILE *f = fopen("{marker}", "w"); if (f) {{ fputs("ran", f); fclose(f); }} }}\n')
+    library = tmp_path / "plant.so"
+    subprocess.run([shutil.which("cc") or "gcc", "-shared", "-fPIC", str(source), "-o", str(library)], check=True)
+    return library
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """(a fresh private cache folder with an empty jit folder, the libraries' expected names)."""
+    names = _library_names(tmp_path, monkeypatch)
+    folder = tmp_path / "cache"
+    (folder / "jit").mkdir(parents=True, mode=0o700)
+    monkeypatch.setenv("CASBVP_CACHE", str(folder))
+    return folder / "jit", names
+
+
+def test_jit_cache_folders_are_created_private(tmp_path, monkeypatch):
+    monkeypatch.setenv("CASBVP_CACHE", str(tmp_path / "new" / "cache"))
+    sol = _solve_jit()
+    assert sol.stats["jit"] and sol.stats["compiled"]
+    for folder in (tmp_path / "new", tmp_path / "new" / "cache", tmp_path / "new" / "cache" / "jit"):
+        assert folder.stat().st_mode & 0o777 == 0o700
+
+
+def test_a_planted_library_is_never_loaded(cache, tmp_path):
+    folder, names = cache
+    marker = tmp_path / "marker"
+    planted = _planted_library(tmp_path, marker)
+    for name in names:
+        shutil.copy(planted, folder / name)
+    sol = _solve_jit()
+    assert not marker.exists()
+    # Not the one casbvp built: replaced by a build of its own, and the solve is compiled and solved.
+    assert sol.success and sol.stats["jit"] and sol.stats["compiled"]
+    assert "jit not used" not in sol.message
+    assert _solve_jit().stats["compiled"] is False  # the rebuilt library is trusted next time
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("how", ["writable by group", "owned by another user"])
+def test_a_cache_others_can_write_into_is_refused(cache, tmp_path, monkeypatch, how):
+    folder, names = cache
+    marker = tmp_path / "marker"
+    planted = _planted_library(tmp_path, marker)
+    for name in names:
+        shutil.copy(planted, folder / name)
+        # Whoever can write into the folder can also write the hash beside the library.
+        (folder / (name + ".sha256")).write_text(hashlib.sha256(planted.read_bytes()).hexdigest() + "\n")
+    if how == "writable by group":
+        folder.chmod(0o770)
+    else:
+        real = os.geteuid()
+        monkeypatch.setattr(os, "geteuid", lambda: real + 1)
+    sol = _solve_jit()
+    assert not marker.exists()
+    assert sol.success and not sol.stats["jit"]
+    assert "jit not used: jit cache folder" in sol.message and "\n" not in sol.message
+    assert ("writable by group or others (mode 0770)" if how == "writable by group" else "owned by user id") \
+        in sol.message
+
+
+def test_a_truncated_library_is_rebuilt_once(cache, tmp_path):
+    folder, names = cache
+    for name in names:
+        built = tmp_path / "first" / "jit" / name
+        (folder / name).write_bytes(built.read_bytes()[: built.stat().st_size // 2])
+        recorded = built.with_name(name + ".sha256")
+        if recorded.exists():  # the recorded hash comes along: the file is damaged, not unknown
+            shutil.copy(recorded, folder / recorded.name)
+    sol = _solve_jit()
+    assert sol.success and sol.stats["jit"] and sol.stats["compiled"]
+    assert "jit not used" not in sol.message and len(sol.message) < 600
+    for name in names:
+        recorded = (folder / (name + ".sha256")).read_text().strip()
+        assert recorded == hashlib.sha256((folder / name).read_bytes()).hexdigest()
