@@ -276,7 +276,7 @@ def _guess(text, model):
         pass
     from pathlib import Path
 
-    if Path(text).is_file():
+    if Path(text).exists():  # StoredGuess refuses what is not a regular file, and says so
         from .solvers.stored import StoredGuess
 
         return StoredGuess(text, model, label="--guess")

@@ -1,13 +1,18 @@
 """Hostile and careless input: what casbvp refuses, and what it never does (issue 15)."""
 
+import contextlib
 import hashlib
 import os
 import shutil
+import signal
 import subprocess
+from pathlib import Path
 
 import pytest
 
 import casbvp
+from casbvp.cli import main
+from casbvp.solvers.stored import MAX_BYTES, StoredGuess
 
 
 # --- the compiled-code cache ------------------------------------------------------------------
@@ -112,3 +117,72 @@ def test_a_truncated_library_is_rebuilt_once(cache, tmp_path):
     for name in names:
         recorded = (folder / (name + ".sha256")).read_text().strip()
         assert recorded == hashlib.sha256((folder / name).read_bytes()).hexdigest()
+
+
+# --- guess files --------------------------------------------------------------------------------
+
+PROBLEM = ('[model]\nkind = "van_der_pol"\n[interval]\na = 0.0\nb = 1.0\n'
+           '[bc.a]\nx = 1.0\n[bc.b]\nx = 0.5\n')
+SECRET = "root:$6$Zq9x2SECRETHASHvalue0123:19000:0:99999:7:::\ndaemon:*:19000:0:99999:7:::\n"
+
+
+def _refused(argv, tmp_path, capsys):
+    """The single stderr line of a command that must exit 2 and write nothing."""
+    out = tmp_path / "out"
+    code = main(argv + ["--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert not out.exists()
+    return err[0]
+
+
+@contextlib.contextmanager
+def _at_most(seconds):
+    """Fail instead of hanging (a FIFO without a writer blocks an open for ever)."""
+    def expire(*_):
+        raise TimeoutError(f"still blocked after {seconds} s")
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def test_guess_file_content_never_appears_in_a_message(tmp_path, capsys):
+    secret = tmp_path / "shadow"
+    secret.write_text(SECRET)
+    line = _refused(["solve", "table4-set1-fdv", "--guess", str(secret)], tmp_path, capsys)
+    assert "not a trajectory CSV" in line and "SECRET" not in line and "daemon" not in line
+    problem_file = tmp_path / "p.toml"
+    problem_file.write_text(PROBLEM + '[solver]\nguess_file = "shadow"\n')
+    with pytest.raises(ValueError, match="not a trajectory CSV") as err:
+        casbvp.load(problem_file)
+    assert "SECRET" not in str(err.value) and "daemon" not in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "/dev/zero", "folder"])
+def test_guess_file_must_be_a_regular_file(tmp_path, capsys, kind):
+    path = {"fifo": tmp_path / "fifo", "/dev/zero": Path("/dev/zero"), "folder": tmp_path}[kind]
+    if kind == "fifo":
+        os.mkfifo(path)
+    line = _refused(["solve", "table4-set1-fdv", "--guess", str(path)], tmp_path, capsys)
+    assert f"--guess {str(path)!r} is not a regular file" in line
+    with _at_most(10), pytest.raises(ValueError, match="is not a regular file"):
+        StoredGuess(path, casbvp.van_der_pol())
+
+
+def test_guess_file_size_is_bounded_before_reading(tmp_path):
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as stream:
+        stream.truncate(MAX_BYTES + 1)  # sparse: nothing is allocated
+    with pytest.raises(ValueError, match=f"at most {MAX_BYTES // 2**20} MB"):
+        StoredGuess(big, casbvp.van_der_pol())
+
+
+def test_guess_file_with_a_byte_order_mark(tmp_path):
+    path = tmp_path / "bom.csv"
+    path.write_text("t,x,v\n0,1,2\n1,3,4\n", encoding="utf-8-sig")
+    guess = StoredGuess(path, casbvp.van_der_pol())
+    assert guess([0.5]).ravel().tolist() == pytest.approx([2.0, 3.0], abs=1e-15)
