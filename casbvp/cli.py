@@ -141,7 +141,9 @@ def _parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="evaluate a problem over a parameter grid: stability maps, BVP sweeps",
                         epilog="Exit codes: 0 every point evaluated, 1 some points failed, 2 bad input.")
-    sw.add_argument("file", help="problem file, or a bundled problem name")
+    sw.add_argument("file", help="problem file, a bundled problem name, or MODULE:FUNCTION -- a builder that "
+                                 "returns a Model, BVP or System; it is imported and run, with your rights, so "
+                                 "name only code you trust (standard-library modules are refused)")
     sw.add_argument("--param", action="append", default=[], required=True, metavar="SPEC",
                     help="NAME=lo:hi:n, NAME=log:lo:hi:n or NAME=v1,v2,... (with --lhs: NAME=lo:hi); repeatable")
     sw.add_argument("--what", choices=["stability", "bvp", "periodic", "simulate"], default="stability",

@@ -152,13 +152,13 @@ def problem_spec(problem) -> dict:
         if "<" in problem.__qualname__ or problem.__module__ == "__main__":
             raise InputError("a builder function must be importable on the workers (defined at module level in "
                              f"an importable module), got {problem.__module__}.{problem.__qualname__}")
-        return {"builder": f"{problem.__module__}:{problem.__qualname__}"}
+        return {"builder": _checked_builder(f"{problem.__module__}:{problem.__qualname__}")}
     if isinstance(problem, dict):
         return dict(problem)
     if isinstance(problem, (str, Path)):
         text = str(problem)
         if re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", text) and not Path(text).exists():
-            return {"builder": text}
+            return {"builder": _checked_builder(text)}
         path = resolve(problem)
         try:
             return {"toml": path.read_text(encoding="utf-8"), "source": str(path)}
@@ -166,6 +166,19 @@ def problem_spec(problem) -> dict:
             raise InputError(f"{path}: cannot read the file ({err.__class__.__name__})") from None
     raise InputError("`problem` must be a problem file, a bundled problem name or an importable builder function, "
                      f"got {type(problem).__name__}")
+
+
+def _checked_builder(text: str) -> str:
+    """``text`` ("module:function"), refused when the module is Python's own: a builder is imported
+    and called, so ``os:system`` or ``this:x`` would run code that builds no problem."""
+    import sys
+
+    top = text.partition(":")[0].split(".")[0]
+    if top in sys.stdlib_module_names or top in sys.builtin_module_names:
+        raise InputError(f"the builder {text!r} names the standard-library module {top!r}; a builder is imported "
+                         "and called to build the problem, so it must be a function of your own that returns a "
+                         "Model, BVP or System")
+    return text
 
 
 _SYSTEMS: dict = {}
@@ -187,12 +200,25 @@ def _system(spec: dict):
         system = system_from_dict(tomllib.loads(spec["toml"]), source=spec.get("source"))
     elif "builder" in spec:
         import importlib
+        import inspect
 
-        module, _, name = spec["builder"].partition(":")
+        module, _, name = _checked_builder(spec["builder"]).partition(":")
         try:
-            built = getattr(importlib.import_module(module), name)(**spec.get("kwargs", {}))
+            function = getattr(importlib.import_module(module), name)
         except (ImportError, AttributeError) as err:
             raise InputError(f"cannot import the builder {spec['builder']!r}: {err}") from None
+        if not callable(function):
+            raise InputError(f"the builder {spec['builder']!r} is a {type(function).__name__}, not a function; "
+                             "expected one that returns a Model, BVP or System")
+        kwargs = spec.get("kwargs", {})
+        try:
+            inspect.signature(function).bind(**kwargs)
+        except TypeError as err:  # the call itself would fail: say so, not a traceback
+            raise InputError(f"the builder {spec['builder']!r} cannot be called with "
+                             f"{'arguments ' + ', '.join(kwargs) if kwargs else 'no arguments'}: {err}") from None
+        except ValueError:  # no signature to check (some compiled functions): the call will tell
+            pass
+        built = function(**kwargs)
         if isinstance(built, BVP):
             system = System(built.model, dict(built.params), dict(built.inputs), built.title, {}, built, None)
         elif isinstance(built, Model):

@@ -186,3 +186,43 @@ def test_guess_file_with_a_byte_order_mark(tmp_path):
     path.write_text("t,x,v\n0,1,2\n1,3,4\n", encoding="utf-8-sig")
     guess = StoredGuess(path, casbvp.van_der_pol())
     assert guess([0.5]).ravel().tolist() == pytest.approx([2.0, 3.0], abs=1e-15)
+
+
+# --- sweep builders ------------------------------------------------------------------------------
+
+def not_a_problem():
+    return 42
+
+
+def needs_an_argument(size):
+    return casbvp.van_der_pol()
+
+
+@pytest.mark.parametrize("builder, fragment", [
+    ("os:system", "names the standard-library module 'os'"),
+    ("this:x", "names the standard-library module 'this'"),  # importing it prints the Zen of Python
+    ("os.path:join", "names the standard-library module 'os'"),
+    ("builtins:exec", "names the standard-library module 'builtins'"),
+    ("sys:exit", "names the standard-library module 'sys'"),
+    ("casbvp:__version__", "is a str, not a function"),
+    ("test_hardening:needs_an_argument", "cannot be called with no arguments"),
+    ("test_hardening:not_a_problem", "returned a int; expected a Model, BVP or System"),
+])
+def test_sweep_builders_that_are_not_problem_builders(tmp_path, capsys, builder, fragment):
+    out = tmp_path / "sweep.parquet"
+    code = main(["sweep", builder, "--param", "mu=0:1:2", "--out", str(out)])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and fragment in err[0], captured.err
+    assert captured.out == "" and not out.exists()
+
+
+def test_sweep_refuses_a_standard_library_function_from_python():
+    with pytest.raises(ValueError, match="names the standard-library module"):
+        casbvp.sweep(os.system, ["mu=0:1:2"])
+
+
+def test_sweep_help_says_that_a_builder_is_run(capsys):
+    with pytest.raises(SystemExit):
+        main(["sweep", "--help"])
+    assert "imported and run" in " ".join(capsys.readouterr().out.split())
