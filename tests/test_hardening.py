@@ -226,3 +226,26 @@ def test_sweep_help_says_that_a_builder_is_run(capsys):
     with pytest.raises(SystemExit):
         main(["sweep", "--help"])
     assert "imported and run" in " ".join(capsys.readouterr().out.split())
+
+
+# --- names ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, char, code", [("ｘ1", "ｘ", "U+FF58"), ("𝑥", "𝑥", "U+1D465"), ("xé", "é", "U+00E9")])
+def test_state_and_parameter_names_must_be_ascii(name, char, code):
+    with pytest.raises(ValueError) as err:
+        casbvp.Model([name, "v"], {name: "v", "v": "-v"})
+    assert str(err.value).startswith(f"state name {name!r} has the non-ASCII character {char!r} ({code}")
+    assert "names must be ASCII identifiers" in str(err.value)
+    with pytest.raises(ValueError, match=f"parameter name {name!r} has the non-ASCII character"):
+        casbvp.Model(["x", "v"], {"x": "v", "v": "-x"}, params={name: 1.0})
+
+
+def test_an_expression_is_not_folded_onto_an_ascii_state(tmp_path, capsys):
+    # Python's parser reads the full-width 'ｘ' as 'x': the model would be x'' = -x, silently.
+    with pytest.raises(ValueError, match=r"has the non-ASCII character 'ｘ' \(U\+FF58, which Python would read as 'x'\)"):
+        casbvp.Model(["x", "v"], {"x": "v", "v": "-ｘ"})
+    path = tmp_path / "p.toml"
+    path.write_text('[model]\nkind = "ode"\nstates = ["x", "v"]\n[model.rhs]\nx = "v"\nv = "-𝑥"\n'
+                    '[interval]\na = 0.0\nb = 1.0\n[bc.a]\nx = 1.0\n[bc.b]\nx = 0.5\n', encoding="utf-8")
+    line = _refused(["solve", str(path)], tmp_path, capsys)
+    assert "model.rhs.v" in line and "U+1D465" in line

@@ -13,6 +13,7 @@ import ast
 import io
 import math
 import tokenize
+import unicodedata
 from collections.abc import Mapping
 
 import casadi as ca
@@ -44,6 +45,19 @@ _BINARY = {
     ast.Div: lambda x, y: x / y,
     ast.Pow: lambda x, y: x**y,
 }
+
+
+def non_ascii(text: str) -> str | None:
+    """The first character of ``text`` outside ASCII, described for a message, or None.
+
+    Python's parser folds identifiers by NFKC: a full-width 'ｘ' or a mathematical-italic '𝑥'
+    would silently become the state 'x'.  Names are refused instead, naming the character."""
+    for char in text:
+        if ord(char) > 127:
+            folded = unicodedata.normalize("NFKC", char)
+            read_as = f", which Python would read as {folded!r}" if folded != char and folded.isascii() else ""
+            return f"the non-ASCII character {char!r} (U+{ord(char):04X}{read_as})"
+    return None
 
 
 def _caret_to_power(text: str) -> str:
@@ -88,6 +102,9 @@ def parse_expression(text: str, symbols: Mapping[str, object], *, where: str = "
         raise ExpressionError(f"{where} is empty; expected an expression such as 'v' or '-k*x'")
     if len(stripped) > MAX_LENGTH:
         raise ExpressionError(f"{where}: expression of {len(stripped)} characters; at most {MAX_LENGTH} are accepted")
+    odd = non_ascii(stripped)
+    if odd:
+        raise ExpressionError(f"{where}: {stripped[:60]!r} has {odd}; expressions and names must be ASCII")
     source = _caret_to_power(stripped)
     try:
         tree = ast.parse(source, mode="eval")

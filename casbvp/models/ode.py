@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError
-from .expr import parse_expression
+from .expr import non_ascii, parse_expression
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\[[0-9]+\])?$")
 
@@ -52,6 +52,9 @@ class Symbols:
 def _check_names(kind: str, names: Sequence[str]) -> list[str]:
     names = list(names)
     for name in names:
+        odd = non_ascii(name) if isinstance(name, str) else None
+        if odd:
+            raise InputError(f"{kind} name {name!r} has {odd}; names must be ASCII identifiers")
         if not isinstance(name, str) or not _NAME.match(name):
             raise InputError(f"{kind} name {name!r} is not a valid name (letters, digits, '_', optional [i])")
     seen = set()
