@@ -80,16 +80,27 @@ def resolve(path_or_name) -> Path:
     raise ProblemFileError(f"{path_or_name}: no such file or bundled problem (see `casbvp list`){hint}")
 
 
-def _read(path):
-    path = resolve(path)
+def read_problem_text(path: Path) -> str:
+    """A problem file's text; a byte-order mark (as some Windows editors write) is not part of it."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise ProblemFileError(f"{path}: cannot read the file ({err.__class__.__name__})") from None
+
+
+def parse_toml(text: str, where) -> dict:
+    """The TOML document ``text`` (from ``where``, for messages), any failure a ProblemFileError."""
     try:
-        return path, tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ProblemFileError(f"{path}: not valid TOML: {err}") from None
+        raise ProblemFileError(f"{where}: not valid TOML: {err}") from None
+    except RecursionError:  # tomllib recurses once per nesting level of arrays and inline tables
+        raise ProblemFileError(f"{where}: not valid TOML: arrays or inline tables nested too deeply") from None
+
+
+def _read(path):
+    path = resolve(path)
+    return path, parse_toml(read_problem_text(path), path)
 
 
 def load(path) -> BVP:

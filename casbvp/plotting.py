@@ -60,7 +60,9 @@ def _suptitle(fig, text: str, fontsize: float = 10):
     # About 0.55 em per character in DejaVu Sans; 0.6 leaves a margin at the edges.
     max_chars = max(30, int(fig.get_figwidth() * 72 / (0.6 * fontsize)))
     lines = [part for line in text.split("\n") for part in _wrap(line, max_chars)]
-    return fig.suptitle("\n".join(lines), fontsize=fontsize)
+    # Titles are text (a problem file's title, a model's name), not mathtext: a stray '$' or '^'
+    # between dollars must not fail the figure after the solve.
+    return fig.suptitle("\n".join(lines), fontsize=fontsize, parse_math=False)
 
 
 # Above this many segments the shooting nodes on a curve read as scattered data points: they are

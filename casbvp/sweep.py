@@ -146,7 +146,7 @@ def grid_points(axes, lhs: int | None = None, seed: int = 0):
 def problem_spec(problem) -> dict:
     """What a worker needs to build the problem: a problem file's text, or an importable builder
     (``"package.module:function"`` or such a function) that returns a Model, BVP or System."""
-    from .io import resolve
+    from .io import read_problem_text, resolve
 
     if callable(problem) and hasattr(problem, "__module__") and hasattr(problem, "__qualname__"):
         if "<" in problem.__qualname__ or problem.__module__ == "__main__":
@@ -160,10 +160,7 @@ def problem_spec(problem) -> dict:
         if re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", text) and not Path(text).exists():
             return {"builder": _checked_builder(text)}
         path = resolve(problem)
-        try:
-            return {"toml": path.read_text(encoding="utf-8"), "source": str(path)}
-        except (OSError, UnicodeDecodeError) as err:
-            raise InputError(f"{path}: cannot read the file ({err.__class__.__name__})") from None
+        return {"toml": read_problem_text(path), "source": str(path)}
     raise InputError("`problem` must be a problem file, a bundled problem name or an importable builder function, "
                      f"got {type(problem).__name__}")
 
@@ -190,14 +187,13 @@ def _system(spec: dict):
     system = _SYSTEMS.get(key)
     if system is not None:
         return system
-    from .io import System, system_from_dict
+    from .io import System, parse_toml, system_from_dict
     from .models.ode import Model
     from .problem import BVP
 
     if "toml" in spec:
-        import tomllib
-
-        system = system_from_dict(tomllib.loads(spec["toml"]), source=spec.get("source"))
+        system = system_from_dict(parse_toml(spec["toml"], spec.get("source") or "the problem"),
+                                  source=spec.get("source"))
     elif "builder" in spec:
         import importlib
         import inspect

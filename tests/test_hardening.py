@@ -249,3 +249,34 @@ def test_an_expression_is_not_folded_onto_an_ascii_state(tmp_path, capsys):
                     '[interval]\na = 0.0\nb = 1.0\n[bc.a]\nx = 1.0\n[bc.b]\nx = 0.5\n', encoding="utf-8")
     line = _refused(["solve", str(path)], tmp_path, capsys)
     assert "model.rhs.v" in line and "U+1D465" in line
+
+
+# --- problem files that once gave a traceback ----------------------------------------------------
+
+def test_a_toml_nested_too_deeply_is_one_line(tmp_path, capsys):
+    path = tmp_path / "deep.toml"
+    path.write_text("x = " + "[" * 100_000 + "]" * 100_000 + "\n" + PROBLEM)
+    line = _refused(["solve", str(path)], tmp_path, capsys)
+    assert line.endswith("deep.toml: not valid TOML: arrays or inline tables nested too deeply")
+    line = _refused(["sweep", str(path), "--param", "mu=0:1:2"], tmp_path, capsys)
+    assert "nested too deeply" in line
+
+
+def test_a_problem_file_with_a_byte_order_mark_is_read(tmp_path):
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_text('title = "marked"\n' + PROBLEM, encoding="utf-8")
+    marked.write_text('title = "marked"\n' + PROBLEM, encoding="utf-8-sig")
+    assert marked.read_bytes().startswith(b"\xef\xbb\xbf")
+    bvp, reference = casbvp.load(marked), casbvp.load(plain)
+    assert bvp.title == reference.title == "marked" and bvp.interval == reference.interval
+
+
+def test_a_title_that_is_not_mathtext_does_not_lose_the_results(tmp_path):
+    # Two dollars make matplotlib parse what is between them as mathtext, and '\frac{m1' is not.
+    path = tmp_path / "title.toml"
+    path.write_text('title = "mass ratio $\\\\frac{m1$ of the chain"\n' + PROBLEM)
+    sol = casbvp.solve(casbvp.load(path), segments=4, step=0.01, accuracy=1e-4, throw=False)
+    assert sol.success
+    sol.save(tmp_path / "out")
+    for name in ("trajectory.csv", "summary.json", "xt.png", "phase.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
