@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import tempfile
+import time
 from enum import Enum
 from pathlib import Path
 
@@ -223,23 +225,34 @@ class Solution:
     def save(self, directory) -> dict:
         """Write ``trajectory.csv``, ``summary.json``, ``xt.png`` and ``phase.png`` into ``directory``.
 
-        Every file is written under a temporary name and renamed into place, so an interrupted save
-        leaves either the previous file or the complete new one.
+        Every file is written under a temporary name (in a hidden ``.casbvp-*`` folder) and renamed
+        into place, so an interrupted save leaves either the previous file or the complete new one.
+        ``summary.json``, which says whether the problem was solved, comes last: it is removed
+        first when an earlier save left one, and written only once every other file is in place,
+        so a killed save never leaves a verdict beside results it does not describe -- nor one in
+        the hidden folder.  Hidden folders that killed saves left behind are removed by the next.
         """
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
+        remove_stale_work(directory)
         paths = {}
-        with tempfile.TemporaryDirectory(dir=directory, prefix=".casbvp-") as work:
+        with tempfile.TemporaryDirectory(dir=directory, prefix=WORK_PREFIX) as work, _claimed(Path(work)):
             work = Path(work)
             self.to_dataframe().to_csv(work / "trajectory.csv", index=False)
-            (work / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
             self.plot(work / "xt.png")
             if self.model.pairs or self.model.n_states >= 2:
                 self.phase_plot(work / "phase.png")
             self._save_extra(work)
+            summary = json.dumps(self.summary(), indent=2) + "\n"
+            with contextlib.suppress(FileNotFoundError):
+                (directory / "summary.json").unlink()
             for item in sorted(work.iterdir()):
-                os.replace(item, directory / item.name)
-                paths[item.stem] = str(directory / item.name)
+                if item.name != _LOCK:
+                    os.replace(item, directory / item.name)
+                    paths[item.stem] = str(directory / item.name)
+            (work / "summary.json").write_text(summary)
+            os.replace(work / "summary.json", directory / "summary.json")
+            paths["summary"] = str(directory / "summary.json")
         # A figure an earlier save wrote but this one does not (a model without phase planes)
         # would otherwise sit beside results it does not belong to.
         for name in _SAVED_FILES:
@@ -256,6 +269,55 @@ class Solution:
 
 
 _SAVED_FILES = ("trajectory.csv", "summary.json", "xt.png", "phase.png", "multipliers.png")
+
+# The hidden folders saves write in, and the file each save holds locked in its own while it runs.
+WORK_PREFIX = ".casbvp-"
+_LOCK = ".in-use"
+# When this process began (near enough: when casbvp was imported): a hidden folder last changed
+# before then belongs to an earlier run.
+_RUN_STARTED = time.time()
+# A folder without a lock file (from an older casbvp, or a writer that holds none) is removed only
+# once it is also this old: no save takes that long between two files.
+_UNLOCKED_STALE_SECONDS = 600.0
+
+
+@contextlib.contextmanager
+def _claimed(work: Path):
+    """Hold ``work``'s lock for the save: while a process lives and saves, its folder is in use."""
+    import fcntl
+
+    with open(work / _LOCK, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def remove_stale_work(directory: Path) -> list[Path]:
+    """Remove the hidden ``.casbvp-*`` folders in ``directory`` that killed saves left: last changed
+    before this run began and not in use (nobody holds their lock); the removed folders."""
+    import fcntl
+    import shutil
+
+    removed = []
+    for work in directory.glob(WORK_PREFIX + "*"):
+        try:
+            if not work.is_dir() or work.is_symlink() or work.stat().st_mtime >= _RUN_STARTED:
+                continue
+            lock_path = work / _LOCK
+            if not lock_path.exists():
+                if time.time() - work.stat().st_mtime < _UNLOCKED_STALE_SECONDS:
+                    continue
+                shutil.rmtree(work)
+            else:
+                with open(lock_path) as lock:
+                    try:
+                        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    except BlockingIOError:
+                        continue  # a live save holds it
+                    shutil.rmtree(work)
+        except OSError:  # removed meanwhile by another run, or not ours to remove: leave it
+            continue
+        removed.append(work)
+    return removed
 
 
 def _json_float(value: float):

@@ -2,10 +2,13 @@
 
 import contextlib
 import hashlib
+import json
 import os
 import shutil
 import signal
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -280,3 +283,76 @@ def test_a_title_that_is_not_mathtext_does_not_lose_the_results(tmp_path):
     sol.save(tmp_path / "out")
     for name in ("trajectory.csv", "summary.json", "xt.png", "phase.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
+
+
+# --- killed saves ----------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_solution(tmp_path_factory):
+    path = tmp_path_factory.mktemp("problem") / "p.toml"
+    path.write_text(PROBLEM)
+    sol = casbvp.solve(casbvp.load(path), segments=4, step=0.01, accuracy=1e-4)
+    return path, sol
+
+
+def _hidden_folder(directory, name, *, locked_file=True, age=3600.0):
+    """A `.casbvp-*` folder as a killed save leaves it, last changed `age` seconds before this run."""
+    from casbvp.solution import _RUN_STARTED
+
+    work = directory / name
+    work.mkdir(parents=True)
+    (work / "summary.json").write_text('{"success": true}\n')
+    if locked_file:
+        (work / ".in-use").write_text("")
+    os.utime(work, (_RUN_STARTED - age, _RUN_STARTED - age))
+    return work
+
+
+@pytest.mark.parametrize("locked_file, age", [(True, 5.0), (False, 3600.0)])
+def test_a_save_removes_what_killed_saves_left(tmp_path, small_solution, locked_file, age):
+    stale = _hidden_folder(tmp_path / "out", ".casbvp-killed", locked_file=locked_file, age=age)
+    small_solution[1].save(tmp_path / "out")
+    assert not stale.exists()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["phase.png", "summary.json", "trajectory.csv",
+                                                                     "xt.png"]
+
+
+def test_a_save_leaves_folders_in_use_or_too_recent(tmp_path, small_solution):
+    import fcntl
+
+    busy = _hidden_folder(tmp_path / "out", ".casbvp-busy")
+    recent = _hidden_folder(tmp_path / "out", ".casbvp-recent", locked_file=False, age=5.0)
+    with open(busy / ".in-use") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # as a save running in another process holds it
+        small_solution[1].save(tmp_path / "out")
+        assert busy.exists() and recent.exists()
+
+
+KILLED_SAVE = """
+import os, signal, sys
+import casbvp
+sol = casbvp.solve(casbvp.load(sys.argv[1]), segments=4, step=0.01, accuracy=1e-4)
+assert sol.success
+os.replace = lambda *args: os.kill(os.getpid(), signal.SIGKILL)  # killed as it starts moving files in
+sol.save(sys.argv[2])
+"""
+
+
+def test_a_killed_save_leaves_no_verdict(tmp_path, small_solution, monkeypatch):
+    path, sol = small_solution
+    out = tmp_path / "out"
+    sol.save(out)  # an earlier run's results
+    env = dict(os.environ, MPLBACKEND="Agg")
+    result = subprocess.run([sys.executable, "-c", KILLED_SAVE, str(path), str(out)], env=env, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    # The earlier summary is gone (it would vouch for files being replaced); none in the hidden folder.
+    assert not (out / "summary.json").exists()
+    (hidden,) = out.glob(".casbvp-*")
+    assert not any("success" in p.read_text(errors="replace") for p in hidden.rglob("*") if p.is_file())
+    # The next run cleans the folder up and writes complete results.
+    import casbvp.solution
+
+    monkeypatch.setattr(casbvp.solution, "_RUN_STARTED", time.time() + 1.0)
+    sol.save(out)
+    assert not list(out.glob(".casbvp-*")) and json.loads((out / "summary.json").read_text())["success"] is True
