@@ -266,6 +266,15 @@ def check_grid(intervals, substeps, control) -> None:
         raise InputError(f"`intervals` must be a positive integer, got {intervals!r}")
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
         raise InputError(f"`substeps` must be a positive integer, got {substeps!r}")
+    # The same bounds as a BVP's shooting grid: every interval and RK4 substep is part of the NLP.
+    from .integrators import MAX_TOTAL_STEPS
+    from .solvers.shooting import MAX_SEGMENTS
+
+    if intervals > MAX_SEGMENTS:
+        raise InputError(f"`intervals` must be at most {MAX_SEGMENTS}, got {intervals}")
+    if intervals * substeps > MAX_TOTAL_STEPS:
+        raise InputError(f"`intervals` × `substeps` = {intervals * substeps:.3g} RK4 steps; at most "
+                         f"{MAX_TOTAL_STEPS:.0e} are allowed")
     if control not in INPUT_SHAPES:
         raise InputError(f"`control` must be one of {', '.join(INPUT_SHAPES)}, got {control!r}")
 

@@ -61,6 +61,40 @@ class Axis:
     log: bool = False
 
 
+# The points, their task lists and the rows of results are held by the process that runs the
+# sweep: about 380 MB per million points before any result (measured on a 2-D grid), so a sweep of
+# 1e9 points would take hundreds of GB before evaluating the first.
+MAX_POINTS = 2_000_000
+
+
+def max_workers() -> int:
+    """Local worker processes this machine can run at once: the cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _local_cluster_size(scheduler: str) -> int | None:
+    """N of ``local:N`` (checked against the cores), or None for a scheduler's address."""
+    match = re.fullmatch(r"local:(\d+)", scheduler)
+    if match:
+        n = int(match.group(1))
+        if n < 1 or n > max_workers():
+            raise InputError(f"--scheduler local:N needs 1 ≤ N ≤ {max_workers()} (the cores this machine has for "
+                             f"it), got {scheduler!r}")
+        return n
+    if scheduler.startswith("local"):
+        raise InputError(f"--scheduler must be local:N or a scheduler address, got {scheduler!r}")
+    return None
+
+
+def _check_points(count: int, what: str) -> None:
+    if count > MAX_POINTS:
+        raise InputError(f"{what} gives {count:.3g} points; a sweep may have at most {MAX_POINTS:,} "
+                         "(split it into several sweeps)")
+
+
 def parse_param(text: str, *, lhs: bool = False) -> Axis:
     """``name=lo:hi:n`` (n points, ends included), ``name=log:lo:hi:n``, ``name=v1,v2,v3``, or with
     ``lhs`` ``name=lo:hi`` / ``name=log:lo:hi`` (a range for the Latin hypercube)."""
@@ -84,6 +118,7 @@ def parse_param(text: str, *, lhs: bool = False) -> Axis:
             if not re.fullmatch(r"\d+", count) or int(count) < 1:
                 raise InputError(f"--param {name}: the number of points must be a positive integer, got {count!r}")
             count = int(count)
+            _check_points(count, f"--param {name}")
             _check_range(name, low, high, log)
             values = np.geomspace(low, high, count) if log else np.linspace(low, high, count)
             return Axis(name, tuple(float(v) for v in values), low, high, log)
@@ -123,6 +158,7 @@ def grid_points(axes, lhs: int | None = None, seed: int = 0):
     if lhs is not None:
         if isinstance(lhs, bool) or not isinstance(lhs, (int, np.integer)) or lhs < 1:
             raise InputError(f"--lhs must be a positive number of points, got {lhs!r}")
+        _check_points(int(lhs), "--lhs")
         from scipy.stats import qmc
 
         unit = qmc.LatinHypercube(d=len(axes), seed=seed).random(int(lhs))
@@ -136,6 +172,8 @@ def grid_points(axes, lhs: int | None = None, seed: int = 0):
                 columns[axis.name] = axis.low + unit[:, j] * (axis.high - axis.low)
         frame = pd.DataFrame(columns)
     else:
+        _check_points(math.prod(len(a.values) for a in axes), "the grid of " + " × ".join(
+            f"{len(a.values)} {a.name}" for a in axes))
         mesh = np.meshgrid(*[np.asarray(a.values) for a in axes], indexing="ij")
         frame = pd.DataFrame({a.name: m.reshape(-1) for a, m in zip(axes, mesh)})
     frame.insert(0, "point", np.arange(len(frame)))
@@ -472,6 +510,12 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     started = time.perf_counter()
     if what not in WHATS:
         raise InputError(f"unknown --what {what!r}; expected one of: {', '.join(WHATS)}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
+        raise InputError(f"`workers` must be a positive integer, got {workers!r}")
+    if workers is not None and workers > max_workers():
+        raise InputError(f"`workers` must be at most {max_workers()} (the cores this machine has for it), got {workers}")
+    if scheduler is not None:
+        _local_cluster_size(scheduler)
     axes = _axes(grid, lhs)
     points = grid_points(axes, lhs=lhs, seed=seed)
     names = [a.name for a in axes]
@@ -482,8 +526,6 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         chunk_size = DEFAULT_CHUNK[what]
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise InputError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
-        raise InputError(f"`workers` must be a positive integer, got {workers!r}")
     if resume and out is None:
         raise InputError("`resume` needs `out`, the dataset to resume")
     options = {"fallback": fallback, "fallback_budget": fallback_budget}
@@ -632,16 +674,11 @@ def _run_dask(scheduler, spec, what, names, todo, options, finished, bar):
     except ImportError:
         raise InputError("--scheduler needs dask.distributed: pip install 'casbvp[cluster]'") from None
     cluster = None
-    match = re.fullmatch(r"local:(\d+)", scheduler)
-    if match:
-        n = int(match.group(1))
-        if n < 1:
-            raise InputError(f"--scheduler local:N needs N ≥ 1, got {scheduler!r}")
+    n = _local_cluster_size(scheduler)
+    if n is not None:
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                host="127.0.0.1")
         client = Client(cluster)
-    elif scheduler.startswith("local"):
-        raise InputError(f"--scheduler must be local:N or a scheduler address, got {scheduler!r}")
     else:
         try:
             client = Client(scheduler, timeout="20s")

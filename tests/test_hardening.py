@@ -356,3 +356,27 @@ def test_a_killed_save_leaves_no_verdict(tmp_path, small_solution, monkeypatch):
     monkeypatch.setattr(casbvp.solution, "_RUN_STARTED", time.time() + 1.0)
     sol.save(out)
     assert not list(out.glob(".casbvp-*")) and json.loads((out / "summary.json").read_text())["success"] is True
+
+
+# --- sizes bounded before any work ------------------------------------------------------------------
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--param", "mu=0:1:1000000000"], "--param mu gives 1e+09 points; a sweep may have at most 2,000,000"),
+    (["--param", "mu=0:1:100000", "--param", "mu2=0:1:100000"], "the grid of 100000 mu × 100000 mu2 gives 1e+10"),
+    (["--lhs", "1000000000", "--param", "mu=0:1"], "--lhs gives 1e+09 points"),
+    (["--workers", "1000", "--param", "mu=0:1:3"], "`workers` must be at most {cores} (the cores this machine has"),
+    (["--scheduler", "local:1000", "--param", "mu=0:1:3"], "local:N needs 1 ≤ N ≤ {cores}"),
+])
+def test_sweep_sizes_are_bounded(tmp_path, capsys, extra, fragment):
+    from casbvp.sweep import max_workers
+
+    line = _refused(["sweep", "van-der-pol", *extra], tmp_path, capsys)
+    assert fragment.format(cores=max_workers()) in line
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--intervals", "1000000000"], "`intervals` must be at most 100000, got 1000000000"),
+    (["--substeps", "1000000000"], "`intervals` × `substeps` = 2e+11 RK4 steps; at most 1e+07"),
+])
+def test_control_grid_sizes_are_bounded(tmp_path, capsys, extra, fragment):
+    assert fragment in _refused(["control", "van-der-pol-actuated", *extra], tmp_path, capsys)
