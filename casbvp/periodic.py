@@ -283,6 +283,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
 def _check_grid(segments, step) -> None:
     if segments is not None and (isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 1):
         raise InputError(f"`segments` must be a positive integer, got {segments!r}")
+    from .solvers.shooting import MAX_SEGMENTS  # the bound of every shooting grid, checked before any work
+
+    if segments is not None and segments > MAX_SEGMENTS:
+        raise InputError(f"`segments` must be at most {MAX_SEGMENTS}, got {segments}")
     if step is not None and (isinstance(step, bool) or not isinstance(step, (int, float, np.floating))
                              or not math.isfinite(step) or step <= 0):
         raise InputError(f"`step` must be a positive number of seconds, got {step!r}")

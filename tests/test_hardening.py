@@ -380,3 +380,10 @@ def test_sweep_sizes_are_bounded(tmp_path, capsys, extra, fragment):
 ])
 def test_control_grid_sizes_are_bounded(tmp_path, capsys, extra, fragment):
     assert fragment in _refused(["control", "van-der-pol-actuated", *extra], tmp_path, capsys)
+
+
+def test_periodic_segments_are_bounded(tmp_path, capsys):
+    line = _refused(["periodic", "van-der-pol", "--segments", "1000000000"], tmp_path, capsys)
+    assert "`segments` must be at most 100000, got 1000000000" in line
+    with pytest.raises(ValueError, match="`segments` must be at most 100000"):
+        casbvp.periodic(casbvp.van_der_pol(), segments=10**9)
