@@ -387,3 +387,12 @@ def test_periodic_segments_are_bounded(tmp_path, capsys):
     assert "`segments` must be at most 100000, got 1000000000" in line
     with pytest.raises(ValueError, match="`segments` must be at most 100000"):
         casbvp.periodic(casbvp.van_der_pol(), segments=10**9)
+
+
+def test_max_iter_is_bounded(tmp_path, capsys):
+    from casbvp.solvers import MAX_ITER
+
+    line = _refused(["solve", "table4-set1-fdv", "--max-iter", "1000000000"], tmp_path, capsys)
+    assert f"`max_iter` must be at most {MAX_ITER}, got 1000000000" in line
+    with pytest.raises(ValueError, match=f"at most {MAX_ITER}"):
+        casbvp.solve(casbvp.load("table4-set1-fdv"), max_iter=MAX_ITER + 1)

@@ -30,6 +30,9 @@ METHODS = {"newton": newton, "ipopt": ipopt, "kalnins-lestingi": kalnins_lesting
 
 _SOLVE_DEFAULTS = {"method": "newton", "segments": None, "integrator": None, "step": None, "rtol": None,
                    "atol": None, "tol": 1e-9, "accuracy": DEFAULT_ACCURACY, "max_iter": 50, "guess": None, "jit": False}
+# Newton converges in tens of iterations when it converges, IPOPT's own default stops at 3000: far
+# more only delays the failure report of a problem without a solution, for hours at max_iter=1e9.
+MAX_ITER = 10_000
 
 
 def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, integrator: str | None = None,
@@ -137,6 +140,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     max_iter = settings["max_iter"]
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
         raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")
+    if max_iter > MAX_ITER:
+        raise InputError(f"`max_iter` must be at most {MAX_ITER}, got {max_iter}")
 
     for key in ("step", "rtol", "atol"):
         value = settings[key]
