@@ -19,7 +19,7 @@ from .newton import newton
 from .scipy_bvp import scipy_bvp
 from ..stability import finite_time_growth
 from .accuracy import (DEFAULT_ACCURACY, MAX_REFINEMENTS, MIN_ACCURACY, RK8_BELOW, SAFETY, conditioning_converges,
-                       estimate, refined_settings, rounding_floor, state_scales)
+                       estimate, refined_settings, residual_error, rounding_floor, state_scales)
 from .shooting import Transcription, conditioning, default_segments, factorize, segment_blocks, simulate_nodes, verify
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
@@ -233,25 +233,31 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
             what = "`rtol` and `atol`" if integrator == "cvodes" else "`step`"
             limit = f"{what} fixed by the caller (leave {what} free to let casbvp refine it)"
             break
-        # Rounding limits only where the estimate is down at its level; above it, refining still helps.
-        if floor is not None and error is not None and floor > 0.5 * accuracy and error <= 10.0 * floor:
-            limit = (f"rounding: the conditioning {solution.conditioning:.2g} times what the discrete equations can "
-                     f"be solved to gives errors of about {floor:.1e}; the answer is not determined to the accuracy "
-                     "asked")
-            break
-        if len(history) > 1:
-            before = history[-2]["error_estimate"]
-            if error is not None and before is not None and math.isfinite(before) and not error < 0.5 * before:
-                limit = ("the estimate does not decrease as the step is refined: the problem may have no solution, "
-                         "one that blows up inside the interval, or one its conditions do not determine")
-                break
         if len(history) > MAX_REFINEMENTS:
             limit = f"{MAX_REFINEMENTS} refinements did not reach the accuracy"
             break
-        settings = refined_settings(solution._flow, error if error is not None else math.inf, accuracy)
-        if settings is None:
-            limit = "the step limit: a finer step would exceed the total number of steps allowed"
-            break
+        # Rounding limits only where the estimate is down at its level; above it, refining still helps.
+        if floor is not None and error is not None and floor > 0.5 * accuracy and error <= 10.0 * floor:
+            tighter = _tighter_tol(solution, attempt["tol"], accuracy)
+            if tighter is None:
+                limit = (f"rounding: the conditioning {solution.conditioning:.2g} times what the discrete equations "
+                         f"can be solved to gives errors of about {floor:.1e}; the answer is not determined to the "
+                         "accuracy asked")
+                break
+            # The discrete equations are solved further at the same discretization.
+            attempt = {**attempt, "tol": tighter}
+            settings = _current_discretization(solution)
+        else:
+            if len(history) > 1:
+                before = history[-2]["error_estimate"]
+                if error is not None and before is not None and math.isfinite(before) and not error < 0.5 * before:
+                    limit = ("the estimate does not decrease as the step is refined: the problem may have no "
+                             "solution, one that blows up inside the interval, or one its conditions do not determine")
+                    break
+            settings = refined_settings(solution._flow, error if error is not None else math.inf, accuracy)
+            if settings is None:
+                limit = "the step limit: a finer step would exceed the total number of steps allowed"
+                break
         finer = {**attempt, "segments": len(solution.t_nodes) - 1, **settings}
         try:
             candidate = _solve_once(bvp, name, solution, started=started, **finer)
@@ -276,6 +282,28 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
     return solution
 
 
+def _tighter_tol(solution: Solution, tol: float, accuracy: float) -> float | None:
+    """A tolerance on the discrete equations that makes the conditioning times the residual small
+    against the accuracy, or None where rounding itself (not the residual) is the floor."""
+    conditioning = solution.conditioning
+    if not math.isfinite(conditioning) or rounding_floor(conditioning, 0.0, solution._flow) > 0.25 * accuracy:
+        return None
+    # The residual's share of the floor falls with it: aim it at a tenth of the accuracy.
+    share = max(solution.stats["rounding_floor"] - rounding_floor(conditioning, 0.0, solution._flow), 1e-300)
+    tighter = max(TIGHTEST_TOL, solution.max_residual * min(0.5, 0.1 * accuracy / share))
+    return tighter if tighter < 0.5 * min(tol, solution.max_residual) else None
+
+
+def _current_discretization(solution: Solution) -> dict:
+    """The step (or CVODES tolerances) the solution was computed with, to solve again at it."""
+    stats = solution.stats
+    if stats.get("integrator") == "cvodes":
+        return {"rtol": stats["rtol"], "atol": stats["atol"]}
+    return {"step": stats["step"]}
+
+
+# Tolerances on the discrete equations below this are rounding themselves.
+TIGHTEST_TOL = 1e-14
 # An estimated relative error this large is no discretization error of a solution that exists.
 LARGE_ERROR = 0.01
 
@@ -347,9 +375,14 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
             cond = conditioning(tr, result.z, lu=lu, scale=scale)
             if estimate_error and status is Status.SOLVED:
                 error = estimate(tr, result.z, lu, accuracy, scale)
-                floor = rounding_floor(cond, check["max"], tr.flow)
+                floor = rounding_floor(cond, residual_error(tr, result.z, lu, scale), tr.flow)
                 if not (error["trusted"] and SAFETY * error["max"] <= accuracy):
                     status = Status.ACCURACY_NOT_REACHED
+                elif floor > 0.5 * accuracy:
+                    status = Status.ACCURACY_NOT_REACHED
+                    error["trusted"] = False
+                    error["reason"] = (f"the conditioning {cond:.3g} times the residual reached allows errors of "
+                                       f"{floor:.1e}, more than the accuracy")
                 else:
                     determined = conditioning_converges(tr, result.z, cond, scale)
                     error["coarse_conditioning"] = determined["coarse"]

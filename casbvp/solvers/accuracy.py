@@ -239,11 +239,21 @@ def conditioning_converges(tr, z: np.ndarray, conditioning: float, scale: np.nda
     return {"coarse": value, "agrees": bool(agrees)}
 
 
-def rounding_floor(conditioning: float, max_residual: float, flow) -> float:
-    """The error rounding alone can cause: the conditioning times what the discrete equations can
-    be solved to (the residual reached, or the rounding of the steps of a segment)."""
+def residual_error(tr, z: np.ndarray, lu, scale: np.ndarray) -> float:
+    """The error the residual left at z causes: the next Newton correction J⁻¹ r(z), measured like
+    the error (a sharper bound than the conditioning times the residual)."""
+    r = tr.residual(z)
+    if not np.all(np.isfinite(r)):
+        return math.inf
+    _, pu = tr.unpack(z)
+    return _norm(*_relative(tr, lu.solve(r), scale, pu))
+
+
+def rounding_floor(conditioning: float, residual_error: float, flow) -> float:
+    """The error rounding alone can cause: what the residual left causes, and the conditioning times
+    the rounding of a segment's steps (a few ulps, growing like the square root of their number)."""
     steps = getattr(flow, "steps_per_segment", 1)
-    return conditioning * max(max_residual, 10.0 * EPS * math.sqrt(steps))
+    return residual_error + conditioning * EPS * math.sqrt(steps)
 
 
 def refined_settings(flow, error: float, accuracy: float) -> dict | None:
