@@ -214,6 +214,8 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--budget", type=float, metavar="SECONDS",
                      help="wall-clock limit on each case's fallback (default: none; the fallback's budget of "
                           "continuation steps decides, so the verdicts do not depend on the machine's speed)")
+    rep.add_argument("--accuracy", type=float, help="target for each case's estimated global error (default 1e-8, "
+                                                     "as solve)")
     rep.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     rep.add_argument("--resume", action="store_true", help="keep the cases an earlier run into --out finished (same "
                                                            "problem file and casbvp source); solve the rest")
@@ -660,8 +662,12 @@ def _reproduce(args) -> int:
     if args.budget is not None and not args.budget >= 0:
         raise InputError(f"--budget must be a non-negative number of seconds, got {args.budget:g}")
     select(args.only)  # a bad selection is said before any work
+    if args.accuracy is not None:
+        from .solvers import check_accuracy
+
+        check_accuracy(args.accuracy)
     frame = reproduce(args.out, only=args.only, workers=args.workers, budget=args.budget, progress=not args.quiet,
-                      resume=args.resume, stored_guesses=args.stored_guesses)
+                      resume=args.resume, stored_guesses=args.stored_guesses, accuracy=args.accuracy)
     solved = int(frame["solved"].sum())
     if args.json:
         print(json.dumps({"cases": int(len(frame)), "solved": solved,

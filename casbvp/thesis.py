@@ -309,8 +309,10 @@ def select(only: str | None) -> list[str]:
     return chosen
 
 
-def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_guesses: bool = False) -> dict:
-    """Solve one case, write its trajectory and figures; the summary row.  ``budget``: an optional
+def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_guesses: bool = False,
+                   accuracy: float | None = None) -> dict:
+    """Solve one case to ``accuracy`` (solve's default when None), write its trajectory and figures;
+    the summary row.  ``budget``: an optional
     wall-clock limit in seconds on each fallback (by default its work budget alone decides).  A problem file's stored
     guess (``[solver] guess_file``) is used only with ``stored_guesses``: the report's counts come
     from runs without them."""
@@ -331,7 +333,7 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
     row.update(max_real_eig=float(np.max(eig.real)), linear_stability=verdict.verdict)
     try:
         # Compiled flow maps: the hard cases spend their time in thousands of continuation steps.
-        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget, jit=True)
+        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget, jit=True, accuracy=accuracy)
     except CasbvpError as err:
         row.update(solved=False, status="error", message=str(err), seconds=time.perf_counter() - started)
         return row
@@ -340,13 +342,16 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
     solved_by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct" if sol.success else "")
     # Which limit, if any, stopped the fallback: "steps" (its work budget) or "time" (--budget).
     row.update(fallback_steps=int(sol.stats.get("fallback_steps", 0)), fallback_limit=sol.stats.get("fallback_limit"))
-    sol, refinements, restarted = _refine(bvp, sol, budget=budget)
-    row["step_refinements"] = refinements
-    if restarted:
+    # solve refines the step to the accuracy (and solves afresh at a finer step where the coarse
+    # solution was a spurious one of the discrete equations: table12-comb3-a).
+    row["step_refinements"] = max(0, len(sol.stats.get("refinements") or [None]) - 1)
+    if sol.stats.get("solved_afresh"):
         solved_by += "; solved afresh at a finer step"
     row.update(solved=bool(sol.success), status=sol.status.value, method=sol.method, solved_by=solved_by,
                segments=len(sol.t_nodes) - 1, max_residual=sol.max_residual, conditioning=sol.conditioning,
-               error_estimate=sol.error_estimate)
+               error_estimate=sol.error_estimate, accuracy=sol.stats.get("accuracy"),
+               accuracy_limit=sol.stats.get("accuracy_limit"), integrator=sol.stats.get("integrator"),
+               step=sol.stats.get("step"))
     for name, value in zip(model.states, sol.y_a):
         row[f"{name}(a)"] = float(value)
     for name, value in zip(model.states, sol.y_b):
@@ -453,51 +458,16 @@ def _long_time(model, bvp, y0, positions, horizon) -> str:
     return "decays" if ratio < 0.1 else ("grows" if ratio > 10 else "steady")
 
 
-# The discretization error the report aims at (relative to each state's largest value).
-TARGET_ERROR = 1e-4
-
-
-def _refine(bvp, sol, max_refinements: int = 3, budget: float | None = None):
-    """Re-solve with a smaller RK4 step while the estimated discretization error exceeds
-    TARGET_ERROR: large-amplitude solutions need finer steps than the linearization's h·ω = 0.1.
-    The step follows RK4's h⁴ law; each solve starts from the previous solution.  When that fails,
-    the coarse solution may be a spurious solution of the discrete equations with no ODE solution
-    near it (table12-comb3-a: 28 % estimated error, and the true solution starts at v1(a) = -644
-    m/s, not +416): the case is then solved afresh, fallback and all, at the finer step.
-    Returns (solution, refinements, restarted)."""
-    from .solvers import solve
-
-    done, restarted = 0, False
-    while (sol.success and sol.error_estimate is not None and sol.error_estimate > TARGET_ERROR
-           and done < max_refinements and sol.stats.get("integrator") == "rk4"):
-        factor = min(8.0, max(1.5, (sol.error_estimate / (0.5 * TARGET_ERROR)) ** 0.25))
-        segments, step = len(sol.t_nodes) - 1, sol.stats["step"] / factor
-        finer = solve(bvp, segments=segments, step=step, guess=sol, throw=False, fallback=None, jit=True)
-        done += 1
-        if not _better(finer, sol):
-            fresh = solve(bvp, segments=segments, step=step, throw=False, fallback="auto", fallback_budget=budget,
-                          jit=True)
-            if not _better(fresh, sol):
-                break
-            finer, restarted = fresh, True
-        sol = finer
-    return sol, done, restarted
-
-
-def _better(candidate, current) -> bool:
-    return bool(candidate.success and candidate.error_estimate is not None
-                and candidate.error_estimate < current.error_estimate)
-
-
 def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float | None = None,
-              progress: bool = True, resume: bool = False, stored_guesses: bool = False):
+              progress: bool = True, resume: bool = False, stored_guesses: bool = False, accuracy: float | None = None):
     """Solve the selected cases; returns the summary DataFrame (also written as CSV and Markdown).
 
     Every finished case leaves its summary row in ``out/.rows/<case>.json``, keyed by the problem
     file's content and casbvp's source; with ``resume`` a case whose row matches is not solved again,
     so an interrupted run continues where it stopped.  Every fallback is bounded by its work budget
     (continuation steps, Newton iterations), so the verdicts do not depend on the machine's speed;
-    ``budget`` adds a wall-clock limit in seconds per fallback (None: none).
+    ``budget`` adds a wall-clock limit in seconds per fallback (None: none).  Every case is solved
+    to ``accuracy`` (solve's default 1e-8 when None); the summary says what each reached.
     """
     import pandas as pd
 
@@ -507,7 +477,7 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
     rows = []
     todo = []
     for case_id in ids:
-        done = _stored_row(out, case_id, stored_guesses) if resume else None
+        done = _stored_row(out, case_id, stored_guesses, accuracy) if resume else None
         if done is not None:
             rows.append(done)
         else:
@@ -520,16 +490,18 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
     workers = workers or os.cpu_count() or 1
     if workers == 1 or len(todo) <= 1:
         for case_id in todo:
-            rows.append(_store_row(out, reproduce_case(case_id, str(out), budget, stored_guesses), stored_guesses))
+            rows.append(_store_row(out, reproduce_case(case_id, str(out), budget, stored_guesses, accuracy),
+                                   stored_guesses, accuracy))
             if bar is not None:
                 bar.update(1)
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(reproduce_case, case_id, str(out), budget, stored_guesses) for case_id in todo]
+            futures = [pool.submit(reproduce_case, case_id, str(out), budget, stored_guesses, accuracy)
+                       for case_id in todo]
             for future in as_completed(futures):
-                rows.append(_store_row(out, future.result(), stored_guesses))
+                rows.append(_store_row(out, future.result(), stored_guesses, accuracy))
                 if bar is not None:
                     bar.update(1)
     if bar is not None:
@@ -541,7 +513,7 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
     return frame
 
 
-def _row_key(case_id: str, stored_guesses: bool) -> str:
+def _row_key(case_id: str, stored_guesses: bool, accuracy: float | None = None) -> str:
     """What a stored row depends on: the case's problem file, whether stored guesses were used, and
     casbvp's own source."""
     import hashlib
@@ -550,6 +522,7 @@ def _row_key(case_id: str, stored_guesses: bool) -> str:
 
     digest = hashlib.sha256((problems_dir() / "thesis" / f"{case_id}.toml").read_bytes())
     digest.update(b"stored guesses" if stored_guesses else b"no stored guesses")
+    digest.update(f"accuracy {accuracy!r}".encode())
     digest.update(_source_digest().encode())
     return digest.hexdigest()
 
@@ -570,19 +543,19 @@ def _cases_by_id() -> dict:
     return {case["id"]: case for case in cases()}
 
 
-def _store_row(out: Path, row: dict, stored_guesses: bool) -> dict:
+def _store_row(out: Path, row: dict, stored_guesses: bool, accuracy: float | None = None) -> dict:
     import json
 
     directory = out / ".rows"
     directory.mkdir(exist_ok=True)
     partial = directory / f".{row['case']}.json.partial"
     plain = lambda value: value.item() if hasattr(value, "item") else str(value)  # numpy scalars  # noqa: E731
-    partial.write_text(json.dumps({"key": _row_key(row["case"], stored_guesses), "row": row}, default=plain))
+    partial.write_text(json.dumps({"key": _row_key(row["case"], stored_guesses, accuracy), "row": row}, default=plain))
     os.replace(partial, directory / f"{row['case']}.json")
     return row
 
 
-def _stored_row(out: Path, case_id: str, stored_guesses: bool) -> dict | None:
+def _stored_row(out: Path, case_id: str, stored_guesses: bool, accuracy: float | None = None) -> dict | None:
     import json
 
     path = out / ".rows" / f"{case_id}.json"
@@ -590,7 +563,7 @@ def _stored_row(out: Path, case_id: str, stored_guesses: bool) -> dict | None:
         stored = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return stored["row"] if stored.get("key") == _row_key(case_id, stored_guesses) else None
+    return stored["row"] if stored.get("key") == _row_key(case_id, stored_guesses, accuracy) else None
 
 
 def summary_markdown(frame) -> str:
@@ -603,6 +576,10 @@ def summary_markdown(frame) -> str:
     rows = [[_cell(record.get(c)) for c in columns] for record in frame.to_dict("records")]
     solved = int(frame["solved"].sum())
     lines = [f"# Thesis cases: {solved} of {len(frame)} solved and verified", ""]
+    if "accuracy" in frame and frame["accuracy"].notna().any():
+        lines += [f"Each case solved to an estimated global error within the accuracy "
+                  f"{float(frame['accuracy'].dropna().iloc[0]):g} (relative to each state's largest value); "
+                  "a case that is not says what limits it.", ""]
     if "stored_guess" in frame and frame["stored_guess"].astype(bool).any():
         lines += [f"{int(frame['stored_guess'].astype(bool).sum())} case(s) started from a guess stored with the "
                   "problem file (column stored_guess); the counts of a run without them can differ.", ""]

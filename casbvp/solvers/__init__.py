@@ -183,7 +183,21 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                                 started=started, solve_once=_solve_once)
     if estimate_error and solution.discretely_solved:
         fixed = {key for key in ("step", "rtol", "atol") if settings[key] is not None}
-        solution = _refine_to_accuracy(bvp, name, solution, attempt, fixed, started)
+        afresh = None
+        if fallback == "auto" and name == "newton":
+            def afresh(finer):
+                """A solve from the caller's guess, fallback and all, at finer settings: the coarse
+                solution may be a spurious one of the discrete equations with nothing near it."""
+                from ..fallback import MAX_STEPS, run_fallback
+
+                first = _solve_once(bvp, name, settings["guess"], started=started, **finer)
+                if first.discretely_solved:
+                    return first
+                return run_fallback(bvp, first, finer, settings["guess"],
+                                    budget=None if fallback_budget is None else float(fallback_budget),
+                                    max_steps=MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps),
+                                    started=started, solve_once=_solve_once)
+        solution = _refine_to_accuracy(bvp, name, solution, attempt, fixed, started, afresh)
     if verbose:
         import sys
 
@@ -215,9 +229,11 @@ def _refinement_record(solution: Solution, started: float) -> dict:
             "observed_order": stats.get("observed_order"), "seconds": round(time.perf_counter() - started, 4)}
 
 
-def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set, started: float) -> Solution:
+def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set, started: float,
+                        afresh=None) -> Solution:
     """Refine the step (CVODES: the tolerances) from the last solution until the trusted estimate
-    meets the accuracy, or say what stops it."""
+    meets the accuracy, or say what stops it.  ``afresh(settings)``, where given, solves anew at the
+    finer settings when starting from the last solution does not."""
     accuracy = attempt["accuracy"]
     history = [_refinement_record(solution, started)]
     limit = None
@@ -264,6 +280,10 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
         except InputError as err:  # a refined step beyond a limit that is checked when the flow is built
             limit = f"the step limit: {err}"
             break
+        if not candidate.discretely_solved and afresh is not None:
+            history.append(_refinement_record(candidate, started))
+            candidate = afresh(finer)
+            candidate.stats["solved_afresh"] = candidate.discretely_solved
         history.append(_refinement_record(candidate, started))
         if not candidate.discretely_solved:
             limit = (f"the finer discretization ({_describe_settings(settings)}) did not solve: "
