@@ -29,9 +29,12 @@ def linear_chain():
 
 
 def both(bvp, segments, step=0.02, guess=None, elimination="auto"):
-    """Newton and kalnins-lestingi on the same RK4 step and segments."""
-    ref = casbvp.solve(bvp, "newton", segments=segments, step=step, guess=guess)
-    sol = casbvp.solve(bvp, KL, segments=segments, step=step, guess=guess, elimination=elimination)
+    """Newton and kalnins-lestingi on the same RK4 step and segments.  The fixed step is kept as
+    given, so the verdict is accuracy_not_reached where it is too coarse for the default accuracy:
+    what is compared here is the two methods' solutions of the same discrete equations."""
+    ref = casbvp.solve(bvp, "newton", segments=segments, step=step, guess=guess, throw=False)
+    sol = casbvp.solve(bvp, KL, segments=segments, step=step, guess=guess, elimination=elimination, throw=False)
+    assert ref.discretely_solved, ref.message
     return ref, sol
 
 
@@ -44,7 +47,7 @@ def test_linear_chains_agree_with_newton(segments, elimination):
     for horizon in (10.0, 20.0):
         bvp = casbvp.BVP(model, (0.0, horizon), bc)
         ref, sol = both(bvp, segments, elimination=elimination)
-        assert sol.success and sol.method == KL
+        assert sol.discretely_solved and sol.method == KL
         # A linear problem: the first linear solve is the answer, the second sees no change.
         assert sol.stats["iterations"] == 2
         assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
@@ -61,7 +64,7 @@ def test_separated_conditions_with_any_split(at_a, at_b, segments):
     model = linear_chain()
     bvp = casbvp.BVP(model, (0.0, 10.0), casbvp.LinearBC.from_values(model, at_a, at_b))
     ref, sol = both(bvp, segments)
-    assert sol.success
+    assert sol.discretely_solved
     assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
 
 
@@ -77,7 +80,7 @@ def test_manufactured_nonlinear_problems_agree_with_newton(label, model, ya, at_
     bvp, ivp = manufactured(model, ya, 0.0, 20.0, at_a, step=0.02, segments=segments)
     for guess in (None, "simulate"):
         ref, sol = both(bvp, segments, guess=guess)
-        assert sol.success, (label, guess, sol.message)
+        assert sol.discretely_solved, (label, guess, sol.message)
         assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
         assert np.max(np.abs(sol.y_a - ivp.y_a)) < 1e-8
         # Undamped Newton on the discrete equations: quadratic, a handful of iterations.
@@ -92,7 +95,7 @@ def test_time_dependent_model(segments):
     model = casbvp.duffing(delta=0.2, gamma=0.5, omega=1.3)
     bvp, _ = manufactured(model, np.array([0.3, 0.1]), 0.5, 10.5, ["x"], step=0.01, segments=segments)
     ref, sol = both(bvp, segments, step=0.01, guess="simulate")
-    assert sol.success
+    assert sol.discretely_solved
     assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
 
 
@@ -108,7 +111,7 @@ def test_general_coupled_linear_conditions(segments):
     A, B = mixed_conditions(4)
     bvp = casbvp.BVP(model, (0.0, 15.0), casbvp.LinearBC(A, B, [0.01, -0.2, 0.02, 0.3]))
     ref, sol = both(bvp, segments)
-    assert sol.success
+    assert sol.discretely_solved
     assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
     with pytest.raises(casbvp.InputError, match="elimination='separated' needs"):
         casbvp.solve(bvp, KL, segments=segments, elimination="separated")
@@ -126,7 +129,7 @@ def test_general_nonlinear_conditions_on_a_nonlinear_chain(segments):
     bvp = casbvp.BVP(model, (0.0, 20.0), g)
     guess = ("simulate", [0.0, 0.65, 0.0, 0.75])   # near the solution: both methods are local here
     ref, sol = both(bvp, segments, guess=guess)
-    assert sol.success
+    assert sol.discretely_solved
     assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
     assert np.max(np.abs(sol.y_a - ya)) < 1e-8
 
@@ -143,7 +146,7 @@ def test_unknown_parameter_eigenvalue_is_pi(segments, elimination):
     bc = casbvp.LinearBC.from_values(model, {"x": 0.0, "v": 1.0}, {"x": 0.0}, extra_rows=1)
     bvp = casbvp.BVP(model, (0.0, 1.0), bc, unknowns={"w": 3.0})
     ref, sol = both(bvp, segments, step=1e-3, guess="simulate", elimination=elimination)
-    assert sol.success
+    assert sol.discretely_solved
     # RK4 with h = 1e-3 puts the discrete eigenvalue within ~1e-12 of pi (newton's test uses 1e-9).
     # Newton stops on its residual (observed 2e-11), which leaves w off by ~3e-11; kalnins-lestingi
     # stops one quadratically convergent step later (observed |w - pi| = 2.5e-12).
@@ -157,7 +160,7 @@ def test_nonlinear_separated_conditions():
     bvp = casbvp.BVP(oscillator(), (0.0, math.pi / 2), casbvp.NonlinearBC(["x_a^2 + v_a^2 - 1", "x_b"]),
                      params={"w": 1.0})
     ref, sol = both(bvp, 4, step=1e-3, guess=lambda t: [np.cos(t), -np.sin(t)])
-    assert sol.success
+    assert sol.discretely_solved
     assert sol.y_a == pytest.approx([1.0, 0.0], abs=1e-9)
     assert np.max(np.abs(sol.y_nodes - ref.y_nodes)) < 1e-8
 
@@ -186,8 +189,9 @@ def test_thesis_table3_one_segment(data_set):
 
     def v_a(v1, v2):
         bc = casbvp.LinearBC.from_values(model, {"x1": 0.01, "x2": 0.02}, {"v1": v1, "v2": v2})
-        sol = casbvp.solve(casbvp.BVP(model, (0.0, 100.0), bc), KL, segments=1, step=0.02)
-        assert sol.success and sol.stats["steps_per_segment"] == 5000
+        # The thesis's step, kept as given (too coarse for the default accuracy, which the verdict says).
+        sol = casbvp.solve(casbvp.BVP(model, (0.0, 100.0), bc), KL, segments=1, step=0.02, throw=False)
+        assert sol.discretely_solved and sol.stats["steps_per_segment"] == 5000
         return sol.y_a[[1, 3]]
 
     found = v_a(v1b, v2b)
@@ -209,7 +213,7 @@ def test_long_horizon_one_segment_fails_and_many_segments_agree_with_newton():
     # Condensing with one segment: its matrix A + B·Phi has cond ~1e33 (observed), and it fails too.
     one_condensed = casbvp.solve(bvp, KL, segments=1, elimination="condensed", throw=False)
     assert not one_condensed.success and one_condensed.stats["log"][0]["cond"] > 1e20
-    ref = casbvp.solve(bvp)                # default segments (70)
+    ref = casbvp.solve(bvp, integrator="rk4")  # default segments (70); the same RK4 refinements as KL's
     many = casbvp.solve(bvp, KL)
     assert len(many.t_nodes) - 1 >= 50 and many.success
     assert np.max(np.abs(many.y_nodes - ref.y_nodes)) < 1e-8
@@ -238,10 +242,12 @@ def test_no_globalization_needs_a_good_guess():
     # classical iteration overshoots into a blow-up (observed: non_finite after 10 iterations), and
     # converges from a guess within 10 % of the solution (observed: 8 iterations).
     bvp = casbvp.load("table10-set1-comb4-d")
-    ref = casbvp.solve(bvp)
+    ref = casbvp.solve(bvp, throw=False)  # the file's step is kept: the discrete solution is the reference
+    assert ref.discretely_solved
     cold = casbvp.solve(bvp, KL, throw=False)
-    assert not cold.success and cold.status in (Status.NON_FINITE, Status.MAX_ITERATIONS)
-    warm = casbvp.solve(bvp, KL, guess=0.9 * ref.y_nodes)
+    assert not cold.discretely_solved and cold.status in (Status.NON_FINITE, Status.MAX_ITERATIONS)
+    warm = casbvp.solve(bvp, KL, guess=0.9 * ref.y_nodes, throw=False)
+    assert warm.discretely_solved
     # Relative to the 313 m/s of the solution: both stop at tol = 1e-9 (observed 3e-11).
     assert np.max(np.abs(warm.y_nodes - ref.y_nodes)) < 1e-9 * np.max(np.abs(ref.y_nodes))
 
@@ -267,7 +273,7 @@ def test_input_errors():
 def test_verbose_log_on_stderr(capsys):
     model = linear_chain()
     bc = casbvp.LinearBC.from_values(model, {"x1": 0.01, "x2": 0.02}, {"v1": -0.6, "v2": -0.8})
-    sol = casbvp.solve(casbvp.BVP(model, (0.0, 10.0), bc), KL, segments=10, verbose=1)
+    sol = casbvp.solve(casbvp.BVP(model, (0.0, 10.0), bc), KL, segments=10, step=0.02, verbose=1, throw=False)
     err = capsys.readouterr().err
     assert err.count("kalnins-lestingi   ") == 2 and "change" in err and "defect" in err
     log = sol.stats["log"]
@@ -296,6 +302,7 @@ def test_unknown_parameter_in_separated_conditions(conditions, elimination):
     # elimination converges to a point that violates the conditions.
     model = casbvp.duffing(delta=0.2, alpha=1.0, beta=0.5, gamma=0.3, omega=1.2)
     bvp = casbvp.BVP(model, (0.0, 3.0), casbvp.NonlinearBC(conditions), unknowns={"gamma": 0.1})
-    reference = casbvp.solve(bvp, segments=6, step=0.01)
-    sol = casbvp.solve(bvp, "kalnins-lestingi", segments=6, step=0.01, elimination=elimination)
+    reference = casbvp.solve(bvp, segments=6, step=0.01, throw=False)
+    sol = casbvp.solve(bvp, "kalnins-lestingi", segments=6, step=0.01, elimination=elimination, throw=False)
+    assert reference.discretely_solved and sol.discretely_solved
     assert sol.unknowns["gamma"] == pytest.approx(reference.unknowns["gamma"], abs=1e-10)
