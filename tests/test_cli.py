@@ -35,10 +35,11 @@ def test_not_solved_exits_1(capsys):
 
 def test_flags_override_the_file(capsys):
     main(["solve", "table4-set1-fdv", "--json", "--method", "ipopt", "--integrator", "cvodes", "--segments", "20",
-          "--rtol", "1e-10", "--atol", "1e-10"])
+          "--rtol", "1e-10", "--atol", "1e-10", "--accuracy", "1e-6"])
     summary = json.loads(capsys.readouterr().out)
     assert summary["method"] == "ipopt" and summary["stats"]["integrator"] == "cvodes"
-    assert summary["stats"]["rtol"] == 1e-10 and summary["success"]
+    # CVODES at the 1e-10 given is kept; it meets the 1e-6 asked.
+    assert summary["stats"]["rtol"] == 1e-10 and summary["success"] and summary["accuracy"] == 1e-6
 
 
 def test_out_writes_csv_png_json(tmp_path, capsys):

@@ -18,15 +18,18 @@ def thesis_case():
 
 @pytest.mark.parametrize("objective", ["feasibility", "least-squares"])
 def test_objectives_recover_the_manufactured_solution(thesis_case, objective):
-    sol = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, objective=objective)
-    assert sol.stats["backend"]["objective"] == objective
+    # The IVP's own step, kept: the discrete solution is the manufactured one (accuracy_not_reached
+    # says the step is too coarse for the default accuracy).
+    sol = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, objective=objective, throw=False)
+    assert sol.discretely_solved and sol.stats["backend"]["objective"] == objective
     assert np.linalg.norm(sol.y_a - YA) / np.linalg.norm(YA) < 1e-8
 
 
 def test_jit_ipopt_uses_the_compiled_residual_and_agrees(thesis_case):
-    plain = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02)
-    compiled = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, jit=True)
-    again = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, jit=True)
+    plain = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, throw=False)
+    compiled = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, jit=True, throw=False)
+    again = casbvp.solve(thesis_case, "ipopt", segments=50, step=0.02, jit=True, throw=False)
+    assert plain.discretely_solved and compiled.discretely_solved and again.discretely_solved
     assert not plain.stats["backend"]["compiled_residual"]
     assert compiled.stats["backend"]["compiled_residual"] and again.stats["backend"]["compiled_residual"]
     # Same Newton-like iterates: the compiled Jacobian is the AD one up to rounding.

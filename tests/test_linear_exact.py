@@ -59,7 +59,8 @@ PROBLEMS = kept_problems(12)
 @pytest.mark.parametrize("seed, model, horizon, bc", PROBLEMS, ids=[f"seed{p[0]}-N{p[1].n_states // 2}" for p in PROBLEMS])
 def test_cvodes_nodes_equal_the_matrix_exponential(seed, model, horizon, bc):
     bvp = casbvp.BVP(model, (0.0, horizon), bc)
-    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12)
+    # CVODES at the fixed 1e-12 reaches a few 1e-9 over these horizons: asked for 1e-6.
+    sol = casbvp.solve(bvp, integrator="cvodes", rtol=1e-12, atol=1e-12, accuracy=1e-6)
     exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, horizon)(sol.t_nodes)
     assert sol.success and sol.max_residual <= 1e-9
     # CVODES at rtol = atol = 1e-12 misses the exact flow over a segment by ~1e-10 (measured here

@@ -12,7 +12,8 @@ CHECK = dict(integrator="cvodes", rtol=1e-12, atol=1e-12)  # the flow that judge
 
 def test_linear_chain_against_the_exact_solution():
     bvp = casbvp.load("table4-set1-fdv")
-    sol = casbvp.solve(bvp, "scipy", scipy_tol=1e-8, **CHECK)
+    # At scipy tol 1e-8 its error is ~2e-8 relative: asked for 1e-7, checked below against the exact one.
+    sol = casbvp.solve(bvp, "scipy", scipy_tol=1e-8, accuracy=1e-7, **CHECK)
     assert sol.success and sol.method == "scipy"
     bc = bvp.bc
     t = np.linspace(0.0, 100.0, 2001)
@@ -26,7 +27,7 @@ def test_manufactured_nonlinear_problem():
     ya = np.array([0.01, 0.7, 0.02, 0.8])
     model = thesis_chain(TABLE10[1], 4, "d")
     bvp, _ = manufactured(model, ya, 0.0, 100.0, ["x1", "x2"], segments=50, **CHECK)
-    sol = casbvp.solve(bvp, "scipy", segments=50, scipy_tol=1e-9, **CHECK)
+    sol = casbvp.solve(bvp, "scipy", segments=50, scipy_tol=1e-9, accuracy=1e-7, **CHECK)
     assert sol.success
     assert np.linalg.norm(sol.y_a - ya) / np.linalg.norm(ya) < 1e-8
 

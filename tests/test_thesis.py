@@ -175,7 +175,9 @@ def test_stored_guess_file_is_a_guess_verified_like_any(tmp_path):
     (tmp_path / "case.toml").write_text(text)
     bvp = casbvp.load(tmp_path / "case.toml")
     again = casbvp.solve(bvp, fallback=None)
-    assert again.success and again.stats["iterations"] <= 1  # it starts on the solution
+    # It starts on the (refined) solution; the first solve, at the default step, is one or two Newton
+    # steps from it (their discretization errors differ by ~1e-5), and each refinement starts there.
+    assert again.success and again.stats["iterations"] <= 2
     assert np.allclose(again.y_a, solved.y_a, atol=1e-9)
     wrong = casbvp.solve(bvp, fallback=None, guess="zeros")  # an explicit guess wins over the stored one
     assert wrong.stats["iterations"] >= again.stats["iterations"]
