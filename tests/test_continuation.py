@@ -88,10 +88,11 @@ def test_arclength_passes_the_folds_and_the_bvp_is_then_solved(comb3_40s):
 
 
 def test_solve_falls_back_to_continuation_over_the_full_100_s():
+    # With RK4 (the eighth-order default of accuracy 1e-8 solves it directly) direct Newton fails.
     bvp = casbvp.load("table10-set1-comb3-a")
-    direct = casbvp.solve(bvp, throw=False, fallback=None)
-    assert not direct.success
-    sol = casbvp.solve(bvp)
+    direct = casbvp.solve(bvp, integrator="rk4", throw=False, fallback=None)
+    assert not direct.discretely_solved
+    sol = casbvp.solve(bvp, integrator="rk4")
     steps = [entry["step"] for entry in sol.stats["fallback"]]
     assert steps[0] == "direct" and "continuation in the conditions' values" in steps
     assert sol.success and "fallback" in sol.message
@@ -119,12 +120,14 @@ def test_a_homotopy_that_ends_at_another_solution_is_still_verified():
     # Over 100 s the thesis BVP has several solutions: the nonlinear homotopy folds four times and
     # ends at one far from the direct one-segment solution.  Both satisfy the conditions.
     bvp = casbvp.load("table10-set1-comb4-d")
-    direct = casbvp.solve(bvp, segments=1, fallback=None)
+    # The file's step is kept: the discrete solutions of that step are what is compared.
+    direct = casbvp.solve(bvp, segments=1, fallback=None, throw=False)
+    assert direct.discretely_solved
     branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=1, max_steps=400)
     assert branch.attrs["stop"] == "target reached"
     guess = _NodeGuess(branch.attrs["last_nodes"], {})
-    other = casbvp.solve(bvp, segments=1, guess=guess, fallback=None)
-    assert other.success and np.max(np.abs(other.y_a - direct.y_a)) > 1.0
+    other = casbvp.solve(bvp, segments=1, guess=guess, fallback=None, throw=False)
+    assert other.discretely_solved and np.max(np.abs(other.y_a - direct.y_a)) > 1.0
     for sol in (direct, other):
         np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)
 
@@ -160,7 +163,10 @@ def test_continuation_in_a_boundary_value_matches_direct_solves():
     assert branch.attrs["stop"] == "target reached" and branch["v1(b)"].iloc[-1] == pytest.approx(1.5, abs=1e-12)
     C = bvp.bc.C.copy()
     C[2] = 1.5
-    direct = casbvp.solve(bvp.replace(bc=casbvp.LinearBC(bvp.bc.A, bvp.bc.B, C)), segments=int(branch.attrs["last_nodes"].shape[1] - 1))
+    # The branch's points are verified on their discrete equations (RK4 at the default step): the
+    # direct solve of the same equations, without the error control that would refine the step.
+    direct = casbvp.solve(bvp.replace(bc=casbvp.LinearBC(bvp.bc.A, bvp.bc.B, C)), integrator="rk4",
+                          segments=int(branch.attrs["last_nodes"].shape[1] - 1), estimate_error=False)
     np.testing.assert_allclose(branch.attrs["last_nodes"], direct.y_nodes, rtol=1e-9, atol=1e-12)
     with pytest.raises(casbvp.InputError, match="no condition fixes v1\\(a\\) alone; boundary values that can be "
                                                "continued: x1\\(a\\), x2\\(a\\), v1\\(b\\), v2\\(b\\)"):
@@ -172,8 +178,8 @@ def test_an_odd_model_reaches_its_solution_through_the_mirror_image():
     # conditions linear, so (y, s) -> (-y, -s) maps the C -> s·C branch onto itself: Table 10 set 2,
     # combination 2, case a folds back through s = 0 and reaches s = -1, whose negated nodes solve s = 1.
     bvp = casbvp.load("thesis/table10-set2-comb2-a")
-    assert not casbvp.solve(bvp, throw=False, fallback=None).success
-    sol = casbvp.solve(bvp, throw=False)
+    assert not casbvp.solve(bvp, integrator="rk4", throw=False, fallback=None).discretely_solved
+    sol = casbvp.solve(bvp, integrator="rk4", throw=False)
     steps = {e["step"]: e["status"] for e in sol.stats["fallback"]}
     assert steps["continuation in the conditions' values"].startswith("branch reached s = -1")
     assert sol.success

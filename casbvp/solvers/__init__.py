@@ -235,6 +235,7 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
     meets the accuracy, or say what stops it.  ``afresh(settings)``, where given, solves anew at the
     finer settings when starting from the last solution does not."""
     accuracy = attempt["accuracy"]
+    first = solution
     history = [_refinement_record(solution, started)]
     limit = None
     while solution.status is Status.ACCURACY_NOT_REACHED:
@@ -295,6 +296,14 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
                           "determine")
             break
         solution = candidate
+    if solution is not first:
+        # How the first solution was found stays with the refined one (it started from there).
+        for key in ("fallback", "fallback_steps", "fallback_limit", "settings_changed"):
+            if key in first.stats:
+                solution.stats[key] = first.stats[key]
+        how = first.message.rfind("(direct newton failed")
+        if how >= 0:
+            solution.message += "; refined from the first solution " + first.message[how:]
     solution.stats["refinements"] = history
     solution.stats["accuracy_limit"] = limit
     if limit is not None:
