@@ -150,10 +150,24 @@ def _linear_chains():
         b = float(rng.choice([5.0, 10.0, 20.0]))
         bc = casbvp.LinearBC.from_values(model, at_a, at_b)
         bvp = casbvp.BVP(model, (0.0, b), bc)
-        exact = exact_linear(model, model.param_values(), bc.A, bc.B, bc.C, 0.0, b)
         accuracy = [1e-6, 1e-8, 1e-10][index % 3]
-        cases.append((f"linear chain {index}", bvp, exact, accuracy))
+        cases.append((f"linear chain {index}", bvp, _exponential(bvp), accuracy))
     return cases
+
+
+def _exponential(bvp):
+    """The exact solution of a linear chain's BVP on a uniform grid: y(a) from the matrix exponential
+    over the horizon, then expm_multiply (Al-Mohy and Higham) at all the grid's times at once."""
+    from scipy.sparse.linalg import expm_multiply
+
+    exact = exact_linear(bvp.model, bvp.param_vector, bvp.bc.A, bvp.bc.B, bvp.bc.C, bvp.a, bvp.b)
+    ya = exact(bvp.a)[:, 0]
+    J = bvp.model.jacobian(bvp.a, np.zeros(bvp.n_states), bvp.param_vector)
+
+    def at(t):
+        t = np.asarray(t, dtype=float)
+        return expm_multiply(J, ya, start=t[0] - bvp.a, stop=t[-1] - bvp.a, num=t.size, endpoint=True).T
+    return at
 
 
 def _manufactured_nonlinear_chains():

@@ -407,11 +407,6 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
                 floor = rounding_floor(cond, residual_error(tr, result.z, lu, scale), tr.flow)
                 if not (error["trusted"] and SAFETY * error["max"] <= accuracy):
                     status = Status.ACCURACY_NOT_REACHED
-                elif floor > 0.5 * accuracy:
-                    status = Status.ACCURACY_NOT_REACHED
-                    error["trusted"] = False
-                    error["reason"] = (f"the conditioning {cond:.3g} times the residual reached allows errors of "
-                                       f"{floor:.1e}, more than the accuracy")
                 else:
                     determined = conditioning_converges(tr, result.z, cond, scale)
                     error["coarse_conditioning"] = determined["coarse"]
@@ -421,6 +416,11 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
                         error["reason"] = (f"the conditioning is {cond:.3g} with this step and {determined['coarse']:.3g} "
                                            "with twice the step: it does not converge, so the conditions do not "
                                            "determine the solution (or the step is far too coarse)")
+                    elif floor > 0.5 * accuracy:
+                        status = Status.ACCURACY_NOT_REACHED
+                        error["trusted"] = False
+                        error["reason"] = (f"the conditioning {cond:.3g} times the residual reached allows errors of "
+                                           f"{floor:.1e}, more than the accuracy")
         elif estimate_error and status is Status.SOLVED:
             status = Status.ACCURACY_NOT_REACHED  # a singular Jacobian at the solution determines nothing
     bvp = tr.bvp
