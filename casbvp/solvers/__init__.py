@@ -237,7 +237,7 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
     accuracy = attempt["accuracy"]
     first = solution
     history = [_refinement_record(solution, started)]
-    limit = None
+    limit = before = None
     while solution.status is Status.ACCURACY_NOT_REACHED:
         stats = solution.stats
         error, floor = stats.get("error_estimate"), stats.get("rounding_floor")
@@ -265,9 +265,8 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
             attempt = {**attempt, "tol": tighter}
             settings = _current_discretization(solution)
         else:
-            if len(history) > 1:
-                before = history[-2]["error_estimate"]
-                if error is not None and before is not None and math.isfinite(before) and not error < 0.5 * before:
+            if before is not None:
+                if error is not None and math.isfinite(before) and not error < 0.5 * before:
                     limit = ("the estimate does not decrease as the step is refined: the problem may have no "
                              "solution, one that blows up inside the interval, or one its conditions do not determine")
                     break
@@ -275,6 +274,7 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
             if settings is None:
                 limit = "the step limit: a finer step would exceed the total number of steps allowed"
                 break
+            before = error  # what the next, finer discretization must improve on
         finer = {**attempt, "segments": len(solution.t_nodes) - 1, **settings}
         try:
             candidate = _solve_once(bvp, name, solution, started=started, **finer)
