@@ -204,11 +204,13 @@ def test_long_horizon_one_segment_fails_and_many_segments_agree_with_newton():
     assert one.status in (Status.NON_FINITE, Status.SINGULAR_JACOBIAN, Status.MAX_ITERATIONS,
                           Status.RESIDUAL_ABOVE_TOL)
     # With one segment the very first linear solve is already garbage: the fundamental matrix over
-    # 100 s cannot be computed accurately enough to separate the modes (change ~1e51).
-    assert one.stats["log"][0]["change"] > 1e10
+    # 100 s cannot be computed accurately enough to separate the modes (change ~1e51 with OpenBLAS's
+    # Haswell kernels, NaN with its Nehalem ones: which garbage depends on the BLAS kernel's
+    # rounding, so "not a small number" is what holds on every CPU).
+    assert not one.stats["log"][0]["change"] <= 1e10
     # Condensing with one segment: its matrix A + B·Phi has cond ~1e33 (observed), and it fails too.
     one_condensed = casbvp.solve(bvp, KL, segments=1, elimination="condensed", throw=False)
-    assert not one_condensed.success and one_condensed.stats["log"][0]["cond"] > 1e20
+    assert not one_condensed.success and not one_condensed.stats["log"][0]["cond"] <= 1e20
     ref = casbvp.solve(bvp)                # default segments (70)
     many = casbvp.solve(bvp, KL)
     assert len(many.t_nodes) - 1 >= 50 and many.success
@@ -217,7 +219,7 @@ def test_long_horizon_one_segment_fails_and_many_segments_agree_with_newton():
     # with the same 70 segments its condensed matrix has cond ~1e32 and the recovery blows up.
     condensed = casbvp.solve(bvp, KL, elimination="condensed", throw=False)
     assert not condensed.success
-    assert condensed.stats["log"][0]["cond"] > 1e20
+    assert not condensed.stats["log"][0]["cond"] <= 1e20  # inf or NaN would be as bad
 
 
 # -- failure statuses and input errors --------------------------------------------------------------------
