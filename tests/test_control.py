@@ -261,8 +261,14 @@ def damped_vdp():
                         name="damped_van_der_pol", pairs=[("x", "v")])
 
 
+# The amplitude design ends with a decay check by simulation (1000 s of DOP853 with a Python
+# right-hand side by default: most of such a test's time).  Where the cycle is only shrunk, that
+# run cannot change what is asserted (success needs the cycle quenched), so a 50 s run does.
+SHORT_CHECK = {"duration": 50.0}
+
+
 def test_amplitude_design_matches_the_scaling_law(damped_vdp):
-    result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, objective="amplitude")
+    result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, objective="amplitude", verify=SHORT_CHECK)
     reference = casbvp.periodic(casbvp.van_der_pol(0.5), guess=[0.1, 0.0]).amplitude["x"]
     assert result.values["c"] == pytest.approx(0.5, abs=1e-6)
     assert result.amplitude == pytest.approx(math.sqrt(0.5) * reference, rel=1e-7)
@@ -271,7 +277,9 @@ def test_amplitude_design_matches_the_scaling_law(damped_vdp):
 
 
 def test_amplitude_design_quenches_the_cycle(damped_vdp):
-    result = passive_design(damped_vdp, {"c": (0.0, 2.0)}, objective="amplitude")
+    # The linearization decays at (c - mu)/2 1/s: past c = 1.1 a 200 s run shrinks the motion by
+    # e^-10 or more, far past the verdict's "last tenth at most half the first".
+    result = passive_design(damped_vdp, {"c": (0.0, 2.0)}, objective="amplitude", verify={"duration": 200.0})
     assert result.quenched and result.success, result.message
     assert result.values["c"] > 1.0  # c >= mu removes the cycle
     assert result.verification["decays"]
@@ -407,7 +415,7 @@ def test_design_gradient_includes_the_equilibrium_shift(offset_oscillator):
 
 def test_amplitude_design_uses_the_given_parameters(damped_vdp):
     result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, params={"mu": 2.0}, objective="amplitude",
-                            max_evaluations=2)
+                            max_evaluations=2, verify=SHORT_CHECK)
     reference = casbvp.periodic(casbvp.van_der_pol(2.0), guess=[0.1, 0.0]).amplitude["x"]
     assert result.baseline_amplitude == pytest.approx(reference, rel=1e-6)
     assert result.evaluations <= 2
