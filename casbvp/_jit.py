@@ -26,12 +26,19 @@ import casadi as ca
 # (interleaved repeats on one machine); on the N = 50 chain the flags make no measurable
 # difference (benchmarks/bench_compile.py).  Code for this CPU only, so the CPU is part of the
 # cache key; a compiler that refuses -march=native gets the portable flags.
-CFLAGS = ("-O3", "-march=native", "-fPIC", "-shared")
+# -ffp-contract=off: on CPUs with FMA gcc fuses a*b + c into one rounding, so the compiled map's
+# results differed from CasADi's virtual machine (and from the same code on a CPU without FMA) at
+# rounding level: 1e-14 in the nodes of a 2-DOF solve on an AMD EPYC, more where the conditioning
+# amplifies it, so --jit could change a verdict near a threshold.  Without the fusion the compiled
+# code gives the VM's numbers bit for bit (vectorization keeps the order of the operations without
+# -ffast-math).  It costs 5-7 % of a 2-DOF RK4 sweep and 13-15 % of an rk8 one (about 0.1 ms of
+# 1.4 ms, interleaved CPU-time repeats) and nothing measurable on a 20-DOF chain.
+CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
 # gcc's optimization time grows steeply with the size of one generated function: the N = 50
 # chain's 1.5 MB RK4 source takes 56 s at -O2 and 5 s at -O1, whose code is 6 % slower there.
 # Large sources are compiled at -O1 (with vectorization, which costs little compile time).
 LARGE_SOURCE_BYTES = 500_000
-LARGE_SOURCE_CFLAGS = ("-O1", "-ftree-vectorize", "-march=native", "-fPIC", "-shared")
+LARGE_SOURCE_CFLAGS = ("-O1", "-ftree-vectorize", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
 PORTABLE = {"-march=native": None, "-O3": "-O2"}  # the fallback for compilers without -march=native
 # Part of the cache key: the flags follow from the source, and the source from the identity.
 FLAGS_POLICY = f"{' '.join(CFLAGS)}; above {LARGE_SOURCE_BYTES} bytes {' '.join(LARGE_SOURCE_CFLAGS)}"
