@@ -32,6 +32,8 @@ def test_jit_ipopt_uses_the_compiled_residual_and_agrees(thesis_case):
     # Same Newton-like iterates: the compiled Jacobian is the AD one up to rounding.
     assert compiled.stats["iterations"] == plain.stats["iterations"]
     assert np.max(np.abs(compiled.y_nodes - plain.y_nodes)) < 1e-10
+    # The same library, loaded from the cache, on the same inputs in the same process: the same bits
+    # (any difference would mean the cache handed back other code).
     assert np.max(np.abs(again.y_nodes - compiled.y_nodes)) == 0.0
 
 

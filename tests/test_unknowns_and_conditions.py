@@ -102,6 +102,10 @@ def test_jit_gives_the_same_answer_and_is_cached():
     second = casbvp.solve(bvp, segments=40, step=0.01, jit=True)
     assert first.stats["jit"] and second.stats["jit"]
     assert not second.stats["compiled"]  # loaded from the on-disk cache
+    # The compiled code does the VM's arithmetic (no FMA contraction, casbvp/_jit.py): with gcc the
+    # nodes agree to the last bit.  The tolerance is for a compiler that fuses anyway: rounding-level
+    # changes of the flow map move the nodes by about eps x conditioning x |y| = 2.2e-16 x 450 x 0.86
+    # = 9e-14 at most (1e-14 was seen with FMA on an AMD EPYC).
     np.testing.assert_allclose(first.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
     np.testing.assert_allclose(second.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
     # Other parameter values reuse the same compiled library: parameters are inputs, not constants.
