@@ -1,4 +1,6 @@
+import atexit
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -7,5 +9,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 sys.path.insert(0, str(Path(__file__).parent))
-# Compiled flow maps go to a private cache so tests never depend on what a previous run left.
-os.environ.setdefault("CASBVP_CACHE", tempfile.mkdtemp(prefix="casbvp-test-cache-"))
+# Compiled flow maps go to a private cache so tests never depend on what a previous run left.  It is
+# made once per run: pytest-xdist's workers inherit it from the process that starts them, so a
+# library is compiled once and shared (a concurrent compile of the same one is safe: the library is
+# renamed into place whole).  Tests that need a cache of their own set CASBVP_CACHE themselves.
+if "CASBVP_CACHE" not in os.environ:
+    os.environ["CASBVP_CACHE"] = tempfile.mkdtemp(prefix="casbvp-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["CASBVP_CACHE"], ignore_errors=True)

@@ -48,6 +48,9 @@ def _simulated_amplitude(model, beta):
     return float(np.max(np.abs(sim(t)[0])))
 
 
+# Slow (~17 s, most of it the 1000 s reference simulation).  By default the periodic branch born at
+# the Hopf point is followed to its target by test_cli.py::test_continue_command_with_hopf.
+@pytest.mark.slow
 def test_periodic_branch_from_the_hopf_point(hopf_model, equilibria):
     hopf = [e for e in equilibria.attrs["events"] if e["kind"] == "hopf"][0]
     orbit = casbvp.hopf_orbit(hopf_model, hopf, "beta[1]", params={"beta[1]": 0.0})
@@ -115,6 +118,10 @@ def test_nonlinear_homotopy_reaches_the_manufactured_solution():
     np.testing.assert_allclose(branch.attrs["last_nodes"], ivp.y_nodes, rtol=0, atol=1e-8)
 
 
+# Slow (~55 s: 400 one-segment continuation steps over 100 s).  By default the nonlinear homotopy
+# runs in test_nonlinear_homotopy_reaches_the_manufactured_solution and folds are passed in
+# test_arclength_passes_the_folds_and_the_bvp_is_then_solved.
+@pytest.mark.slow
 def test_a_homotopy_that_ends_at_another_solution_is_still_verified():
     # Over 100 s the thesis BVP has several solutions: the nonlinear homotopy folds four times and
     # ends at one far from the direct one-segment solution.  Both satisfy the conditions.
@@ -167,6 +174,9 @@ def test_continuation_in_a_boundary_value_matches_direct_solves():
         casbvp.continuation(bvp, "v1(a)", to=1.0)
 
 
+# Slow (~11 s: a continuation through s = 0 to s = -1).  By default the fallback's continuation in the
+# conditions' values is shown on the README's own case in test_solve_falls_back_to_continuation_over_the_full_100_s.
+@pytest.mark.slow
 def test_an_odd_model_reaches_its_solution_through_the_mirror_image():
     # The chain's forces are odd (k x + k3 x^3, c v + c3 v^3, alpha x + beta v + gamma x^2 v) and the
     # conditions linear, so (y, s) -> (-y, -s) maps the C -> s·C branch onto itself: Table 10 set 2,

@@ -92,6 +92,10 @@ def test_vdp_coarse_grid_is_caught_by_the_resimulation(vdp_problem):
     assert max(abs(v) for v in sol.y_end.values()) > 1e-4
 
 
+# Slow (~11 s: some 20 optimal-control solves on 200 and 400 intervals).  By default the bisection,
+# its doubled grid and its bracket are checked on the double integrator in
+# test_bisection_widens_to_the_given_lower_end and test_bisection_needs_a_finite_bracket.
+@pytest.mark.slow
 def test_smallest_working_bound_by_bisection(vdp_problem):
     search = smallest_bound(vdp_problem, low=0.5, high=1.0, intervals=200, substeps=4)
     assert 0.70 < search["bound"] < 0.72  # the issue's trial: about 0.711
@@ -276,6 +280,10 @@ def test_amplitude_design_matches_the_scaling_law(damped_vdp):
     assert result.baseline_amplitude == pytest.approx(2.00861986, rel=1e-6)  # periodic()'s default grid
 
 
+# Slow (~25 s: the quenched design points are found by simulating until the motion decays).  By
+# default the amplitude objective runs in the two tests around this one, and a design verified to
+# decay in test_design_of_table16_chain_meets_the_margin_and_decays.
+@pytest.mark.slow
 def test_amplitude_design_quenches_the_cycle(damped_vdp):
     # The linearization decays at (c - mu)/2 1/s: past c = 1.1 a 200 s run shrinks the motion by
     # e^-10 or more, far past the verdict's "last tenth at most half the first".

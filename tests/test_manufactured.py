@@ -18,14 +18,26 @@ YA_3DOF = np.array([0.01, 0.70, 0.02, 0.80, 0.80, 0.90])  # Table 11 values
 PATTERNS_2DOF = {"table9": ["x1", "x2"], "velocities-at-a": ["v1", "v2"], "mass1-at-a": ["x1", "v1"]}
 PATTERNS_3DOF = {"table11": ["x1", "x2", "x3"], "mixed": ["x1", "v2", "x3"]}
 SETS = list(itertools.product(COMBINATIONS, CASES))
+# IPOPT solves the same residual as newton (both objectives recover the 4-d manufactured solution in
+# test_ipopt.py; it agrees with newton in test_compare.py), at several seconds a set: by default it
+# runs here on the plainest set (combination 1, case a) and on the one with every nonlinear element
+# (4, d); the other 14 sets of each table run with `-m slow` (newton runs on all 16 by default).
+REPRESENTATIVE_SETS = {(1, "a"), (4, "d")}
+
+
+def by_method(sets):
+    """(combination, case, method) for newton and ipopt, the ipopt sets outside REPRESENTATIVE_SETS marked slow."""
+    return [pytest.param(combination, case, method,
+                         marks=pytest.mark.slow if method == "ipopt" and (combination, case) not in REPRESENTATIVE_SETS
+                         else ())
+            for method in ("newton", "ipopt") for combination, case in sets]
 
 
 def relative_error(sol, ya):
     return float(np.linalg.norm(sol.y_a - ya) / np.linalg.norm(ya))
 
 
-@pytest.mark.parametrize("method", ["newton", "ipopt"])
-@pytest.mark.parametrize("combination, case", SETS)
+@pytest.mark.parametrize("combination, case, method", by_method(SETS))
 def test_table10_set1_rk4_consistency(combination, case, method):
     model = thesis_chain(TABLE10[1], combination, case)
     for pattern, at_a in PATTERNS_2DOF.items():
@@ -36,8 +48,7 @@ def test_table10_set1_rk4_consistency(combination, case, method):
             assert relative_error(sol, YA_2DOF) < 1e-8, (pattern, guess)
 
 
-@pytest.mark.parametrize("method", ["newton", "ipopt"])
-@pytest.mark.parametrize("combination, case", SETS)
+@pytest.mark.parametrize("combination, case, method", by_method(SETS))
 def test_table12_3dof_rk4_consistency(combination, case, method):
     model = thesis_chain(TABLE12, combination, case)
     for pattern, at_a in PATTERNS_3DOF.items():
@@ -50,8 +61,7 @@ def test_table12_3dof_rk4_consistency(combination, case, method):
 CVODES = dict(integrator="cvodes", rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("method", ["newton", "ipopt"])
-@pytest.mark.parametrize("combination, case", SETS)
+@pytest.mark.parametrize("combination, case, method", by_method(SETS))
 def test_table10_set1_cvodes(combination, case, method):
     model = thesis_chain(TABLE10[1], combination, case)
     bvp, _ = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], segments=50, **CVODES)
@@ -70,7 +80,11 @@ def test_table12_3dof_cvodes(combination, method):
     assert relative_error(sol, YA_3DOF) < 1e-7
 
 
-@pytest.mark.parametrize("combination, case", SETS)
+# The bound is the same statement for every set; by default it is checked on the plainest and the
+# fullest (REPRESENTATIVE_SETS), the other 14 with `-m slow`.
+@pytest.mark.parametrize("combination, case", [
+    pytest.param(combination, case, marks=() if (combination, case) in REPRESENTATIVE_SETS else pytest.mark.slow)
+    for combination, case in SETS])
 def test_table10_set2_error_is_bounded_by_conditioning(combination, case):
     # Data set 2 under the Table 9 pattern amplifies errors by about 1e5: the error achieved with
     # CVODES is reported beside casbvp's conditioning estimate.  The manufactured nodes are exact

@@ -84,6 +84,10 @@ def _ivp_orbit(mu: float):
     return float(np.mean(np.diff(times))), float(np.max(result.sol(times)[0]))
 
 
+# Slow (~17 s: a branch to mu = 10 and three long LSODA runs).  By default periodic continuation is
+# checked against direct solves in test_integral_phase_condition_gives_the_same_orbit_and_branch,
+# and the orbit's accuracy against published values in test_van_der_pol_period_amplitude_and_multipliers.
+@pytest.mark.slow
 def test_continuation_in_mu_against_long_simulations():
     model = casbvp.van_der_pol()
     start = casbvp.periodic(model, params={"mu": 0.1}, step=2.5e-4, segments=60)
