@@ -5,7 +5,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-import matplotlib
+# One BLAS thread per test process, set before numpy loads OpenBLAS (and inherited by pytest-xdist's
+# workers, which already use every core): OpenBLAS's threads on our small matrices only cost, and
+# with two workers on two cores they spin against each other (a scipy solve_bvp test took 27 s
+# there; alone 4.1 s, and 2.4 s with one BLAS thread).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 sys.path.insert(0, str(Path(__file__).parent))
