@@ -92,6 +92,10 @@ def test_vdp_coarse_grid_is_caught_by_the_resimulation(vdp_problem):
     assert max(abs(v) for v in sol.y_end.values()) > 1e-4
 
 
+# Slow (~11 s: some 20 optimal-control solves on 200 and 400 intervals).  By default the bisection,
+# its doubled grid and its bracket are checked on the double integrator in
+# test_bisection_widens_to_the_given_lower_end and test_bisection_needs_a_finite_bracket.
+@pytest.mark.slow
 def test_smallest_working_bound_by_bisection(vdp_problem):
     search = smallest_bound(vdp_problem, low=0.5, high=1.0, intervals=200, substeps=4)
     assert 0.70 < search["bound"] < 0.72  # the issue's trial: about 0.711
@@ -261,8 +265,14 @@ def damped_vdp():
                         name="damped_van_der_pol", pairs=[("x", "v")])
 
 
+# The amplitude design ends with a decay check by simulation (1000 s of DOP853 with a Python
+# right-hand side by default: most of such a test's time).  Where the cycle is only shrunk, that
+# run cannot change what is asserted (success needs the cycle quenched), so a 50 s run does.
+SHORT_CHECK = {"duration": 50.0}
+
+
 def test_amplitude_design_matches_the_scaling_law(damped_vdp):
-    result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, objective="amplitude")
+    result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, objective="amplitude", verify=SHORT_CHECK)
     reference = casbvp.periodic(casbvp.van_der_pol(0.5), guess=[0.1, 0.0]).amplitude["x"]
     assert result.values["c"] == pytest.approx(0.5, abs=1e-6)
     assert result.amplitude == pytest.approx(math.sqrt(0.5) * reference, rel=1e-7)
@@ -270,8 +280,14 @@ def test_amplitude_design_matches_the_scaling_law(damped_vdp):
     assert result.baseline_amplitude == pytest.approx(2.00861986, rel=1e-6)  # periodic()'s default grid
 
 
+# Slow (~25 s: the quenched design points are found by simulating until the motion decays).  By
+# default the amplitude objective runs in the two tests around this one, and a design verified to
+# decay in test_design_of_table16_chain_meets_the_margin_and_decays.
+@pytest.mark.slow
 def test_amplitude_design_quenches_the_cycle(damped_vdp):
-    result = passive_design(damped_vdp, {"c": (0.0, 2.0)}, objective="amplitude")
+    # The linearization decays at (c - mu)/2 1/s: past c = 1.1 a 200 s run shrinks the motion by
+    # e^-10 or more, far past the verdict's "last tenth at most half the first".
+    result = passive_design(damped_vdp, {"c": (0.0, 2.0)}, objective="amplitude", verify={"duration": 200.0})
     assert result.quenched and result.success, result.message
     assert result.values["c"] > 1.0  # c >= mu removes the cycle
     assert result.verification["decays"]
@@ -407,7 +423,7 @@ def test_design_gradient_includes_the_equilibrium_shift(offset_oscillator):
 
 def test_amplitude_design_uses_the_given_parameters(damped_vdp):
     result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, params={"mu": 2.0}, objective="amplitude",
-                            max_evaluations=2)
+                            max_evaluations=2, verify=SHORT_CHECK)
     reference = casbvp.periodic(casbvp.van_der_pol(2.0), guess=[0.1, 0.0]).amplitude["x"]
     assert result.baseline_amplitude == pytest.approx(reference, rel=1e-6)
     assert result.evaluations <= 2

@@ -102,6 +102,10 @@ def test_jit_gives_the_same_answer_and_is_cached():
     second = casbvp.solve(bvp, segments=40, step=0.01, jit=True, accuracy=1e-5)
     assert first.stats["jit"] and second.stats["jit"]
     assert not second.stats["compiled"]  # loaded from the on-disk cache
+    # The compiled code does the VM's arithmetic (no FMA contraction, casbvp/_jit.py): with gcc the
+    # nodes agree to the last bit.  The tolerance is for a compiler that fuses anyway: rounding-level
+    # changes of the flow map move the nodes by about eps x conditioning x |y| = 2.2e-16 x 450 x 0.86
+    # = 9e-14 at most (1e-14 was seen with FMA on an AMD EPYC).
     np.testing.assert_allclose(first.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
     np.testing.assert_allclose(second.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
     # Other parameter values reuse the same compiled library: parameters are inputs, not constants.
@@ -127,7 +131,10 @@ def test_jit_cache_tells_apart_constants_that_differ_in_the_seventh_digit():
         np.testing.assert_allclose(compiled.y_a, plain.y_a, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("integrator", ["cvodes", "collocation"])
+# CVODES spends its whole max_num_steps (1e6 steps, about 19 s a call) at the singularity before it
+# gives up, so that case is slow; by default the collocation case shows the failure as a status, and
+# NON_FINITE from a blow-up is also reached in test_cli.py::test_not_solved_exits_1.
+@pytest.mark.parametrize("integrator", [pytest.param("cvodes", marks=pytest.mark.slow), "collocation"])
 def test_integrator_failure_is_a_status_not_an_exception(integrator):
     # x' = x^2 from x(0) = 1 blows up at t = 1: CVODES gives up, the collocation Newton fails.
     model = casbvp.Model(["x"], {"x": "x^2"})
