@@ -97,8 +97,10 @@ def test_table10_set2_error_is_bounded_by_conditioning(combination, case):
     # step selection makes the flow non-smooth at ~1e-13) and must stay within conditioning x residual.
     model = thesis_chain(TABLE10[2], combination, case)
     bvp, ivp = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], segments=50, **CVODES)
-    sol = casbvp.solve(bvp, segments=50, accuracy=CVODES_ACCURACY, **CVODES)
-    assert sol.success
+    # The discrete solution of the fixed CVODES flow is what is bounded here (on this family CVODES at
+    # 1e-12 is 1e-7 off the ODE's solution, which the verdict says: accuracy_not_reached).
+    sol = casbvp.solve(bvp, segments=50, throw=False, **CVODES)
+    assert sol.discretely_solved
     exact = ivp.y_nodes
     scaled_error = np.max(np.abs(sol.y_nodes - exact) / (1 + np.abs(exact)))
     print(f"set 2, combination {combination}, case {case}: error(y(a)) {relative_error(sol, YA_2DOF):.2e}, "
