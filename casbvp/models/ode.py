@@ -108,6 +108,8 @@ class Model:
         self.states = tuple(_check_names("state", states))
         if not self.states:
             raise InputError("a model needs at least one state")
+        # Positions by name: a chain of 10 000 masses looks its 20 000 names up one by one.
+        self._state_positions = {s: i for i, s in enumerate(self.states)}
         params = dict(params or {})
         self.param_names = tuple(_check_names("parameter", params))
         self.defaults = {}
@@ -130,11 +132,12 @@ class Model:
         self.pairs = tuple((str(x), str(v)) for x, v in (pairs or ()))
         for x, v in self.pairs:
             for state in (x, v):
-                if state not in self.states:
+                if state not in self._state_positions:
                     raise InputError(f"pair state {state!r} is not a state of the model {list(self.states)}")
         self.aliases = dict(aliases or {})
         self.units = dict(units or {})
         self.positive = tuple(positive)
+        self._positive = frozenset(self.positive)
         for key in self.positive:
             if key not in self.defaults:
                 raise InputError(f"positive parameter {key!r} is not a parameter of the model")
@@ -150,7 +153,7 @@ class Model:
         n = len(self.states)
         if isinstance(rhs, Mapping):
             missing = [s for s in self.states if s not in rhs]
-            extra = [k for k in rhs if k not in self.states]
+            extra = [k for k in rhs if k not in self._state_positions]
             if missing:
                 raise InputError(f"rhs has no expression for state(s) {missing}")
             if extra:
@@ -165,15 +168,24 @@ class Model:
             p = Symbols(self.param_names, self.p)
             u = Symbols(self.inputs, self.u)
             out = rhs(self.t, y, p, u) if _takes_inputs(rhs) else rhs(self.t, y, p)
-            parts = list(out) if not isinstance(out, (ca.SX, ca.MX, ca.DM)) else [out[i] for i in range(out.numel())]
+            if isinstance(out, ca.SX) and out.shape == (n, 1):
+                parts = None  # already the column of right-hand sides (the chain's, built whole)
+            else:
+                parts = list(out) if not isinstance(out, (ca.SX, ca.MX, ca.DM)) else [out[i] for i in range(out.numel())]
         else:
             raise InputError(f"rhs must be a callable or a mapping of state -> expression, got {type(rhs).__name__}")
-        if len(parts) != n:
-            raise InputError(f"rhs returned {len(parts)} expression(s); the model has {n} states")
-        expr = ca.vertcat(*[ca.SX(part) if not isinstance(part, ca.SX) else part for part in parts])
+        if parts is None:
+            expr = out
+        else:
+            if len(parts) != n:
+                raise InputError(f"rhs returned {len(parts)} expression(s); the model has {n} states")
+            expr = ca.vertcat(*[ca.SX(part) if not isinstance(part, ca.SX) else part for part in parts])
         if expr.shape != (n, 1):
             raise InputError(f"rhs must give {n} scalar expressions, got shape {expr.shape}")
-        free = [str(s) for s in ca.symvar(expr) if not any(ca.depends_on(s, v) for v in (self.t, self.y, self.p, self.u) if v.numel())]
+        # CasADi lists the symbols a Function's inputs do not provide in one pass over the graph;
+        # testing every symbol against every input with depends_on was quadratic in the states.
+        probe = ca.Function("rhs_free", [self.t, self.y, self.p, self.u], [expr], {"allow_free": True})
+        free = [str(s) for s in probe.free_sx()] if probe.has_free() else []
         if free:
             raise InputError(f"rhs uses symbols that are not states, parameters, inputs or t: {free}")
         return expr
@@ -186,8 +198,8 @@ class Model:
     def state_index(self, name: str) -> int:
         """Position of a state given by its name or an alias; error listing the valid names."""
         key = self.aliases.get(name, name)
-        if key in self.states:
-            return self.states.index(key)
+        if key in self._state_positions:
+            return self._state_positions[key]
         valid = list(self.states) + [a for a in self.aliases]
         raise InputError(f"unknown state {name!r}; expected one of: {', '.join(valid)}")
 
@@ -213,7 +225,7 @@ class Model:
         return u
 
     def _check_positive(self, key: str, value: float) -> None:
-        if key in getattr(self, "positive", ()) and not value > 0:
+        if key in getattr(self, "_positive", ()) and not value > 0:
             raise InputError(f"parameter {key!r} must be positive, got {value}")
 
     def state_label(self, name: str) -> str:
