@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import casadi as ca
 import numpy as np
 
 from ..errors import InputError
@@ -108,21 +109,23 @@ def chain(
         states += [f"x{i}", f"v{i}"]
 
     def rhs(t, y, p, u):
-        x = [0.0] + [y[2 * i] for i in range(n_dof)]
-        v = [0.0] + [y[2 * i + 1] for i in range(n_dof)]
+        # Whole-vector operations: the same expressions as the equations above, element by
+        # element, built in a few CasADi calls instead of ~30 per mass (10 000 masses took 8 s).
+        def per_mass(key):  # parameters are ordered key by key, masses 1..N within each key
+            start = ELEMENT_PARAMS.index(key) * n_dof
+            return p.vector[start:start + n_dof]
 
-        def element(i):  # force carried by element i (1-based), tension positive
-            dx = x[i] - x[i - 1]
-            dv = v[i] - v[i - 1]
-            return p[f"k[{i}]"] * dx + p[f"k3[{i}]"] * dx**3 + p[f"c[{i}]"] * dv + p[f"c3[{i}]"] * dv * dx**2
-
-        forces = [element(i) for i in range(1, n_dof + 1)] + [0.0]
-        out = []
-        for i in range(1, n_dof + 1):
-            self_excited = p[f"alpha[{i}]"] * x[i] + p[f"beta[{i}]"] * v[i] + p[f"gamma[{i}]"] * x[i] ** 2 * v[i]
-            drive = u[f"u{i}"] if i in actuated else 0.0
-            out += [v[i], (self_excited + drive - forces[i - 1] + forces[i]) / p[f"m[{i}]"]]
-        return out
+        Y = ca.reshape(y.vector, 2, n_dof)
+        x, v = Y[0, :].T, Y[1, :].T
+        dx = x - ca.vertcat(ca.SX(1, 1), x[:-1, :])
+        dv = v - ca.vertcat(ca.SX(1, 1), v[:-1, :])
+        forces = per_mass("k") * dx + per_mass("k3") * dx**3 + per_mass("c") * dv + per_mass("c3") * dv * dx**2
+        self_excited = per_mass("alpha") * x + per_mass("beta") * v + per_mass("gamma") * x**2 * v
+        drive = ca.SX(n_dof, 1)
+        for j, i in enumerate(actuated):
+            drive[i - 1] = u.vector[j]
+        acceleration = (self_excited + drive - forces + ca.vertcat(forces[1:, :], ca.SX(1, 1))) / per_mass("m")
+        return ca.reshape(ca.horzcat(v, acceleration).T, 2 * n_dof, 1)
 
     units = {}
     for i in range(1, n_dof + 1):
