@@ -172,14 +172,79 @@ class Solution:
         return self._flow.dense(self.y_nodes, self._q, t)
 
     def default_times(self) -> np.ndarray:
-        return np.linspace(self.a, self.b, max(2001, 20 * (len(self.t_nodes) - 1) + 1))
+        """Times of the saved trajectory: every node, and points inside the segments -- the
+        integrator's own steps (every one, or every k-th for at most about 20 001 points) where it
+        has a fixed step and they are 2001 or more, else evenly spaced points (at least 2001 in all,
+        20 a segment up to 20 001); beyond 2000 segments the nodes alone, already a sample finer
+        than 2001 points."""
+        return self._trajectory_times()[0]
+
+    def _trajectory_times(self) -> tuple[np.ndarray, np.ndarray]:
+        """(times, positions of the nodes among them)."""
+        t_nodes = np.asarray(self.t_nodes, dtype=float)
+        segments = len(t_nodes) - 1
+        if segments < 1:
+            return t_nodes.copy(), np.arange(t_nodes.size)
+        if segments > 2000:
+            per = 1
+            offsets = np.zeros((segments, 1))
+        else:
+            steps, h = self._fixed_steps()
+            if steps is not None and segments * steps >= 2000:
+                # On the step grid the trajectory is read off each segment's one integration,
+                # with no partial step: a third of the cost of points in between.
+                stride = math.ceil(segments * steps / 20000)
+                offsets = (np.arange(0, steps, stride) * h)[None, :]
+            else:
+                per = max(math.ceil(2000 / segments), min(20, 20000 // segments))
+                offsets = np.diff(t_nodes)[:, None] * (np.arange(per) / per)[None, :]
+            per = offsets.shape[1]
+        t = (t_nodes[:-1, None] + offsets).ravel()
+        return np.append(t, t_nodes[-1]), np.arange(0, segments * per + 1, per)
+
+    def _fixed_steps(self):
+        """(steps per segment, step) of a fixed-step integrator on this solution's nodes, else (None, None)."""
+        flow = self._flow
+        if self._interpolant is not None or flow is None:
+            return None, None
+        described = flow.describe()
+        steps, h = described.get("steps_per_segment"), described.get("step")
+        same_nodes = np.array_equal(np.asarray(getattr(flow, "t_nodes", ()), dtype=float), self.t_nodes)
+        return (int(steps), float(h)) if steps and h and same_nodes else (None, None)
+
+    def _trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t, y) of the saved trajectory: at the nodes the node states themselves (the solution
+        that was checked, at no cost), between them re-integrated from the preceding node.  Kept
+        for the figures, which draw from it too, until the nodes are replaced."""
+        cached = self.__dict__.get("_trajectory_cache")
+        if cached is not None and cached[0] is self.t_nodes and cached[1] is self.y_nodes:
+            return cached[2]
+        t, at_nodes = self._trajectory_times()
+        if type(self).__call__ is not Solution.__call__ or self.y_nodes.shape[1] != at_nodes.size:
+            # A trajectory that is not the re-integration from these nodes (a control
+            # re-simulated from y(a), an orbit by periodicity): its own values everywhere.
+            result = (t, self(t))
+        else:
+            y = np.empty((self.model.n_states, t.size))
+            y[:, at_nodes] = self.y_nodes
+            inside = np.ones(t.size, dtype=bool)
+            inside[at_nodes] = False
+            if inside.any():
+                y[:, inside] = self(t[inside])
+            result = (t, y)
+        self.__dict__["_trajectory_cache"] = (self.t_nodes, self.y_nodes, result)
+        return result
 
     def to_dataframe(self, t=None):
-        """A DataFrame with a ``t`` column and one column per state name."""
+        """A DataFrame with a ``t`` column and one column per state name; by default at
+        :meth:`default_times`, with the node states at the nodes."""
         import pandas as pd
 
-        t = self.default_times() if t is None else np.atleast_1d(np.asarray(t, dtype=float))
-        values = self(t)
+        if t is None:
+            t, values = self._trajectory()
+        else:
+            t = np.atleast_1d(np.asarray(t, dtype=float))
+            values = self(t)
         frame = pd.DataFrame(values.T, columns=list(self.states))
         frame.insert(0, "t", t)
         return frame
@@ -238,7 +303,7 @@ class Solution:
         paths = {}
         with tempfile.TemporaryDirectory(dir=directory, prefix=WORK_PREFIX) as work, _claimed(Path(work)):
             work = Path(work)
-            self.to_dataframe().to_csv(work / "trajectory.csv", index=False)
+            _write_csv(self.to_dataframe(), work / "trajectory.csv")
             self.plot(work / "xt.png")
             if self.model.pairs or self.model.n_states >= 2:
                 self.phase_plot(work / "phase.png")
@@ -318,6 +383,19 @@ def remove_stale_work(directory: Path) -> list[Path]:
             continue
         removed.append(work)
     return removed
+
+
+def _write_csv(frame, path: Path) -> None:
+    """``frame`` as CSV by pyarrow's writer: eight times faster than pandas' for 200 001 rows of
+    floats, and like it the shortest text that reads back to the same double."""
+    import pyarrow as pa
+    import pyarrow.csv as csv
+
+    with open(path, "wb") as file:
+        # The header as pandas writes it (pyarrow quotes every name).
+        file.write((",".join(map(str, frame.columns)) + "\n").encode())
+        csv.write_csv(pa.Table.from_pandas(frame, preserve_index=False), file,
+                      csv.WriteOptions(include_header=False, quoting_style="none"))
 
 
 def _json_float(value: float):

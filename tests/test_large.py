@@ -132,3 +132,52 @@ def test_dependent_rows_agrees_with_a_rank_decision_per_row():
             else:
                 kept.append(row)
         assert dependent_rows(matrix) == expected
+
+
+# --- writing the results of many segments (issue 15, item 7) ------------------------------------------
+
+@pytest.fixture(scope="module", params=[40, 3000], ids=["40-segments", "3000-segments"])
+def saved(request, tmp_path_factory):
+    """A solution of a bundled linear problem on few and on many segments (beyond 2000 the saved
+    trajectory is the nodes alone), saved."""
+    sol = casbvp.solve(casbvp.load("table4-set1-fdv"), segments=request.param, fallback=None,
+                       estimate_error=False)
+    assert sol.discretely_solved
+    out = tmp_path_factory.mktemp("saved")
+    sol.save(out)
+    return sol, out
+
+
+def test_a_saved_trajectory_has_the_nodes_exactly(saved):
+    import pandas as pd
+
+    sol, out = saved
+    # Read back as written: the writer's shortest round-trip text and a round-trip parser give the
+    # stored doubles back, so the node times and node states are compared as the same numbers.
+    frame = pd.read_csv(out / "trajectory.csv", float_precision="round_trip")
+    assert list(frame.columns) == ["t", *sol.states]
+    t = frame["t"].to_numpy()
+    assert np.all(np.diff(t) > 0) and t.size >= 2001
+    at_nodes = np.isin(t, sol.t_nodes)
+    assert at_nodes.sum() == len(sol.t_nodes)
+    np.testing.assert_array_equal(frame.loc[at_nodes, list(sol.states)].to_numpy().T, sol.y_nodes)
+    if (~at_nodes).any():
+        # Between the nodes: the solution re-integrated from the preceding node, as sol(t) gives it.
+        inside = frame.loc[~at_nodes]
+        np.testing.assert_allclose(inside[list(sol.states)].to_numpy().T, sol(inside["t"].to_numpy()),
+                                   rtol=1e-13, atol=1e-15)
+
+
+def test_figures_of_many_segments_are_written_from_the_thinned_trajectory(saved):
+    from casbvp.plotting import plot_times
+
+    sol, out = saved
+    for name in ("xt.png", "phase.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (out / name).stat().st_size > 20_000
+    t, y = plot_times(sol)
+    full_t, full_y = sol._trajectory()
+    if full_t.size > 4001 or len(sol.t_nodes) - 1 > 2000:  # thinned: saved points, with their values
+        index = np.searchsorted(full_t, t)
+        np.testing.assert_array_equal(full_t[index], t)
+        np.testing.assert_array_equal(full_y[:, index], y)
+        assert 2001 <= t.size <= full_t.size and t[0] == full_t[0] and t[-1] == full_t[-1]
