@@ -79,11 +79,25 @@ def _draw_nodes(ax, t_nodes, y_nodes):
                 transform=ax.get_xaxis_transform(), clip_on=False, label=f"segment ends ({len(t_nodes) - 1})")
 
 
+# Above this many points of ``default_times`` a figure is drawn from a thinned copy of the saved
+# trajectory instead of from new evaluations (100 000 segments made 2 million points, re-integrated
+# twice per figure: minutes for what a few thousand points show).
+_PLOT_FROM_TRAJECTORY_ABOVE = 4001
+# ... and so is a solution on more segments than this (its saved trajectory is the nodes, a sample
+# finer than a figure shows; refining between them would re-integrate every segment each round).
+_PLOT_FROM_TRAJECTORY_SEGMENTS = 2000
+
+
 def plot_times(solution, *, rtol: float = 5e-4, max_points: int = 100_000, rounds: int = 8):
     """(t, y) for drawing a solution: the uniform sample of ``default_times`` refined where the curve
     bends, until each midpoint lies within ``rtol`` of its state's range from the chord (well below
-    a pixel), so a fast transient is smooth and not a polygon."""
+    a pixel), so a fast transient is smooth and not a polygon.  Where ``default_times`` has more
+    points than a figure needs, the saved trajectory is thinned to about 2001 of its points and
+    its points put back where the curve bends, by the same rule."""
     t = solution.default_times()
+    many = t.size > _PLOT_FROM_TRAJECTORY_ABOVE or len(solution.t_nodes) - 1 > _PLOT_FROM_TRAJECTORY_SEGMENTS
+    if many and hasattr(solution, "_trajectory"):
+        return _thinned(*solution._trajectory(), rtol=rtol, max_points=max_points)
     y = solution(t)
     span = np.ptp(y, axis=1)
     scale = np.where(np.isfinite(span) & (span > 0), span, 1.0)[:, None]
@@ -97,6 +111,31 @@ def plot_times(solution, *, rtol: float = 5e-4, max_points: int = 100_000, round
         order = np.argsort(t_all, kind="stable")
         t, y = t_all[order], np.concatenate([y, y_mid[:, bent]], axis=1)[:, order]
     return t, y
+
+
+def _range_scale(y):
+    span = np.ptp(y, axis=1)
+    return np.where(np.isfinite(span) & (span > 0), span, 1.0)[:, None]
+
+
+def _thinned(t, y, *, rtol: float, max_points: int, start: int = 2001):
+    """A subset of the sample (t, y): about ``start`` evenly spread points, then, while a chord
+    between two kept points misses the sample point halfway between them by more than ``rtol`` of
+    the state's range, that point too (at most ``max_points``)."""
+    scale = _range_scale(y)
+    keep = np.unique(np.linspace(0, t.size - 1, min(start, t.size)).round().astype(int))
+    while keep.size < max_points:
+        left, right = keep[:-1], keep[1:]
+        middle = (left + right) // 2
+        open_ = middle > left
+        left, right, middle = left[open_], right[open_], middle[open_]
+        weight = (t[middle] - t[left]) / (t[right] - t[left])
+        chord = y[:, left] + weight * (y[:, right] - y[:, left])
+        bent = np.any(np.abs(y[:, middle] - chord) > rtol * scale, axis=0)
+        if not bent.any():
+            break
+        keep = np.union1d(keep, middle[bent][: max_points - keep.size])
+    return t[keep], y[:, keep]
 
 
 def plot_xt(solution, path=None, *, t=None):
