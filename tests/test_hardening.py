@@ -3,15 +3,19 @@
 import contextlib
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import casbvp
 from casbvp.cli import main
@@ -396,3 +400,220 @@ def test_max_iter_is_bounded(tmp_path, capsys):
     assert f"`max_iter` must be at most {MAX_ITER}, got 1000000000" in line
     with pytest.raises(ValueError, match=f"at most {MAX_ITER}"):
         casbvp.solve(casbvp.load("table4-set1-fdv"), max_iter=MAX_ITER + 1)
+
+
+# --- fuzzing problem files and expressions ------------------------------------------------------------
+# Every generated file or expression below is wrong by construction (a broken line, a wrong type, a
+# missing or unknown key, an impossible value, a name or construct the expression language does not
+# have), so each must be refused: exit 2, one line on stderr, no traceback, nothing in --out, and no
+# payload run.  derandomize makes the examples the same on every machine; the default run tries
+# 200 in all, `-m slow` ten times as many.
+
+
+CHAIN_PROBLEM = {
+    "model": {"kind": "chain", "m": [1.0, 2.0], "k": [1.0, 1.0], "c": [0.1, 0.1]},
+    "interval": {"a": 0.0, "b": 1.0},
+    "bc": {"a": {"x1": 0.01, "x2": 0.02}, "b": {"v1": 0.0, "v2": 0.0}},
+}
+ODE_PROBLEM = ('[model]\nkind = "ode"\nstates = ["x", "v"]\n[model.rhs]\nx = "v"\nv = {rhs}\n[params]\nmu = 1.0\n'
+               '[interval]\na = 0.0\nb = 1.0\n[bc.a]\nx = 1.0\n[bc.b]\nx = 0.5\n')
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return {"nan": "nan", "inf": "inf", "-inf": "-inf"}.get(repr(value), repr(value))
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string: JSON's escapes are TOML's
+    if isinstance(value, list):
+        return "[" + ", ".join(map(_toml_value, value)) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
+    return str(value)  # a date or time, written bare
+
+
+def _toml(tables: dict) -> str:
+    lines = []
+
+    def table(prefix, content):
+        scalars = {k: v for k, v in content.items() if not isinstance(v, dict)}
+        if prefix:
+            lines.append(f"[{prefix}]")
+        lines.extend(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in scalars.items())
+        for key, sub in content.items():
+            if key not in scalars:
+                table(f"{prefix}.{json.dumps(key)}" if prefix else json.dumps(key), sub)
+
+    table("", tables)
+    return "\n".join(lines) + "\n"
+
+
+def _copy(tables):
+    return json.loads(json.dumps(tables))
+
+
+def _get(tables, path):
+    for key in path:
+        tables = tables[key]
+    return tables
+
+
+_NUMBER_LEAVES = [("interval", "a"), ("interval", "b"), ("bc", "a", "x1"), ("bc", "b", "v2")]
+_NOT_A_NUMBER = st.one_of(st.text(max_size=8), st.booleans(), st.lists(st.integers(), max_size=3),
+                          st.dictionaries(st.sampled_from(["a", "x"]), st.integers(), min_size=1, max_size=2),
+                          st.just(__import__("datetime").date(1979, 5, 27)))
+_NAME = st.from_regex(r"zz_[a-z0-9_]{0,6}", fullmatch=True)  # no key, state or parameter is called zz_*
+
+
+@st.composite
+def broken_problems(draw) -> bytes:
+    """A chain problem made wrong in one way, as the bytes of a file."""
+    tables = _copy(CHAIN_PROBLEM)
+    how = draw(st.sampled_from(["type", "missing", "unknown", "value", "syntax", "bytes", "mass", "length"]))
+    if how == "type":
+        path = draw(st.sampled_from(_NUMBER_LEAVES + [("model", "kind"), ("model", "m")]))
+        if path[-1] == "kind":
+            value = draw(st.one_of(st.integers(), st.text(max_size=8).filter(
+                lambda s: s not in ("chain", "ode", "van_der_pol", "rayleigh", "duffing"))))
+        elif path[-1] == "m":  # a list of numbers would be masses: anything but
+            value = draw(st.one_of(st.text(max_size=8), st.booleans(), st.lists(st.text(max_size=3), min_size=1,
+                                                                                 max_size=2)))
+        else:
+            value = draw(_NOT_A_NUMBER)
+        _get(tables, path[:-1])[path[-1]] = value
+    elif how == "missing":
+        path = draw(st.sampled_from([("model",), ("interval",), ("bc",), ("model", "kind"), ("model", "m"),
+                                     ("interval", "a"), ("interval", "b"), ("bc", "a", "x1"), ("bc", "b", "v2")]))
+        del _get(tables, path[:-1])[path[-1]]
+    elif how == "unknown":
+        where = draw(st.sampled_from([(), ("model",), ("interval",), ("bc",), ("bc", "a"), ("bc", "b")]))
+        _get(tables, where)[draw(_NAME)] = draw(st.one_of(st.floats(allow_nan=False, width=32), st.text(max_size=5)))
+    elif how == "value":
+        path = draw(st.sampled_from(_NUMBER_LEAVES))
+        value = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+        if path[0] == "interval":
+            value = draw(st.sampled_from([value, -1.0 if path[1] == "b" else 2.0, 1.0 if path[1] == "a" else 0.0]))
+        _get(tables, path[:-1])[path[-1]] = value
+    elif how == "mass":
+        tables["model"]["m"][draw(st.integers(0, 1))] = draw(st.sampled_from([0.0, -1.0, -1e-300, math.nan]))
+    elif how == "length":
+        key = draw(st.sampled_from(["m", "k", "c"]))
+        tables["model"][key] = draw(st.lists(st.floats(0.5, 2.0), min_size=3, max_size=5))
+        if key == "m":  # more masses than conditions: the count of named values is wrong
+            tables["model"]["k"] = tables["model"]["c"] = tables["model"]["m"]
+    text = _toml(tables)
+    if how == "syntax":
+        lines = text.splitlines()
+        broken = draw(st.sampled_from(["= 1", "[model", "x = ", "a = 1 2", "[[", "key = [1, 2", '"open = 1',
+                                       "[interval]", "kind = \"chain\"", "a.b = 1\na = 2", "x = 1\nx = 2"]))
+        at = draw(st.integers(0, len(lines)))
+        # Each of them breaks TOML wherever it goes (a second [interval] or kind redefines one).
+        if broken in ("[interval]", 'kind = "chain"'):
+            at = len(lines) if broken == "[interval]" else 1
+        text = "\n".join(lines[:at] + [broken] + lines[at:]) + "\n"
+    data = text.encode()
+    if how == "bytes":
+        data = draw(st.sampled_from([b"\xff\xfe", b"\x80", b"\xc3(", b"\x00"])) + data[draw(st.integers(0, 40)):]
+    return data
+
+
+_EXPRESSION_PARTS = st.sampled_from(["x", "v", "mu", "t", "1", "2.5", "1e-3", "sin(x)", "x^2", "(1 - x^2)*v",
+                                     "max(x, v)", "-x"])
+# Wrong wherever they stand in an expression: names and functions it does not have, Python it
+# does not speak, payloads that would leave a marker file if anything ran them.
+_CONSTRUCTS = st.one_of(
+    _NAME,
+    _NAME.map(lambda name: f"{name}(x)"),
+    st.sampled_from([
+        "__import__('os').system('touch {marker}')", "open('{marker}', 'w')", "exec(\"open('{marker}','w')\")",
+        "eval('1')", "(lambda: open('{marker}', 'w'))()", "x.__class__", "[x for x in (1,)]", "'text'", "x[0]",
+        "sin(x)(1)", "sin()", "max(x)", "sin(x, v)", "x\u00b2", "\u00b5*x", "{x}", "x if v else 1", "not x",
+        "x < v", "x and v", "sin", "x" + " + x" * 3500,
+    ]),
+)
+# Wrong as they stand, but a neighbour could complete them (`x*` + `* x` is `x** x`): alone or in
+# parentheses only.
+_FRAGMENTS = st.sampled_from(["x +", "* x", "(x", "x)", "x ** ** v", "1 +* 2", "x = 1", "x; v", "@x", "$x", "",
+                              "   "])
+
+
+@st.composite
+def broken_expressions(draw) -> str:
+    """An expression with one thing in it the expression language refuses, inside valid parts."""
+    left, right = draw(_EXPRESSION_PARTS), draw(_EXPRESSION_PARTS)
+    if draw(st.booleans()):
+        poison = draw(_CONSTRUCTS)
+        form = draw(st.sampled_from(["{p}", "{l} + ({p})", "{l}*{p}", "{p} - {r}", "sin({p})", "{l} + {p}*{r}"]))
+    else:
+        poison = draw(_FRAGMENTS)
+        form = draw(st.sampled_from(["{p}", "{l} + ({p})"])) if poison.strip() else "{p}"
+    return form.format(l=left, r=right, p=poison)
+
+
+def _refused_in_process(data: bytes, tmp: Path, marker: Path) -> None:
+    import io
+
+    path, out = tmp / "problem.toml", tmp / "out"
+    path.write_bytes(data)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(["solve", str(path), "--no-fallback", "--out", str(out)])
+    lines = err.getvalue().strip().splitlines()
+    assert code == 2 and len(lines) == 1, (data[:300], code, lines[:5])
+    assert "Traceback" not in lines[0] and lines[0].startswith("casbvp: error: ")
+    assert not out.exists() and not marker.exists()
+
+
+_SETTINGS = dict(deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _fuzz_problem_files(data):
+    with tempfile.TemporaryDirectory() as tmp:
+        _refused_in_process(data, Path(tmp), Path(tmp) / "marker")
+
+
+def _fuzz_expressions(expression):
+    with tempfile.TemporaryDirectory() as tmp:
+        marker = Path(tmp) / "marker"
+        text = expression.replace("{marker}", str(marker))
+        _refused_in_process(ODE_PROBLEM.format(rhs=json.dumps(text)).encode(), Path(tmp), marker)
+
+
+@pytest.fixture
+def long_fuzz(request):
+    """Skips the long fuzz runs unless they are selected (`-m slow`)."""
+    expression = request.config.getoption("markexpr") or ""
+    if "slow" not in expression or "not slow" in expression:
+        pytest.skip("the long fuzz run: select it with -m slow")
+
+
+@settings(max_examples=100, **_SETTINGS)
+@given(broken_problems())
+def test_fuzzed_problem_files_are_refused_in_one_line(data):
+    _fuzz_problem_files(data)
+
+
+@settings(max_examples=100, **_SETTINGS)
+@given(broken_expressions())
+def test_fuzzed_expressions_are_refused_in_one_line(expression):
+    _fuzz_expressions(expression)
+
+
+_LONG = dict(_SETTINGS, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+
+@pytest.mark.slow
+@settings(max_examples=1000, **_LONG)
+@given(data=broken_problems())
+def test_fuzzed_problem_files_long(long_fuzz, data):
+    _fuzz_problem_files(data)
+
+
+@pytest.mark.slow
+@settings(max_examples=1000, **_LONG)
+@given(expression=broken_expressions())
+def test_fuzzed_expressions_long(long_fuzz, expression):
+    _fuzz_expressions(expression)
