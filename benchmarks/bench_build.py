@@ -102,21 +102,37 @@ def _child(task: str, n: int) -> None:
         raise SystemExit(f"unknown task {task!r}")
 
 
-def measure(task: str, n: int, cap: float) -> dict:
-    """Run one measurement in a fresh process, stopped after ``cap`` seconds."""
+def measure(task: str, n: int, cap: float, memory_cap_gb: float = 8.0) -> dict:
+    """Run one measurement in a fresh process, stopped after ``cap`` seconds, its address space
+    limited to ``memory_cap_gb``."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
+
+    def limit_memory():  # the machine is shared: a run that would take it all fails instead
+        resource.setrlimit(resource.RLIMIT_AS, (int(memory_cap_gb * 2**30),) * 2)
+
     start = time.perf_counter()
     process = subprocess.Popen([sys.executable, __file__, "--child", task, str(n)], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        out, err = process.communicate(timeout=cap)
-        capped = False
-    except subprocess.TimeoutExpired:
-        process.kill()
-        out, err = process.communicate()
-        capped = True
+                               stderr=subprocess.PIPE, text=True, env=env, preexec_fn=limit_memory)
+    peak = 0.0
+    capped = False
+    while process.poll() is None:
+        # The peak resident set as the kernel keeps it, so that a run stopped at its cap has one too.
+        try:
+            with open(f"/proc/{process.pid}/status") as status:
+                for line in status:
+                    if line.startswith("VmHWM:"):
+                        peak = max(peak, int(line.split()[1]) / 1024)
+        except OSError:
+            pass
+        if time.perf_counter() - start > cap:
+            process.kill()
+            capped = True
+            break
+        time.sleep(0.2)
+    out, err = process.communicate()
     lines = [line for line in out.splitlines() if line.startswith("{")]
     record = json.loads(lines[-1]) if lines else {"task": task, "n": n}
+    record["peak_mb"] = max(peak, record.get("peak_mb", 0.0))
     record["wall_s"] = time.perf_counter() - start
     record["capped"] = capped
     if not capped and process.returncode != 0:
@@ -161,6 +177,8 @@ def reach_table(records) -> list[str]:
                 time_cell = _t(r[key])
             elif r["capped"]:
                 time_cell = f"> {r['cap']:.0f} s (stopped)"
+            elif "MemoryError" in r.get("error", "") or "bad_alloc" in r.get("error", ""):
+                time_cell = f"out of memory (> {r['memory_cap']:.0f} GB cap)"
             else:
                 time_cell = f"failed: {r.get('error', '?')}"
             cells.append(time_cell)
@@ -190,6 +208,7 @@ def main(argv=None) -> None:
     parser.add_argument("--reach-n", default=",".join(map(str, REACH_N)))
     parser.add_argument("--build-cap", type=float, default=120.0, help="seconds per construction run")
     parser.add_argument("--reach-cap", type=float, default=240.0, help="seconds per solve or sweep run")
+    parser.add_argument("--memory-cap", type=float, default=8.0, help="GB of address space per run")
     parser.add_argument("--write", action="store_true", help=f"write the section into {PAGE}")
     args = parser.parse_args(argv)
     if args.child:
@@ -200,7 +219,7 @@ def main(argv=None) -> None:
     started = time.perf_counter()
     build = []
     for n in map(int, args.build_n.split(",")):
-        record = measure("build", n, args.build_cap)
+        record = measure("build", n, args.build_cap, args.memory_cap)
         record["cap"] = args.build_cap
         build.append(record)
         print(json.dumps(record), file=sys.stderr, flush=True)
@@ -208,8 +227,8 @@ def main(argv=None) -> None:
     if not args.build_only:
         for n in map(int, args.reach_n.split(",")):
             for task in ("solve", "sweep"):
-                record = measure(task, n, args.reach_cap)
-                record["cap"] = args.reach_cap
+                record = measure(task, n, args.reach_cap, args.memory_cap)
+                record["cap"], record["memory_cap"] = args.reach_cap, args.memory_cap
                 reach.append(record)
                 print(json.dumps(record), file=sys.stderr, flush=True)
 
@@ -234,7 +253,7 @@ def main(argv=None) -> None:
     lines += build_table(build)
     if reach:
         lines += ["", "How far the work goes in N, measured once (each run stopped at "
-                  f"{args.reach_cap:.0f} s): `casbvp.solve(bvp, accuracy=1e-6)` on that chain over 10 s with "
+                  f"{args.reach_cap:.0f} s or at {args.memory_cap:.0f} GB of address space): `casbvp.solve(bvp, accuracy=1e-6)` on that chain over 10 s with "
                   "its defaults (newton, fallback on), and a stability sweep (`casbvp.sweep(..., \"stability\", "
                   f"workers=1)`) of {SWEEP_POINTS} values of `beta[1]` (equilibrium, Jacobian and eigenvalues "
                   "per point). Times include building the problem.", ""]
