@@ -220,9 +220,11 @@ class Solution:
         if cached is not None and cached[0] is self.t_nodes and cached[1] is self.y_nodes:
             return cached[2]
         t, at_nodes = self._trajectory_times()
-        if type(self).__call__ is not Solution.__call__ or self.y_nodes.shape[1] != at_nodes.size:
+        if (type(self).__call__ is not Solution.__call__ or self._interpolant is not None
+                or self.y_nodes.shape[1] != at_nodes.size):
             # A trajectory that is not the re-integration from these nodes (a control
-            # re-simulated from y(a), an orbit by periodicity): its own values everywhere.
+            # re-simulated from y(a), scipy's interpolant, an orbit by periodicity): its own
+            # values everywhere.
             result = (t, self(t))
         else:
             y = np.empty((self.model.n_states, t.size))

@@ -181,3 +181,15 @@ def test_figures_of_many_segments_are_written_from_the_thinned_trajectory(saved)
         np.testing.assert_array_equal(full_t[index], t)
         np.testing.assert_array_equal(full_y[:, index], y)
         assert 2001 <= t.size <= full_t.size and t[0] == full_t[0] and t[-1] == full_t[-1]
+
+
+def test_a_trajectory_of_its_own_is_saved_as_it_evaluates(tmp_path):
+    """scipy's solution is its collocation interpolant, not a re-integration from the nodes: every
+    saved row, the nodes' too, is that interpolant's value."""
+    import pandas as pd
+
+    sol = casbvp.solve(casbvp.load("table4-set1-fdv"), method="scipy", fallback=None, estimate_error=False,
+                       throw=False)
+    sol.save(tmp_path)
+    frame = pd.read_csv(tmp_path / "trajectory.csv", float_precision="round_trip")
+    np.testing.assert_array_equal(frame[list(sol.states)].to_numpy().T, sol(frame["t"].to_numpy()))
