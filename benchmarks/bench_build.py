@@ -256,7 +256,8 @@ def main(argv=None) -> None:
                   f"{args.reach_cap:.0f} s or at {args.memory_cap:.0f} GB of address space): `casbvp.solve(bvp, accuracy=1e-6)` on that chain over 10 s with "
                   "its defaults (newton, fallback on), and a stability sweep (`casbvp.sweep(..., \"stability\", "
                   f"workers=1)`) of {SWEEP_POINTS} values of `beta[1]` (equilibrium, Jacobian and eigenvalues "
-                  "per point). Times include building the problem.", ""]
+                  "per point). The solve's time leaves out building the problem (above); the sweep's includes "
+                  "it.", ""]
         lines += reach_table(reach)
     text = "\n".join(lines) + "\n"
     print(text)

@@ -31,14 +31,20 @@ def measure(problem: str, segments: int) -> dict:
     row = {"problem": problem, "segments": segments, "status": sol.status.value, "solve_s": solve_s}
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
+        # The whole save first, as `--out` does it; then each part on its own, from scratch (the
+        # trajectory a save samples once is kept for its figures: forget it between the parts).
+        _, row["save_s"] = _timed(lambda: sol.save(folder / "out"))
+        row["csv_mb"] = (folder / "out" / "trajectory.csv").stat().st_size / 2**20
+        forget = lambda: sol.__dict__.pop("_trajectory_cache", None)  # noqa: E731
+        forget()
         frame, row["table_s"] = _timed(sol.to_dataframe)
         row["rows"] = len(frame)
         write = getattr(casbvp.solution, "_write_csv", lambda frame, path: frame.to_csv(path, index=False))
         _, row["csv_s"] = _timed(lambda: write(frame, folder / "t.csv"))
+        forget()
         _, row["xt_s"] = _timed(lambda: sol.plot(folder / "xt.png"))
+        forget()
         _, row["phase_s"] = _timed(lambda: sol.phase_plot(folder / "phase.png"))
-        _, row["save_s"] = _timed(lambda: sol.save(folder / "out"))
-        row["csv_mb"] = (folder / "out" / "trajectory.csv").stat().st_size / 2**20
     return row
 
 
@@ -47,12 +53,12 @@ def main(argv=None):
     parser.add_argument("--problem", default="table4-set1-fdv")
     parser.add_argument("--segments", default="1000,10000,100000")
     args = parser.parse_args(argv)
-    print("| M | solve | status | trajectory rows | table | CSV | x-t figure | phase figure | whole save | CSV size |")
+    print("| M | solve | status | whole save | trajectory rows | table | CSV | x-t figure | phase figure | CSV size |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for segments in map(int, args.segments.split(",")):
         r = measure(args.problem, segments)
-        print(f"| {segments} | {r['solve_s']:.2f} s | {r['status']} | {r['rows']} | {r['table_s']:.2f} s | "
-              f"{r['csv_s']:.2f} s | {r['xt_s']:.2f} s | {r['phase_s']:.2f} s | {r['save_s']:.2f} s | "
+        print(f"| {segments} | {r['solve_s']:.2f} s | {r['status']} | {r['save_s']:.2f} s | {r['rows']} | "
+              f"{r['table_s']:.2f} s | {r['csv_s']:.2f} s | {r['xt_s']:.2f} s | {r['phase_s']:.2f} s | "
               f"{r['csv_mb']:.1f} MB |", flush=True)
 
 

@@ -110,7 +110,7 @@ def chain(
 
     def rhs(t, y, p, u):
         # Whole-vector operations: the same expressions as the equations above, element by
-        # element, built in a few CasADi calls instead of ~30 per mass (10 000 masses took 8 s).
+        # element, built in a few CasADi calls instead of ~30 per mass (seconds for 10 000 masses).
         def per_mass(key):  # parameters are ordered key by key, masses 1..N within each key
             start = ELEMENT_PARAMS.index(key) * n_dof
             return p.vector[start:start + n_dof]
