@@ -1,6 +1,7 @@
 """Hostile and careless input: what casbvp refuses, and what it never does (issue 15)."""
 
 import contextlib
+import datetime
 import hashlib
 import json
 import math
@@ -464,7 +465,7 @@ def _get(tables, path):
 _NUMBER_LEAVES = [("interval", "a"), ("interval", "b"), ("bc", "a", "x1"), ("bc", "b", "v2")]
 _NOT_A_NUMBER = st.one_of(st.text(max_size=8), st.booleans(), st.lists(st.integers(), max_size=3),
                           st.dictionaries(st.sampled_from(["a", "x"]), st.integers(), min_size=1, max_size=2),
-                          st.just(__import__("datetime").date(1979, 5, 27)))
+                          st.just(datetime.date(1979, 5, 27)))
 _NAME = st.from_regex(r"zz_[a-z0-9_]{0,6}", fullmatch=True)  # no key, state or parameter is called zz_*
 
 
