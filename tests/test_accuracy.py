@@ -129,6 +129,15 @@ def test_there_are_twenty_problems_without_a_solution():
 
 @pytest.mark.parametrize("name, bvp", PROBLEMS_WITHOUT_A_SOLUTION, ids=[name for name, _ in PROBLEMS_WITHOUT_A_SOLUTION])
 def test_problems_without_a_solution_are_never_solved(name, bvp):
+    # The direct solve and its error control (the fallback is the slow test below).
+    sol = casbvp.solve(bvp, throw=False, fallback=None)
+    assert not sol.success, sol.message
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, bvp", PROBLEMS_WITHOUT_A_SOLUTION, ids=[name for name, _ in PROBLEMS_WITHOUT_A_SOLUTION])
+def test_problems_without_a_solution_are_never_solved_with_every_default(name, bvp):
+    # Fallback included: its continuations and the retry with RK4 find nothing to call solved either.
     sol = casbvp.solve(bvp, throw=False)
     assert not sol.success, sol.message
 

@@ -177,10 +177,22 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if not solution.discretely_solved and fallback == "auto" and name == "newton":
         from ..fallback import MAX_STEPS, run_fallback
 
-        solution = run_fallback(bvp, solution, attempt, settings["guess"],
+        def rescue(first, tried):
+            return run_fallback(bvp, first, tried, settings["guess"],
                                 budget=None if fallback_budget is None else float(fallback_budget),
                                 max_steps=MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps),
                                 started=started, solve_once=_solve_once)
+
+        solution = rescue(solution, attempt)
+        if not solution.discretely_solved and settings["integrator"] is None and integrator == "rk8":
+            # The eighth-order step chosen for the accuracy is long: on large-amplitude nonlinear
+            # solutions (the thesis's 3-DOF chains at 1e4 m/s) Newton and the continuation lose their
+            # way where RK4's shorter default step keeps them; the error control then refines it.
+            attempt = {**attempt, "integrator": "rk4"}
+            second = rescue(_solve_once(bvp, name, settings["guess"], started=started, **attempt), attempt)
+            if second.discretely_solved:
+                second.message += " (the eighth-order default step did not solve it; solved with rk4)"
+                solution = second
     if estimate_error and solution.discretely_solved:
         fixed = {key for key in ("step", "rtol", "atol") if settings[key] is not None}
         afresh = None
