@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .solution import DISCRETELY_SOLVED
 from .solvers import check_accuracy
 from .solvers.accuracy import MIN_ACCURACY
 
@@ -506,7 +507,7 @@ def run_reference(bvp, options, times) -> dict:
         rough = solve(bvp.replace(solver_options=own), "newton", throw=False, fallback="auto", estimate_error=False)
         if rough.success:
             steps = rough.stats.get("fallback") or []
-            by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct newton")
+            by = next((e["step"] for e in reversed(steps) if e.get("status") in DISCRETELY_SOLVED), "direct newton")
             segments = max(int(options.get("segments") or 1), len(rough.t_nodes) - 1)
             precise = solve(kept, "newton", throw=False, **{**options, "segments": segments, "guess": rough,
                                                             "fallback": None})

@@ -61,6 +61,10 @@ _ADVICE = {
 }
 
 
+# The statuses whose discrete equations hold (see Solution.discretely_solved), by value, as logs record them.
+DISCRETELY_SOLVED = (Status.SOLVED.value, Status.ACCURACY_NOT_REACHED.value)
+
+
 class Solution:
     """Result of :func:`casbvp.solve` or :func:`casbvp.simulate`.
 
@@ -122,7 +126,7 @@ class Solution:
     def discretely_solved(self) -> bool:
         """Whether the discrete shooting equations hold within ``tol`` (solved, or solved to an
         accuracy that is not reached): a starting point for refinement, not an answer."""
-        return self.status in (Status.SOLVED, Status.ACCURACY_NOT_REACHED)
+        return self.status.value in DISCRETELY_SOLVED
 
     @property
     def states(self) -> tuple[str, ...]:

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CasbvpError, InputError
+from .solution import DISCRETELY_SOLVED
 
 ROMAN = ["i", "ii", "iii", "iv", "v", "vi", "vii", "viii"]
 
@@ -339,7 +340,9 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
         return row
     # How it was solved is the first solve's story (a refinement starts from its solution).
     steps = sol.stats.get("fallback") or []
-    solved_by = next((e["step"] for e in reversed(steps) if e.get("status") == "solved"), "direct" if sol.success else "")
+    # A fallback step's solution is a starting point for the error control: solved or not yet accurate.
+    solved_by = next((e["step"] for e in reversed(steps) if e.get("status") in DISCRETELY_SOLVED),
+                     "direct" if sol.success else "")
     # Which limit, if any, stopped the fallback: "steps" (its work budget) or "time" (--budget).
     row.update(fallback_steps=int(sol.stats.get("fallback_steps", 0)), fallback_limit=sol.stats.get("fallback_limit"))
     # solve refines the step to the accuracy (and solves afresh at a finer step where the coarse
