@@ -252,7 +252,7 @@ def residual_error(tr, z: np.ndarray, lu, scale: np.ndarray) -> float:
 def rounding_floor(conditioning: float, residual_error: float, flow) -> float:
     """The error rounding alone can cause: what the residual left causes, and the conditioning times
     the rounding of a segment's steps (a few ulps, growing like the square root of their number)."""
-    steps = getattr(flow, "steps_per_segment", 1)
+    steps = _steps(flow) or 1
     return residual_error + conditioning * EPS * math.sqrt(steps)
 
 
@@ -271,8 +271,7 @@ def refined_settings(flow, error: float, accuracy: float) -> dict | None:
         return {"rtol": rtol, "atol": atol}
     factor = (TARGET * accuracy / error) ** (1.0 / p) if math.isfinite(error) and error > 0 else 0.5
     factor = min(0.7, max(1.0 / 16.0, factor))
-    current = flow.H / (flow.steps_per_segment if hasattr(flow, "steps_per_segment") else flow.elements)
-    per_segment = math.ceil(flow.H / (current * factor) - 1e-9)
+    per_segment = math.ceil(_steps(flow) / factor - 1e-9)
     per_segment += per_segment % 2  # even: the check against half as many steps is then exactly 2^p
     if per_segment * flow.n_segments > MAX_TOTAL_STEPS:
         return None
