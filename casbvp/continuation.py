@@ -109,6 +109,9 @@ class Settings:
     window: tuple | None = None
     max_norm: float = 1e8
     mirror: float | None = None
+    # The error every accepted point of a discretized family (BVP, orbit) must meet; None: the
+    # discrete equations only (a path to a guess, as the fallback of solve uses it).
+    accuracy: float | None = None
 
 
 def _det_sign(lu) -> float:
@@ -177,10 +180,14 @@ class Engine:
         if not (norm > 0 and math.isfinite(norm)):
             return None, 0.0
         t /= norm
-        # The determinant's sign of [J; τᵀ] itself (not of the system used to find τ).
+        # The determinant's sign of [J; τᵀ] itself (not of the system used to find τ); its
+        # factors are kept for the error estimate of the point (nonsingular at a fold, unlike J's
+        # square part with λ fixed).
         try:
-            sign = _det_sign(splu(_augmented(J, t * self.weights(x))))
+            self.last_lu = splu(_augmented(J, t * self.weights(x)))
+            sign = _det_sign(self.last_lu)
         except RuntimeError:
+            self.last_lu = None
             sign = 0.0
         return t, sign
 
@@ -249,10 +256,15 @@ class Engine:
                 flip = tangent0[-1] * direction < 0
             if flip:  # the determinant of [J; τᵀ] changes sign with τ
                 tangent0, sign0 = -tangent0, -sign0
+        x0, tangent0, sign0, error0, reason = self.controlled(x0, tangent0, sign0, natural=True)
+        if reason is not None:
+            self.limit = "accuracy"
+            self.last = _Point(x0, tangent0, ds0 or s.ds, sign0)
+            return [], f"accuracy not reached at the start ({self.family.name} = {x0[-1]:.8g}): {reason}"
         current = _Point(x0, tangent0, ds0 or s.ds, sign0)
         events = []
         index = start_index
-        info = self.family.describe(x0)
+        info = {**self.family.describe(x0), **self._accuracy_columns(error0)}
         tests = self.family.tests(x0)
         if on_point:
             on_point(index, current, {**info, "ds": current.ds, "corrector_iterations": 0})
@@ -338,13 +350,19 @@ class Engine:
                         "the branch does not reach the target there")
                 events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
                 break
+            x_new, t_new, sign_new, error, reason = self.controlled(x_new, t_new, sign_new, natural=target_crossed)
+            if reason is not None:
+                stop = f"accuracy not reached at {self.family.name} = {x_new[-1]:.8g}: {reason}"
+                self.limit = "accuracy"
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
+                break
             tests_new = self.family.tests(x_new)
             index += 1
             grow = 1.5 if iterations <= 3 else (1.0 if iterations <= 5 else 0.7)
             new = _Point(x_new, t_new, min(s.ds_max, ds * grow), sign_new)
             found = self._events(current, new, tests, tests_new, index)
             events.extend(found)
-            info = self.family.describe(x_new)
+            info = {**self.family.describe(x_new), **self._accuracy_columns(error)}
             info.update(ds=ds, corrector_iterations=iterations,
                         event=",".join(e["kind"] for e in found if e["index"] == index) or "")
             if on_point:
@@ -362,6 +380,73 @@ class Engine:
             self.limit = "steps"
         self.last = current
         return events, stop
+
+    def _accuracy_columns(self, error) -> dict:
+        """The estimate a point met and the discretization it was met with, for its row."""
+        if error is None:
+            return {}
+        flow = self.family.tr.flow
+        row = {"error_estimate": float(error["max"]), "integrator": flow.name}
+        steps = getattr(flow, "steps_per_segment", None)
+        if steps is not None:
+            row["steps_per_segment"] = int(steps)
+        elif getattr(flow, "rtol", None) is not None:
+            row["rtol"] = float(flow.rtol)
+        return row
+
+    def controlled(self, x, tangent, sign, natural: bool = False):
+        """The point x brought to the accuracy: its error estimated with the factors of [J; τᵀW]
+        (so a fold is no obstacle), the family's step refined (from x, on the same arclength plane)
+        until the trusted estimate meets it, or lengthened when it is far below.
+
+        Returns (x, tangent, sign, error, reason): ``error`` the estimate met, or None with
+        ``reason`` saying what stopped it.
+        """
+        from .solvers.accuracy import MAX_REFINEMENTS, SAFETY, TARGET, order_of, refined_settings
+
+        accuracy = self.s.accuracy
+        family = self.family
+        if accuracy is None or not hasattr(family, "error"):
+            return x, tangent, sign, None, None
+        before = None
+        for _ in range(MAX_REFINEMENTS + 1):
+            lu = getattr(self, "last_lu", None)
+            if lu is None:
+                return x, tangent, sign, None, "the augmented Jacobian is singular: no error estimate"
+            error = family.error(x, lu, accuracy)
+            if error["trusted"] and SAFETY * error["max"] <= accuracy:
+                p = order_of(family.tr.flow)
+                steps = getattr(family.tr.flow, "steps_per_segment", 0)
+                if p is not None and steps >= 4 and not family.fixed and error["max"] * 2.0 ** p <= 0.25 * TARGET * accuracy:
+                    # Twice the step still meets the accuracy with room to spare: the next point uses it
+                    # (and its own check refines it again if the branch needs it).
+                    family.refine({"step": 2.0 * family.tr.flow.h}, x)
+                return x, tangent, sign, error, None
+            if family.fixed:
+                what = " and ".join(f"`{name}`" for name in sorted(family.fixed))
+                return x, tangent, sign, None, (f"estimated error {error['max']:.1e} with {what} fixed by the caller "
+                                                f"(leave {what} free to let casbvp refine it)")
+            shown = error["max"] if error["trusted"] else math.inf
+            if before is not None and not error["max"] < 0.5 * before:
+                return x, tangent, sign, None, (f"the estimate ({error['max']:.1e}) does not decrease as the step is "
+                                                f"refined{'' if error['trusted'] else ': ' + str(error['reason'])}")
+            settings = refined_settings(family.tr.flow, shown if math.isfinite(shown) else error["max"], accuracy)
+            if settings is None:
+                return x, tangent, sign, None, "the step limit: a finer step would exceed the total number of steps allowed"
+            before = error["max"] if math.isfinite(error["max"]) else None
+            try:
+                x = family.refine(settings, x)
+            except InputError as err:
+                return x, tangent, sign, None, f"the step limit: {err}"
+            corrected, _ = self.correct(x, tangent, natural=natural)
+            if corrected is None:
+                return x, tangent, sign, None, "the corrector failed at the finer discretization"
+            x = family.accept(corrected)
+            new_tangent, sign = self.tangent(x, previous=tangent)
+            if new_tangent is None:
+                return x, tangent, sign, None, "singular Jacobian at the finer discretization"
+            tangent = new_tangent
+        return x, tangent, sign, None, f"{MAX_REFINEMENTS} refinements did not reach the accuracy {accuracy:g}"
 
     # Largest turn of the tangent in one step (60°) and largest corrector move (in units of ds): a
     # guard against jumping across to another part of the curve, loose enough not to crawl
@@ -540,6 +625,26 @@ class _ShootingFamily:
     def tests(self, x):
         return {}
 
+    # The discretization settings the caller fixed (kept as given: the accuracy is then only checked).
+    fixed: frozenset = frozenset()
+
+    def error(self, x, lu, accuracy):
+        """The estimated global error of the point x (accuracy.estimate), measured on the model's
+        states and the unknowns (the period, λ): a phase quadrature state is not part of the answer."""
+        from .solvers.accuracy import estimate, state_scales
+
+        Y, pu = self.tr.unpack(x)
+        scale = state_scales(self.tr, Y, self.tr.q_of(pu))
+        scale[self.answer_states:] = np.inf
+        return estimate(self.tr, x, lu, accuracy, scale)
+
+    def refine(self, settings: dict, x):
+        """Rebuild the transcription with new discretization settings (step, rtol, atol,
+        integrator); returns x for it (the same nodes: the segments do not change)."""
+        for key, value in settings.items():
+            setattr(self, key, value)
+        return self._rebuilt(x)
+
     def spread_direction(self, x):
         """Direction in which the node states move apart from their mean (an orbit grows)."""
         Y, pu = self.tr.unpack(x)
@@ -640,7 +745,12 @@ class BVPFamily(_ShootingFamily):
         unknowns = {**dict(bvp.unknowns), lam_name: value}
         self.family_bvp = BVP(model, (bvp.a, bvp.b), bc, params=params, unknowns=unknowns, inputs=dict(bvp.inputs),
                               title=f"{bvp.title} (continuation in {param})")
+        self.answer_states = model.n_states
         self._build(self.family_bvp)
+
+    def _rebuilt(self, x):
+        self._build(self.family_bvp)
+        return x
 
     def initial(self, guess):
         return self.tr.initial(guess)
@@ -688,7 +798,11 @@ class PeriodicFamily(_ShootingFamily):
         if phase == "integral" and Y.shape[0] == model.n_states:
             Y = np.vstack([Y, np.zeros((1, Y.shape[1]))])
         self.start_nodes = Y
+        self.answer_states = model.n_states
         self._set_reference(Y, float(period), self.value0, shape=None)
+
+    def _rebuilt(self, x):
+        return self.accept(x)  # the reference orbit's conditions rebuilt with the new flow
 
     def _set_reference(self, Y, T, lam, shape):
         from .periodic import _integral_conditions, integral_phase_model, reference_coefficients
@@ -803,7 +917,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
-                 phase: str | None = None, mirror: float | None = None):
+                 phase: str | None = None, mirror: float | None = None, accuracy: float | None = None,
+                 estimate_error: bool = True):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -845,6 +960,15 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     phase : {"poincare", "integral"}, optional
         Phase condition of a periodic branch, renewed at every point (default: the orbit's own
         if it was solved with the integral condition, else the Poincaré plane).
+    accuracy : float, optional
+        The global error every point of a BVP or orbit branch must meet (default 1e-8; see
+        docs/accuracy.md): each point's error is estimated and the step refined (or lengthened)
+        along the branch; a branch whose point cannot meet it stops there and says why
+        (``limit`` "accuracy").  A ``step`` (CVODES: ``rtol``/``atol``) given is kept as given.
+        Equilibria have no discretization: they are solved to ``tol``.
+    estimate_error : bool
+        False: points satisfy the discrete equations only, with the given or default step (a
+        path to a guess, not an answer).
 
     Returns
     -------
@@ -868,8 +992,15 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
                                   or not math.isfinite(value) or value <= 0):
             raise InputError(f"`{name}` must be a positive number, got {value!r}")
+    if estimate_error:
+        from .solvers import check_accuracy
+        from .solvers.accuracy import DEFAULT_ACCURACY
+
+        accuracy = DEFAULT_ACCURACY if accuracy is None else check_accuracy(accuracy)
+    else:
+        accuracy = None
     family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step, rtol=rtol,
-                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase)
+                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy)
     span = abs(float(to) - float(x0[-1]))
     if ds is None:
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
@@ -888,7 +1019,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                         ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
                         arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
                         window=(float(min(window)), float(max(window))),
-                        mirror=None if mirror is None else float(mirror))
+                        mirror=None if mirror is None else float(mirror), accuracy=accuracy)
     engine = Engine(family, settings)
 
     def on_point(index, point, info):
@@ -906,7 +1037,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     frame = pd.DataFrame(rows)
     model = family.bvp.model if hasattr(family, "bvp") else family.model
     # Units of the model's names (a chain's x1 in m, beta[1] in N·s/m), for the axes of its figures.
-    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, steps=engine.steps,
+    frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, steps=engine.steps, accuracy=accuracy,
                        limit=engine.limit, seconds=time.perf_counter() - started, units=dict(model.units))
     if hasattr(family, "tr"):
         Y, pu = family.tr.unpack(engine.last.x)
@@ -917,7 +1048,14 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     return frame
 
 
-def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None):
+def _fixed_settings(integrator, step, rtol, atol) -> frozenset:
+    """The discretization settings the caller gave for this integrator (kept as given)."""
+    given = {"step": step} if integrator != "cvodes" else {"rtol": rtol, "atol": atol}
+    return frozenset(name for name, value in given.items() if value is not None)
+
+
+def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None,
+            accuracy=None):
     from .periodic import PeriodicSolution
     from .stability import equilibrium
 
@@ -926,8 +1064,8 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
             raise InputError(f"unknown parameter {param!r} to continue in; expected one of: {', '.join(problem.params)}")
         flow = problem._flow
         integ = integrator or flow.name
-        if integ == "rk4" and step is None and getattr(flow, "name", "") == "rk4":
-            step_tau = flow.h
+        if step is None and integ == flow.name and hasattr(flow, "steps_per_segment"):
+            step_tau = flow.h  # the orbit's own step (refined to its accuracy): the branch starts from it
         else:
             step_tau = None if step is None else float(step) / problem.period
         if phase is None:
@@ -938,6 +1076,7 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
                                 integrator=integ, step=step_tau,
                                 rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit,
                                 phase=phase)
+        family.fixed = _fixed_settings(integ, step, rtol, atol)
         x0 = family.tr.pack(family.start_nodes, np.array([problem.period, problem.params[param]]))
         return family, x0
     if isinstance(problem, Model):
@@ -951,15 +1090,31 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
         def pick(value, key, default=None):
             return value if value is not None else options.get(key, default)
 
-        family = BVPFamily(problem, param, segments=pick(segments, "segments"), integrator=pick(integrator, "integrator", "rk4"),
+        chosen = pick(integrator, "integrator")
+        if chosen is None and accuracy is None:
+            chosen = "rk4"
+        family = BVPFamily(problem, param, segments=pick(segments, "segments"), integrator=chosen or "rk4",
                            step=pick(step, "step"), rtol=pick(rtol, "rtol"), atol=pick(atol, "atol"), jit=jit)
-        # The starting point, solved as a BVP of its own (λ fixed by the placeholder row).
+        family.fixed = _fixed_settings(family.integrator, family.step, family.rtol, family.atol)
+        # The starting point, solved as a BVP of its own (λ fixed by the placeholder row), to the
+        # accuracy when one is asked: the branch then starts from the discretization that met it.
         start = family.family_bvp
-        first = solve(start, "newton", segments=family.tr.M, integrator=family.integrator, step=family.step,
-                      rtol=family.rtol, atol=family.atol, tol=tol, guess=guess, throw=False, estimate_error=False,
-                      fallback=None)
-        if not first.success:
+        first = solve(start, "newton", segments=family.tr.M, integrator=chosen, step=family.step,
+                      rtol=family.rtol, atol=family.atol, tol=tol, guess=guess, throw=False,
+                      estimate_error=accuracy is not None, accuracy=accuracy, fallback=None)
+        if not first.discretely_solved:
             raise InputError(f"the starting problem ({param} = {family.start_value:g}) was not solved: {first.message}")
+        # One whose accuracy is not shown (a step fixed by the caller) is judged by the engine at
+        # the start of the branch, which then stops there and says why.
+        if accuracy is not None:
+            flow = first._flow
+            settings = {"integrator": flow.name}
+            if hasattr(flow, "steps_per_segment"):
+                settings["step"] = flow.h
+            elif flow.name == "cvodes":
+                settings.update(rtol=flow.rtol, atol=flow.atol)
+            if any(getattr(family, key) != value for key, value in settings.items()):
+                family.refine(settings, None)
         x0 = family.tr.pack(first.y_nodes, np.array(list(first.unknowns.values())))
         return family, x0
     raise InputError(f"`problem` must be a Model, a PeriodicSolution or a BVP, got {type(problem).__name__}")

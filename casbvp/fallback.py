@@ -189,7 +189,8 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent
         branch = continuation(bvp, param, to=1.0, segments=M, integrator=attempt["integrator"], step=attempt["step"],
                               rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
                               max_steps=max_steps - spent["steps"], ds=0.01, deadline=deadline,
-                              mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5))
+                              mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5),
+                              estimate_error=False)  # a path to the guess of the final solve, which is error-controlled
     except InputError as err:
         record(step, "failed", t0, detail=str(err))
         return None

@@ -114,7 +114,8 @@ def test_nonlinear_homotopy_reaches_the_manufactured_solution():
     # on the IVP's trajectory (the BVP's exact discrete solution).
     model = thesis_chain(TABLE10[1], 4, "d")
     bvp, ivp = manufactured(model, np.array([0.01, 0.7, 0.02, 0.8]), 0.0, 50.0, ["x1", "x2"], step=0.01, segments=10)
-    branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=10, step=0.01)
+    # The discrete solutions of the IVP's step are what is compared: the discrete verdict.
+    branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=10, step=0.01, estimate_error=False)
     assert branch.attrs["stop"] == "target reached"
     np.testing.assert_allclose(branch.attrs["last_nodes"], ivp.y_nodes, rtol=0, atol=1e-8)
 
@@ -130,7 +131,7 @@ def test_a_homotopy_that_ends_at_another_solution_is_still_verified():
     # The file's step is kept: the discrete solutions of that step are what is compared.
     direct = casbvp.solve(bvp, segments=1, fallback=None, throw=False)
     assert direct.discretely_solved
-    branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=1, max_steps=400)
+    branch = casbvp.continuation(bvp, "homotopy:nonlinear", to=1.0, segments=1, max_steps=400, estimate_error=False)
     assert branch.attrs["stop"] == "target reached"
     guess = _NodeGuess(branch.attrs["last_nodes"], {})
     other = casbvp.solve(bvp, segments=1, guess=guess, fallback=None, throw=False)
@@ -166,15 +167,18 @@ def test_continuation_bad_input(hopf_model):
 def test_continuation_in_a_boundary_value_matches_direct_solves():
     # The linear Table 4 problem: every point of the branch in v1(b) is the BVP with that value.
     bvp = casbvp.load("table4-set1-fdv")
-    branch = casbvp.continuation(bvp, "v1(b)", to=1.5)
+    # The file asks for RK4, which needs some 1500 steps a segment for 1e-8 here; RK8 needs 30.
+    branch = casbvp.continuation(bvp, "v1(b)", to=1.5, integrator="rk8")
     assert branch.attrs["stop"] == "target reached" and branch["v1(b)"].iloc[-1] == pytest.approx(1.5, abs=1e-12)
     C = bvp.bc.C.copy()
     C[2] = 1.5
-    # The branch's points are verified on their discrete equations (RK4 at the default step): the
-    # direct solve of the same equations, without the error control that would refine the step.
-    direct = casbvp.solve(bvp.replace(bc=casbvp.LinearBC(bvp.bc.A, bvp.bc.B, C)), integrator="rk4",
-                          segments=int(branch.attrs["last_nodes"].shape[1] - 1), estimate_error=False)
-    np.testing.assert_allclose(branch.attrs["last_nodes"], direct.y_nodes, rtol=1e-9, atol=1e-12)
+    # Both the branch's point and the direct solve are within the accuracy (1e-8 of each state's
+    # largest value) of the ODE's solution, so within twice that of each other.
+    assert branch["error_estimate"].max() <= 0.5e-8
+    direct = casbvp.solve(bvp.replace(bc=casbvp.LinearBC(bvp.bc.A, bvp.bc.B, C)),
+                          segments=int(branch.attrs["last_nodes"].shape[1] - 1))
+    scale = np.abs(direct.y_nodes).max(axis=1, keepdims=True)
+    assert np.all(np.abs(branch.attrs["last_nodes"] - direct.y_nodes) <= 2e-8 * scale)
     with pytest.raises(casbvp.InputError, match="no condition fixes v1\\(a\\) alone; boundary values that can be "
                                                "continued: x1\\(a\\), x2\\(a\\), v1\\(b\\), v2\\(b\\)"):
         casbvp.continuation(bvp, "v1(a)", to=1.0)
