@@ -112,6 +112,8 @@ class Settings:
     # The error every accepted point of a discretized family (BVP, orbit) must meet; None: the
     # discrete equations only (a path to a guess, as the fallback of solve uses it).
     accuracy: float | None = None
+    # Parameter values the branch lands on exactly on its way (labelled points).
+    at: tuple = ()
 
 
 def _det_sign(lu) -> float:
@@ -297,8 +299,15 @@ class Engine:
                 x_pred = current.x + current.tangent * ((goal - current.x[-1]) / current.tangent[-1]) \
                     if abs(current.tangent[-1]) > 1e-12 else x_pred
                 target_crossed = True
-            x_new, iterations = (None, 0) if x_pred is None else self.correct(
-                x_pred, current.tangent, natural=(not s.arclength) or target_crossed)
+            label = None
+            if x_pred is not None and not target_crossed and s.at and abs(current.tangent[-1]) > 1e-12:
+                # A labelled value on the way: land on it exactly (a natural step), as AUTO's user values.
+                crossed = [value for value in s.at if (current.x[-1] - value) * (x_pred[-1] - value) < 0]
+                if crossed:
+                    label = min(crossed, key=lambda value: abs(value - current.x[-1]))
+                    x_pred = current.x + current.tangent * ((label - current.x[-1]) / current.tangent[-1])
+            natural = (not s.arclength) or target_crossed or label is not None
+            x_new, iterations = (None, 0) if x_pred is None else self.correct(x_pred, current.tangent, natural=natural)
             where = f"{self.family.name} = {current.x[-1]:.8g}"
 
             def shrink(reason: str, restore: bool) -> bool:
@@ -350,7 +359,7 @@ class Engine:
                         "the branch does not reach the target there")
                 events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
                 break
-            x_new, t_new, sign_new, error, reason = self.controlled(x_new, t_new, sign_new, natural=target_crossed)
+            x_new, t_new, sign_new, error, reason = self.controlled(x_new, t_new, sign_new, natural=natural)
             if reason is not None:
                 stop = f"accuracy not reached at {self.family.name} = {x_new[-1]:.8g}: {reason}"
                 self.limit = "accuracy"
@@ -365,6 +374,8 @@ class Engine:
             info = {**self.family.describe(x_new), **self._accuracy_columns(error)}
             info.update(ds=ds, corrector_iterations=iterations,
                         event=",".join(e["kind"] for e in found if e["index"] == index) or "")
+            if label is not None:
+                info["label"] = float(label)
             if on_point:
                 on_point(index, new, info)
             if s.progress:
@@ -394,7 +405,7 @@ class Engine:
             row["rtol"] = float(flow.rtol)
         return row
 
-    def controlled(self, x, tangent, sign, natural: bool = False):
+    def controlled(self, x, tangent, sign, natural: bool = False, coarsen: bool = True):
         """The point x brought to the accuracy: its error estimated with the factors of [J; τᵀW]
         (so a fold is no obstacle), the family's step refined (from x, on the same arclength plane)
         until the trusted estimate meets it, or lengthened when it is far below.
@@ -402,22 +413,32 @@ class Engine:
         Returns (x, tangent, sign, error, reason): ``error`` the estimate met, or None with
         ``reason`` saying what stopped it.
         """
-        from .solvers.accuracy import MAX_REFINEMENTS, SAFETY, TARGET, order_of, refined_settings
+        from .solvers.accuracy import MAX_REFINEMENTS, SAFETY, TARGET, refined_settings
 
         accuracy = self.s.accuracy
         family = self.family
         if accuracy is None or not hasattr(family, "error"):
             return x, tangent, sign, None, None
         before = None
-        for _ in range(MAX_REFINEMENTS + 1):
+        polished = False
+        for _ in range(MAX_REFINEMENTS + 2):
             lu = getattr(self, "last_lu", None)
             if lu is None:
                 return x, tangent, sign, None, "the augmented Jacobian is singular: no error estimate"
             error = family.error(x, lu, accuracy)
+            if not polished and not (error["trusted"] and SAFETY * error["max"] <= accuracy):
+                # The corrector stops at `tol`; what that residual leaves, times the conditioning, is
+                # part of the estimate.  One more Newton step removes it before the step is blamed.
+                polished = True
+                x, tangent, sign, ok = self._polish(x, tangent, natural)
+                if not ok:
+                    return x, tangent, sign, None, "the corrector failed to polish the point"
+                continue
             if error["trusted"] and SAFETY * error["max"] <= accuracy:
-                p = order_of(family.tr.flow)
                 steps = getattr(family.tr.flow, "steps_per_segment", 0)
-                if p is not None and steps >= 4 and not family.fixed and error["max"] * 2.0 ** p <= 0.25 * TARGET * accuracy:
+                # What twice the step changes the point by: the estimate's own coarse correction.
+                coarse_change = error["max"] * error["ratio"] if error.get("ratio") is not None else math.inf
+                if coarsen and steps >= 4 and not family.fixed and coarse_change <= 0.25 * TARGET * accuracy:
                     # Twice the step still meets the accuracy with room to spare: the next point uses it
                     # (and its own check refines it again if the branch needs it).
                     family.refine({"step": 2.0 * family.tr.flow.h}, x)
@@ -438,15 +459,22 @@ class Engine:
                 x = family.refine(settings, x)
             except InputError as err:
                 return x, tangent, sign, None, f"the step limit: {err}"
-            corrected, _ = self.correct(x, tangent, natural=natural)
-            if corrected is None:
+            x, tangent, sign, ok = self._polish(x, tangent, natural)
+            if not ok:
                 return x, tangent, sign, None, "the corrector failed at the finer discretization"
-            x = family.accept(corrected)
-            new_tangent, sign = self.tangent(x, previous=tangent)
-            if new_tangent is None:
-                return x, tangent, sign, None, "singular Jacobian at the finer discretization"
-            tangent = new_tangent
         return x, tangent, sign, None, f"{MAX_REFINEMENTS} refinements did not reach the accuracy {accuracy:g}"
+
+    def _polish(self, x, tangent, natural: bool):
+        """Newton steps from x on the plane through it (λ fixed when ``natural``): the point of the
+        family's current discretization; returns (x, tangent, sign, ok)."""
+        corrected, _ = self.correct(x, tangent, natural=natural)
+        if corrected is None:
+            return x, tangent, 0.0, False
+        x = self.family.accept(corrected)
+        new_tangent, sign = self.tangent(x, previous=tangent)
+        if new_tangent is None:
+            return x, tangent, sign, False
+        return x, new_tangent, sign, True
 
     # Largest turn of the tangent in one step (60°) and largest corrector move (in units of ds): a
     # guard against jumping across to another part of the curve, loose enough not to crawl
@@ -465,16 +493,24 @@ class Engine:
         name = self.family.name
         fold = old.tangent[-1] * new.tangent[-1] < 0
         if fold:
-            # Turning point: dλ/ds changes sign; λ there from the secant of the two tangents' λ-parts.
-            w = old.tangent[-1] / (old.tangent[-1] - new.tangent[-1])
-            value = (1 - w) * old.x[-1] + w * new.x[-1]
-            events.append({"kind": "fold", "index": index, name: float(value),
-                           "detail": f"fold (turning point) between {name} = {old.x[-1]:.8g} and {new.x[-1]:.8g}: "
+            # Turning point: dλ/ds changes sign; located where the tangent's λ-part vanishes.
+            x, located, accuracy = self._located(old, new, lambda: (old.tangent[-1], new.tangent[-1],
+                                                                     self._fold_test(old)))
+            events.append({"kind": "fold", "index": index, name: float(x[-1]), "located": located, **accuracy,
+                           "detail": f"fold (turning point) at {name} = {x[-1]:.10g}"
+                                     f"{'' if located else ' (not refined: between the two points)'}: "
                                      "the branch turns back"})
         if old.det_sign * new.det_sign < 0 and not fold:
-            events.append({"kind": "branch_point", "index": index, name: float(new.x[-1]),
-                           "detail": f"possible branch point between {name} = {old.x[-1]:.8g} and {new.x[-1]:.8g}: "
-                                     "the augmented Jacobian's determinant changed sign without a fold "
+            # The determinant of [J; τᵀW] through zero, scaled by its size at the old point.
+            def bracket():
+                test = self._determinant_test(old, self._log_abs_det(old.x, old.tangent))
+                return test(old.x), test(new.x), test
+
+            x, located, accuracy = self._located(old, new, bracket)
+            events.append({"kind": "branch_point", "index": index, name: float(x[-1]), "located": located, **accuracy,
+                           "detail": f"branch point at {name} = {x[-1]:.10g}"
+                                     f"{'' if located else ' (not refined: between the two points)'}: "
+                                     "the augmented Jacobian's determinant changes sign without a fold "
                                      "(another branch crosses this one)"})
         for key, value_old in tests_old.items():
             value_new = tests_new.get(key)
@@ -487,21 +523,84 @@ class Engine:
         return events
 
     def locate(self, key, old: _Point, new: _Point, value_old, value_new, tol=1e-13, max_iter=60):
-        """Zero of test function ``key`` between two points: the Illinois variant of regula falsi in
-        the arclength c from ``old`` along its tangent, each trial corrected back onto the branch
-        (on the plane ``τᵀW(x - x_old - c·τ) = 0``)."""
+        """Zero of the family's test function ``key`` between two points (see locate_zero)."""
+        return self.locate_zero(old, new, value_old, value_new, lambda x: self.family.tests(x)[key], tol, max_iter)[0]
+
+    def _fold_test(self, old: _Point):
+        def test(x):
+            tangent, _ = self.tangent(x, previous=old.tangent)
+            return math.nan if tangent is None else float(tangent[-1])
+        return test
+
+    def _log_abs_det(self, x, previous) -> float:
+        self.tangent(x, previous=previous)
+        lu = getattr(self, "last_lu", None)
+        return math.nan if lu is None else float(np.sum(np.log(np.abs(lu.U.diagonal()))))
+
+    def _determinant_test(self, old: _Point, reference: float):
+        def test(x):
+            _, sign = self.tangent(x, previous=old.tangent)
+            lu = getattr(self, "last_lu", None)
+            if lu is None or sign == 0.0:
+                return 0.0
+            return sign * math.exp(min(float(np.sum(np.log(np.abs(lu.U.diagonal())))) - reference, 700.0))
+        return test
+
+    def _located(self, old: _Point, new: _Point, bracket):
+        """A special point: the zero of the test that ``bracket()`` gives (with its values at the two
+        points), refined until its own error estimate meets the accuracy (the step refined there, then
+        the zero located again).  Returns (x, converged, error columns)."""
+        from .solvers.accuracy import SAFETY
+
+        for _ in range(3):
+            value_old, value_new, test = bracket()
+            if not (math.isfinite(value_old) and math.isfinite(value_new)) or value_old * value_new >= 0:
+                return new.x, False, self._special_point(new.x)
+            x, located = self.locate_zero(old, new, value_old, value_new, test)
+            accuracy = self._special_point(x)
+            error = accuracy.get("error_estimate")
+            if error is None or (accuracy["error_trusted"] and SAFETY * error <= self.s.accuracy) or self.family.fixed:
+                return x, located, accuracy
+            tangent, sign = self.tangent(x, previous=old.tangent)
+            if tangent is None:
+                return x, located, accuracy
+            _, _, _, met, _ = self.controlled(x, tangent, sign, coarsen=False)  # refines the family's step
+            if met is None:
+                return x, located, accuracy
+        return x, located, accuracy
+
+    def _special_point(self, x) -> dict:
+        """The state of a located special point and, for a discretized family, its error estimate
+        (the λ error at the point included)."""
+        out = {}
+        if self.s.accuracy is not None and hasattr(self.family, "error"):
+            lu = getattr(self, "last_lu", None)  # locate_zero's last factorization, at x
+            if lu is not None:
+                error = self.family.error(x, lu, self.s.accuracy)
+                out["error_estimate"] = float(error["max"])
+                out["error_trusted"] = bool(error["trusted"])
+        return out
+
+    def locate_zero(self, old: _Point, new: _Point, value_old, value_new, test, tol=1e-13, max_iter=60):
+        """Zero of ``test(x)`` between two points: the Illinois variant of regula falsi in the
+        arclength c from ``old`` along its tangent, each trial corrected back onto the branch (on
+        the plane ``τᵀW(x - x_old - c·τ) = 0``).  Returns (x, converged)."""
         a, b = 0.0, float(np.sqrt(np.sum(self.weights(old.x) * (new.x - old.x) ** 2)))
         fa, fb = value_old, value_new
         best = new.x
         side = 0
+        converged = False
         for _ in range(max_iter):
             c = (a * fb - b * fa) / (fb - fa)
             x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
             if x_c is None:
                 break
-            fc = self.family.tests(x_c)[key]
+            fc = test(x_c)
+            if not math.isfinite(fc):
+                break
             best = x_c
             if abs(fc) <= tol or abs(b - a) <= 1e-15 * max(1.0, abs(b)):
+                converged = True
                 break
             if fc * fb > 0:
                 b, fb = c, fc
@@ -513,7 +612,15 @@ class Engine:
                 if side == 1:
                     fb *= 0.5
                 side = 1
-        return best
+        tangent, _ = self.tangent(best, previous=old.tangent)
+        if tangent is not None:
+            # The trials stop at the corrector's `tol`; one more Newton step on the plane through the
+            # point leaves it at the discretization's own zero (a fold's conditioning would amplify it).
+            polished, _ = self.correct(best, tangent, natural=False)
+            if polished is not None:
+                best = polished
+        self.tangent(best, previous=old.tangent)  # last_lu back to a factorization at the point
+        return best, converged
 
 
 # -- families ---------------------------------------------------------------------------------------
@@ -801,8 +908,13 @@ class PeriodicFamily(_ShootingFamily):
         self.answer_states = model.n_states
         self._set_reference(Y, float(period), self.value0, shape=None)
 
+    forced = False
+
     def _rebuilt(self, x):
         return self.accept(x)  # the reference orbit's conditions rebuilt with the new flow
+
+    def period_of(self, x) -> float:
+        return float(self.tr.unpack(x)[1][0])
 
     def _set_reference(self, Y, T, lam, shape):
         from .periodic import _integral_conditions, integral_phase_model, reference_coefficients
@@ -872,31 +984,165 @@ class PeriodicFamily(_ShootingFamily):
         Y, pu = self.tr.unpack(x)
         q = self.tr.q_of(pu)
         n = self.model.n_states
-        from .periodic import refined_amplitudes
+        from .periodic import _forced_verdict, refined_amplitudes
 
         def orbit(tau):
             return self.tr.flow.dense(Y, q, np.mod(tau, 1.0))[:n]
 
+        period = self.period_of(x)
         amplitude = refined_amplitudes(orbit, 1.0, self.model.states, 20 * self.tr.M + 1)
-        row = {self.name: float(x[-1]), "period": float(pu[0])}
+        row = {self.name: float(x[-1]), "period": period}
         row.update({f"amplitude_{s}": v for s, v in amplitude.items()})
+        # The half peak-to-peak about the orbit's mean: what a gauge on an oscillating mass shows
+        # when the rest position is offset (a mass on a belt, the Brusselator).
+        row.update({f"half_range_{s}": v for s, v in _half_ranges(orbit, self.model.states, 20 * self.tr.M + 1).items()})
         multipliers = floquet_multipliers(self._blocks(x, Y, q))
-        trivial, verdict = orbit_verdict(multipliers)
-        others = np.delete(multipliers.values, trivial)
+        if self.forced:
+            # The forcing fixes the phase: no multiplier is 1 by construction, every one counts.
+            trivial, verdict = None, _forced_verdict(multipliers.values)
+            others = multipliers.values
+        else:
+            trivial, verdict = orbit_verdict(multipliers)
+            others = np.delete(multipliers.values, trivial)
         if self.model.n_states <= LIOUVILLE_MAX_STATES:
             from .periodic import trace_integral
             from .stability import liouville_checked
 
             n_p, n_u = len(self.model.param_names), len(self.model.inputs)
-            trace = trace_integral(self.model, self.tr.t_nodes * float(pu[0]), Y[:n], q[:n_p], q[len(q) - n_u:])
+            trace = trace_integral(self.model, self.tr.t_nodes * period, Y[:n], q[:n_p], q[len(q) - n_u:])
             row["liouville_difference"] = float(np.sum(multipliers.log_abs)) - trace
             verdict = liouville_checked(verdict, float(np.sum(multipliers.log_abs)), trace)
         row.update(max_multiplier=float(np.max(np.abs(others))) if others.size else math.nan,
-                   trivial_multiplier=float(abs(multipliers.values[trivial])),
+                   trivial_multiplier=math.nan if trivial is None else float(abs(multipliers.values[trivial])),
                    multipliers=" ".join(f"{v.real:.6g}{v.imag:+.6g}j" for v in multipliers.values),
                    stability=verdict.verdict,
                    residual=float(np.max(np.abs(self.residual(x) * self.row_weights(x)))))
         return row
+
+
+class ForcedFamily(PeriodicFamily):
+    """Responses of a periodically forced model with the forcing's period: x = (nodes, λ).
+
+    The period is no unknown: it is the forcing period, which the continuation parameter may change
+    (``rule``: "fixed", "inverse" -- T = c/λ, λ a forcing frequency -- or "proportional", T = c·λ).
+    The conditions are periodicity alone; the forcing fixes the phase, so no multiplier is trivial."""
+
+    forced = True
+
+    def __init__(self, model: Model, param: str, y_nodes, period, params, inputs=None, *, rule, segments,
+                 integrator="rk4", step=None, rtol=None, atol=None, jit=False):
+        self.model, self.name, self.lam_name = model, param, param
+        self.k = _param_index(model, param)
+        self.phase = "forcing"
+        self.rule = rule
+        self.params = {k: v for k, v in dict(params).items() if k != param and k in model.param_names}
+        self.inputs = dict(inputs or {})
+        self.segments, self.integrator, self.step, self.rtol, self.atol, self.jit = \
+            segments, integrator, step, rtol, atol, jit
+        self.value0 = float(dict(params)[param])
+        self.constant = {"fixed": float(period), "inverse": float(period) * self.value0,
+                         "proportional": float(period) / self.value0}[rule]
+        self.start_nodes = np.asarray(y_nodes, dtype=float)
+        self.answer_states = model.n_states
+        self.scaled, self._constant_name = _forced_scaled(model, param, rule)
+        self._set_reference(self.start_nodes, float(period), self.value0, shape=None)
+
+    def forcing_period(self, lam: float) -> float:
+        c = self.constant
+        return c if self.rule == "fixed" else (c / lam if self.rule == "inverse" else c * lam)
+
+    def period_of(self, x) -> float:
+        return self.forcing_period(float(x[-1]))
+
+    def _set_reference(self, Y, T, lam, shape):
+        from .periodic import _conditions
+
+        n = self.model.n_states
+        eye = np.eye(n)
+        lam_name = self.name
+        periodicity = _conditions(self.model, None, T, None, None, None, autonomous=False)[0]
+        states, names = self.scaled.states, self.scaled.param_names
+
+        def g(ya, yb, p_):
+            return ca.vertcat(periodicity.residual(ya.vector, yb.vector, p_.vector, (states, names)), p_[lam_name] - lam)
+
+        del eye
+        bvp = BVP(self.scaled, (0.0, 1.0), NonlinearBC(g), params={**self.params, self._constant_name: self.constant},
+                  unknowns={self.name: lam}, inputs=self.inputs,
+                  title=f"{self.model.name}: forced responses in {self.name}")
+        self._build(bvp)
+
+    def accept(self, x):
+        return x  # periodicity does not depend on the orbit: nothing to renew
+
+    def _rebuilt(self, x):
+        self._set_reference(None, self.period_of(x), float(x[-1]), None)
+        return x
+
+
+def _forced_scaled(model: Model, param: str, rule: str):
+    """``dy/dτ = T·f(T·τ, y, p, u)`` with T = c, c/λ or c·λ (c a parameter of its own)."""
+    key = f"_forced_scaled_{param}_{rule}"
+    name = "forcing_constant"
+    while name in model.param_names or name in model.inputs or name in model.states:
+        name += "_"
+    cached = model.__dict__.get(key)
+    if cached is not None:
+        return cached, name
+    n_p = len(model.param_names)
+
+    def rhs(t, y, p, u):
+        c = p[name]
+        T = c if rule == "fixed" else (c / p[param] if rule == "inverse" else c * p[param])
+        return T * model.rhs_function(T * t, y.vector, p.vector[:n_p], u.vector)
+
+    scaled = Model(model.states, rhs, {**model.defaults, name: 1.0}, model.inputs, name=f"{model.name}_forced",
+                   pairs=model.pairs, aliases=model.aliases, units=model.units, positive=model.positive)
+    model.__dict__[key] = scaled
+    return scaled, name
+
+
+# The forcing period is inferred from periodicity of f in t at a second parameter value, at these
+# sample points (fixed: the verdict must not depend on chance), to this relative tolerance.
+_FORCING_SAMPLES = 7
+_FORCING_RATIO = 1.2345
+
+
+def forcing_period_rule(model: Model, param: str, params: dict, inputs, period: float) -> str:
+    """How the forcing period depends on ``param``: "fixed", "inverse" (λ is a frequency) or
+    "proportional" (λ is a period), checked by periodicity of f(t, y, p) in t at another value of λ."""
+    p0 = model.param_values({k: v for k, v in params.items() if k in model.param_names})
+    u = model.input_values(inputs)
+    k = model.param_names.index(param)
+    lam0 = float(p0[k])
+    rng = np.random.default_rng(20261217)
+    times = rng.uniform(0.0, period, _FORCING_SAMPLES)
+    states = rng.normal(size=(_FORCING_SAMPLES, model.n_states))
+    candidates = [("fixed", lambda lam: period)]
+    if lam0 != 0.0:
+        candidates += [("inverse", lambda lam: period * lam0 / lam), ("proportional", lambda lam: period * lam / lam0)]
+    lam1 = lam0 * _FORCING_RATIO if lam0 != 0.0 else 0.5
+    p1 = p0.copy()
+    p1[k] = lam1
+    for rule, period_at in candidates:
+        T = period_at(lam1)
+        ok = True
+        for t, y in zip(times, states):
+            a = np.array(model.rhs_function(t, y, p1, u)).reshape(-1)
+            b = np.array(model.rhs_function(t + T, y, p1, u)).reshape(-1)
+            if not np.all(np.abs(a - b) <= 1e-9 * (1.0 + np.abs(a))):
+                ok = False
+                break
+        if ok:
+            return rule
+    raise InputError(f"the forcing period changes with {param!r} in a way casbvp cannot infer (it is neither fixed, "
+                     f"nor proportional to 1/{param} or to {param}): continue the forced response in another parameter")
+
+
+def _half_ranges(orbit, states, samples: int) -> dict:
+    """Half the peak-to-peak range of each state over one period, from a dense sampling."""
+    values = orbit(np.linspace(0.0, 1.0, samples))
+    return {state: float(0.5 * (values[k].max() - values[k].min())) for k, state in enumerate(states)}
 
 
 def _node_shape(Y):
@@ -918,7 +1164,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
                  phase: str | None = None, mirror: float | None = None, accuracy: float | None = None,
-                 estimate_error: bool = True):
+                 estimate_error: bool = True, at=None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -969,6 +1215,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     estimate_error : bool
         False: points satisfy the discrete equations only, with the given or default step (a
         path to a guess, not an answer).
+    at : sequence of float, optional
+        Parameter values to land on exactly on the way (every time the branch passes one: on
+        both sides of a fold, as often as it crosses), marked in the ``label`` column.
 
     Returns
     -------
@@ -988,6 +1237,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         raise InputError(f"`max_steps` must be a positive integer, got {max_steps!r}")
     if resume and out is None:
         raise InputError("`resume` needs `out`, the directory of the branch to resume")
+    labels = _labels(at)
     for name, value in (("ds", ds), ("ds_min", ds_min), ("ds_max", ds_max)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
                                   or not math.isfinite(value) or value <= 0):
@@ -1019,7 +1269,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                         ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
                         arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
                         window=(float(min(window)), float(max(window))),
-                        mirror=None if mirror is None else float(mirror), accuracy=accuracy)
+                        mirror=None if mirror is None else float(mirror), accuracy=accuracy, at=labels)
     engine = Engine(family, settings)
 
     def on_point(index, point, info):
@@ -1048,6 +1298,26 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     return frame
 
 
+MAX_LABELS = 10_000
+
+
+def _labels(at) -> tuple:
+    if at is None:
+        return ()
+    values = [at] if isinstance(at, (int, float, np.floating)) and not isinstance(at, bool) else at
+    try:
+        values = list(values)
+    except TypeError:
+        raise InputError(f"`at` must be a list of parameter values, got {at!r}") from None
+    if len(values) > MAX_LABELS:
+        raise InputError(f"`at` holds {len(values)} values; at most {MAX_LABELS} are allowed")
+    for value in values:
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(value):
+            raise InputError(f"`at` must hold finite numbers (parameter values), got {value!r}")
+    return tuple(sorted({float(v) for v in values}))
+
+
 def _fixed_settings(integrator, step, rtol, atol) -> frozenset:
     """The discretization settings the caller gave for this integrator (kept as given)."""
     given = {"step": step} if integrator != "cvodes" else {"rtol": rtol, "atol": atol}
@@ -1068,6 +1338,20 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
             step_tau = flow.h  # the orbit's own step (refined to its accuracy): the branch starts from it
         else:
             step_tau = None if step is None else float(step) / problem.period
+        from .periodic import is_autonomous
+
+        if not is_autonomous(problem.model):
+            if phase is not None:
+                raise InputError("a forced response has the forcing's period and phase: `phase` does not apply")
+            rule = forcing_period_rule(problem.model, param, problem.params, dict(problem.bvp.inputs)
+                                       if problem.bvp is not None else None, problem.period)
+            family = ForcedFamily(problem.model, param, problem.y_nodes, problem.period, problem.params,
+                                  dict(problem.bvp.inputs) if problem.bvp is not None else None, rule=rule,
+                                  segments=segments if segments is not None else len(problem.t_nodes) - 1,
+                                  integrator=integ, step=step_tau, rtol=rtol or getattr(flow, "rtol", None),
+                                  atol=atol or getattr(flow, "atol", None), jit=jit)
+            family.fixed = _fixed_settings(integ, step, rtol, atol)
+            return family, family.tr.pack(family.start_nodes, np.array([problem.params[param]]))
         if phase is None:
             phase = "integral" if str(problem.stats.get("phase", "")).startswith("phase: integral") else "poincare"
         family = PeriodicFamily(problem.model, param, problem.y_nodes, problem.period, problem.params,
