@@ -306,8 +306,21 @@ class Engine:
                 if crossed:
                     label = min(crossed, key=lambda value: abs(value - current.x[-1]))
                     x_pred = current.x + current.tangent * ((label - current.x[-1]) / current.tangent[-1])
+                    x_pred[-1] = label  # exactly, not to rounding: the natural corrector keeps it
             natural = (not s.arclength) or target_crossed or label is not None
             x_new, iterations = (None, 0) if x_pred is None else self.correct(x_pred, current.tangent, natural=natural)
+            if x_new is not None and not natural and s.at:
+                # The corrector may carry λ past a label the prediction fell short of: go back to it.
+                crossed = [value for value in s.at if (current.x[-1] - value) * (x_new[-1] - value) < 0]
+                if crossed:
+                    value = min(crossed, key=lambda v: abs(v - current.x[-1]))
+                    share = (value - current.x[-1]) / (x_new[-1] - current.x[-1])
+                    x_label = current.x + share * (x_new - current.x)
+                    x_label[-1] = value
+                    landed, extra = self.correct(x_label, current.tangent, natural=True)
+                    if landed is not None:
+                        x_new, label, natural = landed, value, True
+                        iterations = max(iterations, extra)
             where = f"{self.family.name} = {current.x[-1]:.8g}"
 
             def shrink(reason: str, restore: bool) -> bool:
@@ -579,6 +592,13 @@ class Engine:
                 error = self.family.error(x, lu, self.s.accuracy)
                 out["error_estimate"] = float(error["max"])
                 out["error_trusted"] = bool(error["trusted"])
+        if hasattr(self.family, "tr"):
+            Y, _ = self.family.tr.unpack(x)
+            out["y"] = Y[: self.family.answer_states, 0].tolist()  # the state at the start (t = a, or τ = 0)
+            if hasattr(self.family, "period_of"):
+                out["period"] = self.family.period_of(x)
+        else:
+            out["y"] = x[:-1].tolist()
         return out
 
     def locate_zero(self, old: _Point, new: _Point, value_old, value_new, test, tol=1e-13, max_iter=60):
@@ -992,6 +1012,7 @@ class PeriodicFamily(_ShootingFamily):
         period = self.period_of(x)
         amplitude = refined_amplitudes(orbit, 1.0, self.model.states, 20 * self.tr.M + 1)
         row = {self.name: float(x[-1]), "period": period}
+        row.update({f"{s}(0)": float(v) for s, v in zip(self.model.states, Y[:n, 0])})
         row.update({f"amplitude_{s}": v for s, v in amplitude.items()})
         # The half peak-to-peak about the orbit's mean: what a gauge on an oscillating mass shows
         # when the rest position is offset (a mass on a belt, the Brusselator).

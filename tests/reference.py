@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 import casbvp
 
@@ -61,3 +63,36 @@ def manufactured(model, ya, a, b, at_a, *, integrator="rk4", step=None, segments
     values_b = {s: float(yb[i]) for i, s in enumerate(model.states) if s not in at_a}
     bvp = casbvp.BVP(model, (a, b), casbvp.LinearBC.from_values(model, values_a, values_b))
     return bvp, ivp
+
+
+def van_der_pol_cycle(mu: float) -> dict:
+    """Period and amplitudes of van der Pol's limit cycle from a long DOP853 simulation at
+    rtol = atol = 1e-13: the period from successive upward crossings of x = 0 (dense output and
+    brentq), each amplitude as the largest |state| over the last period (dense output and a bounded
+    scalar optimizer)."""
+    from scipy.optimize import minimize_scalar
+
+    def f(t, y):
+        return [y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]]
+
+    rough = 6.3 + 1.7 * mu  # above the period for every mu here
+    # From (2, 0), next to the cycle: the transient decays like the non-trivial multiplier per
+    # period (0.04 at mu = 0.5, below 1e-7 from mu = 2); the settledness is checked below.
+    periods = 10 if mu < 1 else 2
+    settle = solve_ivp(f, (0.0, periods * rough), [2.0, 0.0], method="DOP853", rtol=1e-13, atol=1e-13)
+    run = solve_ivp(f, (0.0, 3.5 * rough), settle.y[:, -1], method="DOP853", rtol=1e-13, atol=1e-13,
+                    dense_output=True)
+    x = run.y[0]
+    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    times = np.array([brentq(lambda s: run.sol(s)[0], run.t[j], run.t[j + 1], xtol=1e-15, rtol=1e-15) for j in up])
+    spacing = np.diff(times)
+    assert len(spacing) >= 2 and abs(spacing[-1] - spacing[-2]) < 1e-12 * spacing[-1]  # settled
+    grid = np.linspace(times[-2], times[-1], 20001)
+    values = np.abs(run.sol(grid))
+    amplitude = {}
+    for k, state in enumerate(("x", "v")):
+        j = int(np.argmax(values[k]))
+        found = minimize_scalar(lambda s: -abs(run.sol(s)[k]), bounds=(grid[max(j - 1, 0)], grid[min(j + 1, 20000)]),
+                                method="bounded", options={"xatol": 1e-14})
+        amplitude[state] = max(float(-found.fun), float(values[k, j]))
+    return {"period": float(spacing[-1]), "amplitude": amplitude}

@@ -1,0 +1,188 @@
+"""Branches and their special points against independent computations: the forced Duffing
+frequency response (folds from the Poincaré map's extended system, amplitudes from long
+simulations), folds and branch points of scalar equilibria with exact values, the Brusselator's
+Hopf point, the van der Pol branch at labelled values against DOP853, and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import fsolve, minimize_scalar
+
+import casbvp
+
+from reference import van_der_pol_cycle
+
+DELTA, GAMMA = 0.1, 0.5
+# Scipy's DOP853 at these tolerances reproduces the Poincaré map to about 1e-12.
+TIGHT = dict(method="DOP853", rtol=1e-12, atol=1e-12)
+
+
+def _duffing_rhs(omega):
+    def f(t, z):
+        x, v = z[0], z[1]
+        dx = [v, GAMMA * math.cos(omega * t) - DELTA * v - x - x ** 3]
+        if z.size == 2:
+            return dx
+        # Variational equations: d/dt Φ = A(t) Φ, Φ(0) = I (row-major 2x2).
+        a = np.array([[0.0, 1.0], [-1.0 - 3.0 * x ** 2, -DELTA]])
+        phi = z[2:].reshape(2, 2)
+        return np.concatenate([dx, (a @ phi).reshape(-1)])
+    return f
+
+
+def _poincare(z0, omega):
+    """P(z0) after one forcing period and its Jacobian ∂P/∂z0."""
+    T = 2 * math.pi / omega
+    out = solve_ivp(_duffing_rhs(omega), (0.0, T), np.concatenate([z0, np.eye(2).reshape(-1)]), **TIGHT)
+    return out.y[:2, -1], out.y[2:, -1].reshape(2, 2)
+
+
+def _fixed_point(z0, omega):
+    z = fsolve(lambda z: _poincare(z, omega)[0] - z, z0, xtol=1e-13)
+    P, DP = _poincare(z, omega)
+    assert np.max(np.abs(P - z)) < 1e-11
+    return z, DP
+
+
+def _fold(z0, omega0):
+    """A cyclic fold: P(z; ω) = z and det(∂P/∂z - I) = 0, solved for (z, ω)."""
+    def F(u):
+        P, DP = _poincare(u[:2], u[2])
+        return np.append(P - u[:2], np.linalg.det(DP - np.eye(2)))
+    u = fsolve(F, np.append(z0, omega0), xtol=1e-13)
+    assert np.max(np.abs(F(u))) < 1e-10
+    return u
+
+
+def _amplitude(z0, omega):
+    """max |x| over one forcing period from the fixed point z0 (dense output, bounded optimizer)."""
+    T = 2 * math.pi / omega
+    run = solve_ivp(_duffing_rhs(omega), (0.0, T), z0, dense_output=True, **TIGHT)
+    grid = np.linspace(0.0, T, 4001)
+    values = np.abs(run.sol(grid)[0])
+    j = int(np.argmax(values))
+    found = minimize_scalar(lambda s: -abs(run.sol(s)[0]), bounds=(grid[max(j - 1, 0)], grid[min(j + 1, 4000)]),
+                            method="bounded", options={"xatol": 1e-13})
+    return max(-found.fun, values[j])
+
+
+@pytest.fixture(scope="module")
+def duffing_response():
+    model = casbvp.duffing(delta=DELTA, alpha=1.0, beta=1.0, gamma=GAMMA, omega=0.5)
+    orbit = casbvp.periodic(model, period=4 * math.pi)
+    return casbvp.continuation(orbit, "omega", to=2.5, at=[1.8])
+
+
+def test_forced_response_keeps_the_forcing_period_and_passes_both_folds(duffing_response):
+    branch = duffing_response
+    assert branch.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(branch["period"], 2 * math.pi / branch["omega"], rtol=1e-14)
+    assert branch["error_estimate"].max() <= 0.5e-8  # every point meets the default accuracy
+    folds = [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+    assert len(folds) == 2 and all(f["located"] for f in folds)
+    for fold in folds:
+        # The extended system of the Poincaré map, from a start 1e-3 away from casbvp's fold.
+        reference = _fold(np.asarray(fold["y"]) + 1e-3, fold["omega"] + 1e-3)
+        assert abs(fold["omega"] - reference[2]) <= 1e-8 * (1 + reference[2])
+        assert fold["error_estimate"] <= 0.5e-8
+    assert [round(f["omega"], 4) for f in folds] == [2.2119, 1.4387]
+
+
+def test_forced_response_at_a_labelled_frequency_against_the_poincare_map(duffing_response):
+    branch = duffing_response
+    at = branch[branch["label"] == 1.8]
+    assert len(at) == 3 and np.all(at["omega"] == 1.8)  # upper, middle and lower branch
+    for _, row in at.iterrows():
+        z, DP = _fixed_point(np.array([row["x(0)"], row["v(0)"]]) + 1e-3, 1.8)
+        np.testing.assert_allclose([row["x(0)"], row["v(0)"]], z, atol=1e-8 * row["amplitude_x"])
+        assert row["amplitude_x"] == pytest.approx(_amplitude(z, 1.8), rel=1e-7)
+        stable = bool(np.max(np.abs(np.linalg.eigvals(DP))) < 1.0)
+        assert row["stability"] == ("stable" if stable else "unstable")
+        assert row["max_multiplier"] == pytest.approx(np.max(np.abs(np.linalg.eigvals(DP))), rel=1e-7)
+    assert list(at["stability"]) == ["stable", "unstable", "stable"]
+
+
+def test_forced_response_stable_branches_are_where_long_simulations_go(duffing_response):
+    at = duffing_response[duffing_response["label"] == 1.8]
+    stable = at[at["stability"] == "stable"]
+    T = 2 * math.pi / 1.8
+    for _, row in stable.iterrows():
+        # 300 forcing periods from a start 5 % off the orbit: the attractor's own amplitude.
+        start = np.array([row["x(0)"], row["v(0)"]]) * 1.05
+        settle = solve_ivp(_duffing_rhs(1.8), (0.0, 300 * T), start, method="DOP853", rtol=1e-11, atol=1e-11)
+        assert _amplitude(settle.y[:, -1], 1.8) == pytest.approx(row["amplitude_x"], rel=1e-6)
+
+
+def test_a_fold_of_equilibria_and_a_pitchfork_are_located_at_their_exact_values():
+    fold_model = casbvp.Model(["x"], lambda t, y, p: [p["mu"] - y["x"] ** 2], {"mu": 1.0})
+    branch = casbvp.continuation(fold_model, "mu", to=-1.0, guess=[1.0], params={"mu": 1.0})
+    folds = [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+    assert len(folds) == 1 and folds[0]["located"]
+    # The fold of μ = x² at μ = 0; located to the corrector's tolerance (1e-9 on the residual μ - x²).
+    assert abs(folds[0]["mu"]) < 1e-9 and abs(folds[0]["y"][0]) < 1e-4
+    pitchfork = casbvp.Model(["x"], lambda t, y, p: [p["lam"] * y["x"] - y["x"] ** 3], {"lam": -1.0})
+    branch = casbvp.continuation(pitchfork, "lam", to=1.0, guess=[0.0], params={"lam": -1.0})
+    points = [e for e in branch.attrs["events"] if e["kind"] == "branch_point"]
+    assert len(points) == 1 and points[0]["located"] and abs(points[0]["lam"]) < 1e-10
+    assert not [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+
+
+def test_brusselator_hopf_point():
+    model = casbvp.Model(["x", "y"], lambda t, y, p: [p["A"] - (p["B"] + 1) * y["x"] + y["x"] ** 2 * y["y"],
+                                                      p["B"] * y["x"] - y["x"] ** 2 * y["y"]], {"A": 1.0, "B": 1.5})
+    branch = casbvp.continuation(model, "B", to=3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    assert len(hopf) == 1 and abs(hopf[0]["B"] - 2.0) <= 1e-10  # B = 1 + A²
+    assert hopf[0]["omega"] == pytest.approx(1.0, rel=1e-9)  # ω² = A² at the Hopf point
+
+
+def test_van_der_pol_branch_at_labelled_values_against_dop853():
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0})
+    branch = casbvp.continuation(orbit, "mu", to=5.0, at=[2.0, 3.0])
+    assert branch.attrs["stop"] == "target reached"
+    assert branch["error_estimate"].max() <= 0.5e-8
+    for mu in (2.0, 3.0, 5.0):
+        row = branch[branch["mu"] == mu].iloc[-1]
+        reference = van_der_pol_cycle(mu)
+        # The period is measured relative to 1 + T; 3x the estimate bounds the true error.
+        assert abs(row["period"] - reference["period"]) / (1 + reference["period"]) <= 1e-8
+        assert row["amplitude_x"] == pytest.approx(reference["amplitude"]["x"], rel=1e-8)
+    assert not [e for e in branch.attrs["events"] if e["kind"] in ("fold", "branch_point")]
+
+
+def test_a_fixed_step_that_misses_the_accuracy_stops_the_branch_and_says_why():
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0})
+    branch = casbvp.continuation(orbit, "mu", to=5.0, integrator="rk4", step=0.2)
+    assert branch.attrs["limit"] == "accuracy"
+    assert "`step` fixed by the caller" in branch.attrs["stop"] and branch.attrs["stop"].startswith("accuracy not reached")
+    # Without the error control the same step gives a branch, said to be discrete only.
+    discrete = casbvp.continuation(orbit, "mu", to=2.0, integrator="rk4", step=0.2, estimate_error=False)
+    assert discrete.attrs["stop"] == "target reached" and discrete.attrs["accuracy"] is None
+    assert "error_estimate" not in discrete.columns
+
+
+def test_continuation_bad_input_for_labels_and_forced_responses():
+    model = casbvp.duffing(delta=DELTA, gamma=GAMMA, omega=1.0)
+    orbit = casbvp.periodic(model, period=2 * math.pi, segments=20)
+    with pytest.raises(casbvp.InputError, match="`at` must hold finite numbers"):
+        casbvp.continuation(orbit, "omega", to=1.1, at=[1.05, math.nan])
+    with pytest.raises(casbvp.InputError, match="`at` must be a list of parameter values"):
+        casbvp.continuation(orbit, "omega", to=1.1, at=object())
+    with pytest.raises(casbvp.InputError, match="`phase` does not apply"):
+        casbvp.continuation(orbit, "omega", to=1.1, phase="integral")
+    squared = casbvp.Model(["x", "v"], lambda t, y, p: [y["v"], p["g"] * ca.cos(p["w"] ** 2 * t)
+                                                       - 0.1 * y["v"] - y["x"]], {"g": 0.5, "w": 1.0})
+    forced = casbvp.periodic(squared, period=2 * math.pi, segments=20)
+    with pytest.raises(casbvp.InputError, match="the forcing period changes with 'w' in a way casbvp cannot infer"):
+        casbvp.continuation(forced, "w", to=1.1)
+    # The amplitude of the forcing does not change its period: a branch in it keeps T.
+    branch = casbvp.continuation(forced, "g", to=1.0)
+    assert branch.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(branch["period"], 2 * math.pi, rtol=1e-15)
+    # Linear: the response amplitude is proportional to g.
+    np.testing.assert_allclose(branch["amplitude_x"] / branch["g"], branch["amplitude_x"].iloc[0] / 0.5, rtol=1e-8)
