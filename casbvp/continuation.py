@@ -703,11 +703,21 @@ class EquilibriumFamily:
         J = np.array(self._F(x[:-1], self._p(x[-1]))[1])
         lam, V = np.linalg.eig(J)
         v = V[:, int(np.argmin(np.abs(lam - complex(pairs[j].real, omega))))]
+        from .stability import first_lyapunov_coefficient, hopf_criticality
+
+        l1 = first_lyapunov_coefficient(self.model, x[:-1], self._p(x[-1]), self.u, omega=omega)
+        criticality = hopf_criticality(l1)
+        what = {"supercritical": "a stable cycle is born on the unstable side (a soft loss of stability)",
+                "subcritical": "an unstable cycle exists on the stable side (a hard loss of stability: jumps "
+                               "and hysteresis)",
+                "degenerate": "l1 vanishes: a Bautin point is near, the third-order terms decide nothing"}[criticality]
         return {"kind": "hopf", self.name: float(x[-1]), "y": x[:-1].tolist(), "omega": omega,
                 "period": 2 * math.pi / omega, "real_part": float(pairs[j].real),
                 "eigenvector": [[float(c.real), float(c.imag)] for c in v],
+                "lyapunov_coefficient": l1, "criticality": criticality,
                 "detail": f"Hopf point at {self.name} = {x[-1]:.10g}: eigenvalues ±{omega:.6g}i cross the imaginary "
-                          f"axis (period of the born oscillation ≈ {2 * math.pi / omega:.6g} s)"}
+                          f"axis (period of the born oscillation ≈ {2 * math.pi / omega:.6g} s); first Lyapunov "
+                          f"coefficient {l1:.4g}, {criticality}: {what}"}
 
     def describe(self, x):
         from .stability import eigen_verdict

@@ -360,3 +360,79 @@ def finite_time_growth(blocks: np.ndarray) -> float:
         paired = P[1::2] @ P[0:len(P) - 1:2]
         P = np.concatenate([paired, P[-1:]]) if len(P) % 2 else paired
     return (log_scale + math.log(float(np.linalg.norm(P[0], 2)))) / math.log(10.0)
+
+
+# -- Hopf criticality ---------------------------------------------------------------------------------
+def _multilinear_forms(model):
+    """CasADi functions of the second and third derivative forms of f in y at (y, p, u):
+    B(y, p, u, a, b) = Σ ∂²f/∂y_j∂y_k a_j b_k and C(y, p, u, a, b, c) likewise, exact by AD."""
+    import casadi as ca
+
+    cached = model.__dict__.get("_multilinear_forms")
+    if cached is not None:
+        return cached
+    y, p, u, t = model.y, model.p, model.u, model.t
+    n = model.n_states
+    a, b, c = (ca.SX.sym(name, n) for name in ("a", "b", "c"))
+    f = ca.substitute(model.f, t, ca.SX(0.0))
+    first = ca.jtimes(f, y, a)
+    second = ca.jtimes(first, y, b)
+    third = ca.jtimes(second, y, c)
+    forms = (ca.Function("hopf_B", [y, p, u, a, b], [second]), ca.Function("hopf_C", [y, p, u, a, b, c], [third]))
+    model.__dict__["_multilinear_forms"] = forms
+    return forms
+
+
+def first_lyapunov_coefficient(model, y, p, u=None, omega: float | None = None) -> float:
+    """The first Lyapunov coefficient l₁ at a Hopf point (y, p) of dy/dt = f(y, p, u) (Kuznetsov,
+    Elements of Applied Bifurcation Theory, (3.20)): with A q = iωq, Aᵀp = -iωp, p̄ᵀq = 1,
+
+        l₁ = Re[p̄ᵀC(q, q, q̄) - 2 p̄ᵀB(q, A⁻¹B(q, q̄)) + p̄ᵀB(q̄, (2iωI - A)⁻¹B(q, q))] / (2ω),
+
+    from the model's exact second and third derivatives.  l₁ < 0: supercritical (a stable cycle
+    is born on the unstable side of the equilibrium); l₁ > 0: subcritical (an unstable cycle
+    exists on the stable side: a hard loss of stability)."""
+    u = np.zeros(len(model.inputs)) if u is None else np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    p = np.asarray(p, dtype=float)
+    A = model.jacobian(0.0, y, p, u)
+    values, vectors = np.linalg.eig(A)
+    if omega is None:
+        k = int(np.argmax(np.where(values.imag > 0, -np.abs(values.real), -np.inf)))
+    else:
+        k = int(np.argmin(np.abs(values - 1j * abs(omega))))
+    lam = values[k]
+    omega = abs(lam.imag)
+    q = vectors[:, k] if lam.imag > 0 else vectors[:, k].conj()
+    left_values, left_vectors = np.linalg.eig(A.T)
+    pk = int(np.argmin(np.abs(left_values + 1j * omega)))
+    pv = left_vectors[:, pk]
+    pv = pv / np.conj(np.vdot(pv, q))  # p̄ᵀq = 1 (np.vdot conjugates its first argument)
+    B_form, C_form = _multilinear_forms(model)
+
+    def B(a, b):
+        real = lambda x, z: np.array(B_form(y, p, u, x, z)).reshape(-1)  # noqa: E731
+        return (real(a.real, b.real) - real(a.imag, b.imag)) + 1j * (real(a.real, b.imag) + real(a.imag, b.real))
+
+    def C(a, b, c):
+        real = lambda x, z, w: np.array(C_form(y, p, u, x, z, w)).reshape(-1)  # noqa: E731
+        out = np.zeros(y.size, dtype=complex)
+        for pa, xa in ((1, a.real), (1j, a.imag)):
+            for pb, xb in ((1, b.real), (1j, b.imag)):
+                for pc, xc in ((1, c.real), (1j, c.imag)):
+                    out += pa * pb * pc * real(xa, xb, xc)
+        return out
+
+    n = y.size
+    h11 = np.linalg.solve(A, B(q, q.conj()))
+    h20 = np.linalg.solve(2j * omega * np.eye(n) - A, B(q, q))
+    value = np.vdot(pv, C(q, q, q.conj())) - 2.0 * np.vdot(pv, B(q, h11)) + np.vdot(pv, B(q.conj(), h20))
+    return float(value.real / (2.0 * omega))
+
+
+def hopf_criticality(l1: float, scale: float = 1.0) -> str:
+    """'supercritical', 'subcritical', or 'degenerate' when l₁ is zero to rounding (a Bautin point
+    is near: the third-order terms decide nothing)."""
+    if not math.isfinite(l1) or abs(l1) <= 1e-10 * max(scale, 1.0):
+        return "degenerate"
+    return "supercritical" if l1 < 0 else "subcritical"

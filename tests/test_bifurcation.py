@@ -133,8 +133,7 @@ def test_a_fold_of_equilibria_and_a_pitchfork_are_located_at_their_exact_values(
 
 
 def test_brusselator_hopf_point():
-    model = casbvp.Model(["x", "y"], lambda t, y, p: [p["A"] - (p["B"] + 1) * y["x"] + y["x"] ** 2 * y["y"],
-                                                      p["B"] * y["x"] - y["x"] ** 2 * y["y"]], {"A": 1.0, "B": 1.5})
+    model = _brusselator()
     branch = casbvp.continuation(model, "B", to=3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
     hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
     assert len(hopf) == 1 and abs(hopf[0]["B"] - 2.0) <= 1e-10  # B = 1 + A²
@@ -186,3 +185,33 @@ def test_continuation_bad_input_for_labels_and_forced_responses():
     np.testing.assert_allclose(branch["period"], 2 * math.pi, rtol=1e-15)
     # Linear: the response amplitude is proportional to g.
     np.testing.assert_allclose(branch["amplitude_x"] / branch["g"], branch["amplitude_x"].iloc[0] / 0.5, rtol=1e-8)
+
+
+def _brusselator():
+    return casbvp.Model(["x", "y"], lambda t, y, p: [p["A"] - (p["B"] + 1) * y["x"] + y["x"] ** 2 * y["y"],
+                                                     p["B"] * y["x"] - y["x"] ** 2 * y["y"]], {"A": 1.0, "B": 1.5})
+
+
+@pytest.mark.parametrize("s, omega", [(-1.0, 1.0), (0.5, 2.0), (-0.3, 3.0)])
+def test_first_lyapunov_coefficient_of_the_hopf_normal_form(s, omega):
+    # x' = μx - ωy + s·x·r², y' = ωx + μy + s·y·r²: z' = (μ + iω)z + s·z|z|², and with Kuznetsov's
+    # unit eigenvector (z = (x + iy)/√2 in his coordinates) l₁ = 2s/ω exactly.
+    model = casbvp.Model(["x", "y"], lambda t, y, p: [
+        p["mu"] * y["x"] - p["w"] * y["y"] + p["s"] * y["x"] * (y["x"] ** 2 + y["y"] ** 2),
+        p["w"] * y["x"] + p["mu"] * y["y"] + p["s"] * y["y"] * (y["x"] ** 2 + y["y"] ** 2)],
+        {"mu": -0.5, "s": s, "w": omega})
+    branch = casbvp.continuation(model, "mu", to=0.5, guess=[0.0, 0.0])
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    assert len(hopf) == 1 and abs(hopf[0]["mu"]) < 1e-12
+    assert hopf[0]["lyapunov_coefficient"] == pytest.approx(2 * s / omega, rel=1e-12)
+    assert hopf[0]["criticality"] == ("supercritical" if s < 0 else "subcritical")
+
+
+def test_brusselator_criticality_agrees_with_the_orbit_branch_born_there():
+    model = _brusselator()
+    branch = casbvp.continuation(model, "B", to=3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"][0]
+    assert hopf["criticality"] == "supercritical" and hopf["lyapunov_coefficient"] < 0
+    # Supercritical: the small orbit lies on the unstable side (B > 2) and is stable.
+    orbit = casbvp.hopf_orbit(model, hopf, "B", params={"A": 1.0, "B": 1.5})
+    assert orbit.params["B"] > hopf["B"] and orbit.stability == "stable"
