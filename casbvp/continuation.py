@@ -537,7 +537,8 @@ class Engine:
 
     def locate(self, key, old: _Point, new: _Point, value_old, value_new, tol=1e-13, max_iter=60):
         """Zero of the family's test function ``key`` between two points (see locate_zero)."""
-        return self.locate_zero(old, new, value_old, value_new, lambda x: self.family.tests(x)[key], tol, max_iter)[0]
+        return self.locate_zero(old, new, value_old, value_new, lambda x: self.family.tests(x).get(key, math.nan), tol,
+                                max_iter)[0]
 
     def _fold_test(self, old: _Point):
         def test(x):
@@ -732,6 +733,204 @@ class EquilibriumFamily:
 
     def accept(self, x):
         return x
+
+
+class _CurveFamily:
+    """Shared part of the two-parameter curves of equilibria's special points: an extended system
+    F(w) = 0 in CasADi, w = (state, auxiliary unknowns, the free parameter, λ), with its exact
+    sparse Jacobian; ``ref`` holds the values a normalization refers to (renewed at every point)."""
+
+    def __init__(self, model: Model, vary: str, free: str, params=None, inputs=None):
+        if vary == free:
+            raise InputError(f"a two-parameter curve needs two different parameters, got {vary!r} twice")
+        self.model, self.name, self.free = model, vary, free
+        self.k_vary, self.k_free = _param_index(model, vary), _param_index(model, free)
+        self.p = model.param_values(params)
+        self.u = model.input_values(inputs)
+
+    def _compile(self, size: int, n_ref: int, build):
+        w = ca.SX.sym("w", size)
+        ref = ca.SX.sym("ref", n_ref)
+        p = ca.SX(ca.DM(self.p))
+        p[self.k_free] = w[size - 2]
+        p[self.k_vary] = w[size - 1]
+        y = w[: self.model.n_states]
+        f = self.model.rhs_function(0.0, y, p, ca.DM(self.u))
+        J = ca.jacobian(f, y)
+        r = build(w, ref, f, J)
+        self._F = ca.Function(f"{self.kind}_system", [w, ref], [r, ca.jacobian(r, w)])
+
+    def _p(self, x):
+        p = self.p.copy()
+        p[self.k_free] = x[-2]
+        p[self.k_vary] = x[-1]
+        return p
+
+    def residual(self, x):
+        return np.array(self._F(x, self.ref)[0]).reshape(-1)
+
+    def jacobian(self, x):
+        r, J = self._F(x, self.ref)
+        return np.array(r).reshape(-1), J.sparse()
+
+    def row_weights(self, x):
+        return np.ones(x.size - 1)
+
+    def variable_scale(self, x):
+        return 1.0 + np.abs(x)
+
+    def eigenvalues(self, x):
+        eig = np.linalg.eigvals(self.model.jacobian(0.0, x[: self.model.n_states], self._p(x), self.u))
+        return eig[np.lexsort((-eig.imag, -eig.real))]
+
+    def polish(self, x, max_iter: int = 20):
+        """Newton with λ fixed from a start on (or near) the curve; the point, or InputError."""
+        from scipy.sparse.linalg import splu
+
+        for _ in range(max_iter):
+            r, J = self.jacobian(x)
+            if np.max(np.abs(r)) <= 1e-13 * (1.0 + np.max(np.abs(x))):
+                return x
+            row = np.zeros(x.size)
+            row[-1] = 1.0
+            x = x - splu(_augmented(J, row)).solve(np.append(r, 0.0))
+        if np.max(np.abs(self.residual(x))) > 1e-9:
+            raise InputError(f"the {self.kind.replace('_', ' ')} does not start at the given point: its extended "
+                             "system is not solved there (give an event from a continuation of this model)")
+        return x
+
+    def locate(self, engine, key, old, new, value_old, value_new):
+        x = engine.locate(key, old, new, value_old, value_new)
+        row = self.describe(x)
+        what = {"bautin": "generalized Hopf (Bautin) point: the first Lyapunov coefficient changes sign, the Hopf "
+                          "bifurcation turns from soft to hard",
+                "bogdanov_takens": "Bogdanov-Takens point: a double zero eigenvalue",
+                "zero_hopf": "zero-Hopf point: a real eigenvalue crosses zero on the curve",
+                "cusp": "cusp point: the fold's quadratic coefficient vanishes"}[key]
+        return {"kind": key, self.name: float(x[-1]), self.free: float(x[-2]),
+                "y": x[: self.model.n_states].tolist(),
+                "detail": f"{what}, at {self.name} = {x[-1]:.10g}, {self.free} = {x[-2]:.10g}",
+                **{k: v for k, v in row.items() if k in ("omega", "lyapunov_coefficient")}}
+
+    def accept(self, x):
+        return x
+
+
+class HopfCurveFamily(_CurveFamily):
+    """Hopf points of equilibria in two parameters: w = (y, a, b, ω, free, λ) with f = 0,
+    J a + ω b = 0, J b - ω a = 0 (q = a + ib, Jq = iωq), |a|² + |b|² = 1 and a phase
+    a_refᵀb - b_refᵀa = 0 against the last point's eigenvector."""
+
+    kind = "hopf_curve"
+
+    def __init__(self, model, vary, free, event, params=None, inputs=None):
+        super().__init__(model, vary, free, params, inputs)
+        n = model.n_states
+        v = np.array([complex(re, im) for re, im in event["eigenvector"]])
+        v = v / np.linalg.norm(v)
+        a, b = v.real, v.imag
+        self.ref = np.concatenate([a, b])
+
+        def build(w, ref, f, J):
+            a_, b_, omega = w[n:2 * n], w[2 * n:3 * n], w[3 * n]
+            return ca.vertcat(f, ca.mtimes(J, a_) + omega * b_, ca.mtimes(J, b_) - omega * a_,
+                              ca.dot(a_, a_) + ca.dot(b_, b_) - 1.0,
+                              ca.dot(ref[:n], b_) - ca.dot(ref[n:], a_))
+
+        self._compile(3 * n + 3, 2 * n, build)
+        self.x0 = np.concatenate([event["y"], a, b, [event["omega"]], [self.p[self.k_free]], [self.p[self.k_vary]]])
+
+    def accept(self, x):
+        n = self.model.n_states
+        self.ref = x[n:3 * n].copy()
+        return x
+
+    def tests(self, x):
+        from .stability import first_lyapunov_coefficient
+
+        n = self.model.n_states
+        omega = float(x[3 * n])
+        out = {"bogdanov_takens": omega}
+        if abs(omega) > 1e-8:
+            out["bautin"] = first_lyapunov_coefficient(self.model, x[:n], self._p(x), self.u, omega=abs(omega))
+            if n > 2:
+                J = self.model.jacobian(0.0, x[:n], self._p(x), self.u)
+                out["zero_hopf"] = float(np.linalg.det(J)) / omega ** 2
+        return out
+
+    def describe(self, x):
+        from .stability import first_lyapunov_coefficient, hopf_criticality
+
+        n = self.model.n_states
+        omega = float(x[3 * n])
+        row = {self.name: float(x[-1]), self.free: float(x[-2])}
+        row.update({state: float(v) for state, v in zip(self.model.states, x[:n])})
+        l1 = first_lyapunov_coefficient(self.model, x[:n], self._p(x), self.u, omega=abs(omega)) \
+            if abs(omega) > 1e-8 else math.nan
+        row.update(omega=omega, period=2 * math.pi / abs(omega) if omega else math.inf, lyapunov_coefficient=l1,
+                   criticality=hopf_criticality(l1), residual=float(np.max(np.abs(self.residual(x)))))
+        return row
+
+
+class FoldCurveFamily(_CurveFamily):
+    """Folds (saddle-nodes) of equilibria in two parameters: w = (y, v, free, λ) with f = 0,
+    J v = 0 and v_refᵀv = 1 against the last point's null vector."""
+
+    kind = "fold_curve"
+
+    def __init__(self, model, vary, free, event, params=None, inputs=None):
+        super().__init__(model, vary, free, params, inputs)
+        n = model.n_states
+        y = np.asarray(event["y"], dtype=float)
+        J = model.jacobian(0.0, y, self.p, self.u)
+        _, _, Vt = np.linalg.svd(J)
+        v = Vt[-1]
+        self.ref = v.copy()
+
+        def build(w, ref, f, J):
+            v_ = w[n:2 * n]
+            return ca.vertcat(f, ca.mtimes(J, v_), ca.dot(ref, v_) - 1.0)
+
+        self._compile(2 * n + 2, n, build)
+        self.x0 = np.concatenate([y, v, [self.p[self.k_free]], [self.p[self.k_vary]]])
+        self.w_ref = None
+        self.w_ref = self._left(self.x0)
+
+    def accept(self, x):
+        n = self.model.n_states
+        v = x[n:2 * n]
+        self.ref = v / float(v @ v)  # v_refᵀv = 1 holds at the accepted point
+        self.w_ref = self._left(x)
+        return x
+
+    def _left(self, x):
+        """The unit left null vector of J, oriented like the last point's (so tests stay continuous)."""
+        n = self.model.n_states
+        J = self.model.jacobian(0.0, x[:n], self._p(x), self.u)
+        U, _, _ = np.linalg.svd(J)
+        w = U[:, -1]
+        return -w if self.w_ref is not None and float(w @ self.w_ref) < 0 else w
+
+    def tests(self, x):
+        from .stability import _multilinear_forms
+
+        n = self.model.n_states
+        v = x[n:2 * n] / np.linalg.norm(x[n:2 * n])
+        w = self._left(x)
+        B, _ = _multilinear_forms(self.model)
+        # Cusp: the normal form's quadratic coefficient wᵀB(v, v) through zero; Bogdanov-Takens: the
+        # null vectors orthogonal (the zero eigenvalue becomes double).
+        out = {"cusp": float(w @ np.array(B(x[:n], self._p(x), self.u, v, v)).reshape(-1))}
+        if n > 1:
+            out["bogdanov_takens"] = float(w @ v)
+        return out
+
+    def describe(self, x):
+        n = self.model.n_states
+        row = {self.name: float(x[-1]), self.free: float(x[-2])}
+        row.update({state: float(v) for state, v in zip(self.model.states, x[:n])})
+        row.update(residual=float(np.max(np.abs(self.residual(x)))))
+        return row
 
 
 class _ShootingFamily:
@@ -1195,7 +1394,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
                  phase: str | None = None, mirror: float | None = None, accuracy: float | None = None,
-                 estimate_error: bool = True, at=None):
+                 estimate_error: bool = True, at=None, start=None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -1246,6 +1445,11 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     estimate_error : bool
         False: points satisfy the discrete equations only, with the given or default step (a
         path to a guess, not an answer).
+    start : dict, optional
+        With ``param`` two names ``(vary, free)``: a Hopf or fold event of an equilibrium
+        continuation of ``problem`` (a Model), whose curve in the two parameters is followed as
+        ``vary`` goes to ``to`` (the stability boundary itself).  Codimension-two points on it are
+        events: Bautin (l₁ changes sign), Bogdanov-Takens, zero-Hopf; cusp on a fold curve.
     at : sequence of float, optional
         Parameter values to land on exactly on the way (every time the branch passes one: on
         both sides of a fold, as often as it crosses), marked in the ``label`` column.
@@ -1260,8 +1464,14 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     import pandas as pd
 
     started = time.perf_counter()
-    if not isinstance(param, str):
-        raise InputError(f"`param` must be a parameter name, got {param!r}")
+    if isinstance(param, (list, tuple)) and len(param) == 2 and all(isinstance(p, str) for p in param):
+        param = tuple(param)
+        if param[0] == param[1]:
+            raise InputError(f"a two-parameter curve needs two different parameters, got {param[0]!r} twice")
+    elif not isinstance(param, str):
+        raise InputError(f"`param` must be a parameter name (or two, for a curve of special points), got {param!r}")
+    elif start is not None:
+        raise InputError("`start` (a Hopf or fold event) begins a two-parameter curve: give `param` as two names")
     if isinstance(to, bool) or not isinstance(to, (int, float, np.floating)) or not math.isfinite(to):
         raise InputError(f"`to` must be a finite number, got {to!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
@@ -1281,7 +1491,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     else:
         accuracy = None
     family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step, rtol=rtol,
-                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy)
+                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy,
+                         start=start)
     span = abs(float(to) - float(x0[-1]))
     if ds is None:
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
@@ -1318,6 +1529,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     frame = pd.DataFrame(rows)
     model = family.bvp.model if hasattr(family, "bvp") else family.model
     # Units of the model's names (a chain's x1 in m, beta[1] in N·s/m), for the axes of its figures.
+    if isinstance(param, tuple):
+        frame.attrs["free"] = param[1]
+        param = param[0]
     frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, steps=engine.steps, accuracy=accuracy,
                        limit=engine.limit, seconds=time.perf_counter() - started, units=dict(model.units))
     if hasattr(family, "tr"):
@@ -1356,7 +1570,7 @@ def _fixed_settings(integrator, step, rtol, atol) -> frozenset:
 
 
 def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None,
-            accuracy=None):
+            accuracy=None, start=None):
     from .periodic import PeriodicSolution
     from .stability import equilibrium
 
@@ -1394,6 +1608,23 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
         family.fixed = _fixed_settings(integ, step, rtol, atol)
         x0 = family.tr.pack(family.start_nodes, np.array([problem.period, problem.params[param]]))
         return family, x0
+    if isinstance(param, tuple):
+        vary, free = param
+        if not isinstance(problem, Model):
+            raise InputError("a two-parameter curve follows special points of a Model's equilibria: give the Model")
+        if not (isinstance(start, dict) and start.get("kind") in ("hopf", "fold")):
+            raise InputError("a two-parameter curve starts at a Hopf or fold event of an equilibrium continuation: "
+                             "give it as `start`")
+        for name in (vary, free):
+            _param_index(problem, name)
+        values = dict(params or {})
+        found_in = [name for name in (vary, free) if name in start]
+        if len(found_in) != 1:
+            raise InputError(f"the {start['kind']} event must come from a continuation in {vary!r} or {free!r}")
+        values[found_in[0]] = float(start[found_in[0]])
+        cls = HopfCurveFamily if start["kind"] == "hopf" else FoldCurveFamily
+        family = cls(problem, vary, free, start, params=values, inputs=inputs)
+        return family, family.accept(family.polish(family.x0))
     if isinstance(problem, Model):
         eq = equilibrium(problem, params=params, inputs=inputs, guess=guess)
         family = EquilibriumFamily(problem, param, params=params, inputs=inputs)

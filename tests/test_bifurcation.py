@@ -215,3 +215,95 @@ def test_brusselator_criticality_agrees_with_the_orbit_branch_born_there():
     # Supercritical: the small orbit lies on the unstable side (B > 2) and is stable.
     orbit = casbvp.hopf_orbit(model, hopf, "B", params={"A": 1.0, "B": 1.5})
     assert orbit.params["B"] > hopf["B"] and orbit.stability == "stable"
+
+
+# -- two-parameter curves --------------------------------------------------------------------------
+def _hopf_event(model, param, to, **kwargs):
+    branch = casbvp.continuation(model, param, to=to, **kwargs)
+    return [e for e in branch.attrs["events"] if e["kind"] == "hopf"][0]
+
+
+@pytest.mark.parametrize("to", [2.0, 0.5])
+def test_brusselator_hopf_curve_is_b_equals_one_plus_a_squared(to):
+    model = _brusselator()
+    hopf = _hopf_event(model, "B", 3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    curve = casbvp.continuation(model, ("A", "B"), to=to, start=hopf, params={"A": 1.0})
+    assert curve.attrs["stop"] == "target reached" and curve.attrs["kind"] == "hopf_curve"
+    assert curve["A"].iloc[-1] == to and len(curve) >= 5
+    np.testing.assert_allclose(curve["B"], 1 + curve["A"] ** 2, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(curve["omega"], curve["A"], rtol=1e-8)  # ω² = det J = A² on the curve
+    assert (curve["criticality"] == "supercritical").all()
+
+
+def test_chain_hopf_curve_against_the_eigenvalue_crossing():
+    from scipy.optimize import brentq
+
+    model = casbvp.load_system("hopf-2dof").model
+    hopf = _hopf_event(model, "beta[1]", 0.3, params={"beta[1]": 0.0})
+    curve = casbvp.continuation(model, ("c[2]", "beta[1]"), to=0.5, start=hopf, params={"beta[1]": 0.0},
+                                at=np.linspace(0.1, 0.45, 8))
+    assert curve.attrs["stop"] == "target reached" and len(curve) >= 10
+
+    def crossing(c2):
+        def largest(beta):
+            p = model.param_values({"c[2]": c2, "beta[1]": beta})
+            return float(np.max(np.linalg.eigvals(model.jacobian(0.0, np.zeros(4), p)).real))
+        return brentq(largest, 0.0, 2.0, xtol=1e-15)
+
+    for _, row in curve.iterrows():
+        assert abs(row["beta[1]"] - crossing(row["c[2]"])) <= 1e-8
+    assert (curve["criticality"] == "supercritical").all()  # the cubic dampers: soft everywhere
+    assert not [e for e in curve.attrs["events"] if e["kind"] == "bautin"]
+
+
+def test_bautin_point_where_the_lyapunov_coefficient_changes_sign():
+    # r' = μr + νr³ - r⁵ in Cartesian form: the Hopf curve is μ = 0, with l₁ = 2ν/ω (ω = 1).
+    def rhs(t, y, p):
+        r2 = y["x"] ** 2 + y["y"] ** 2
+        g = p["nu"] * r2 - r2 ** 2
+        return [p["mu"] * y["x"] - y["y"] + g * y["x"], y["x"] + p["mu"] * y["y"] + g * y["y"]]
+
+    model = casbvp.Model(["x", "y"], rhs, {"mu": -0.5, "nu": -1.0})
+    hopf = _hopf_event(model, "mu", 0.5, guess=[0.0, 0.0])
+    curve = casbvp.continuation(model, ("nu", "mu"), to=1.0, start=hopf, params={"mu": 0.0, "nu": -1.0})
+    assert curve.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(curve["mu"], 0.0, atol=1e-12)
+    bautin = [e for e in curve.attrs["events"] if e["kind"] == "bautin"]
+    assert len(bautin) == 1 and abs(bautin[0]["nu"]) < 1e-10
+    assert set(curve.loc[curve["nu"] < 0, "criticality"]) == {"supercritical"}
+    assert set(curve.loc[curve["nu"] > 0, "criticality"]) == {"subcritical"}
+
+
+def test_fold_curves_with_a_cusp_and_a_bogdanov_takens_point():
+    # x' = β1 + β2 x - x³: folds where β2 = 3x², β1 = -2x³; the cusp at the origin.
+    cusp_model = casbvp.Model(["x"], lambda t, y, p: [p["b1"] + p["b2"] * y["x"] - y["x"] ** 3], {"b1": -1.0, "b2": 1.0})
+    branch = casbvp.continuation(cusp_model, "b1", to=1.0, guess=[-1.2], params={"b1": -1.0, "b2": 1.0})
+    fold = [e for e in branch.attrs["events"] if e["kind"] == "fold"][0]
+    curve = casbvp.continuation(cusp_model, ("b1", "b2"), to=-1.0, start=fold, params={"b2": 1.0}, max_steps=400)
+    cusp = [e for e in curve.attrs["events"] if e["kind"] == "cusp"]
+    assert len(cusp) == 1 and abs(cusp[0]["b1"]) < 1e-10 and abs(cusp[0]["b2"]) < 1e-6
+    np.testing.assert_allclose(curve["b1"], -2 * curve["x"] ** 3, atol=1e-10)
+    np.testing.assert_allclose(curve["b2"], 3 * curve["x"] ** 2, atol=1e-10)
+    # x' = y, y' = β1 + β2 x + x² - xy: the fold curve β1 = β2²/4 has a Bogdanov-Takens point at 0.
+    bt_model = casbvp.Model(["x", "y"], lambda t, y, p: [y["y"], p["b1"] + p["b2"] * y["x"] + y["x"] ** 2
+                                                          - y["x"] * y["y"]], {"b1": -1.0, "b2": -1.0})
+    branch = casbvp.continuation(bt_model, "b1", to=1.0, guess=[1.6, 0.0], params={"b1": -1.0, "b2": -1.0})
+    fold = [e for e in branch.attrs["events"] if e["kind"] == "fold"][0]
+    assert fold["b1"] == pytest.approx(0.25, abs=1e-9)
+    curve = casbvp.continuation(bt_model, ("b2", "b1"), to=1.0, start=fold, params={"b1": 0.25})
+    np.testing.assert_allclose(curve["b1"], curve["b2"] ** 2 / 4, atol=1e-10)
+    bt = [e for e in curve.attrs["events"] if e["kind"] == "bogdanov_takens"]
+    assert len(bt) == 1 and abs(bt[0]["b2"]) < 1e-10 and abs(bt[0]["b1"]) < 1e-10
+
+
+def test_two_parameter_bad_input():
+    model = _brusselator()
+    hopf = _hopf_event(model, "B", 3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    with pytest.raises(casbvp.InputError, match="two different parameters, got 'A' twice"):
+        casbvp.continuation(model, ("A", "A"), to=2.0, start=hopf)
+    with pytest.raises(casbvp.InputError, match="starts at a Hopf or fold event"):
+        casbvp.continuation(model, ("A", "B"), to=2.0)
+    with pytest.raises(casbvp.InputError, match="unknown parameter"):
+        casbvp.continuation(model, ("A", "C"), to=2.0, start=hopf)
+    with pytest.raises(casbvp.InputError, match="give `param` as two names"):
+        casbvp.continuation(model, "A", to=2.0, start=hopf)
