@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from .bc import LinearBC, NonlinearBC
-from .errors import InputError
+from .errors import InputError, NotFoundError
 from .models.ode import Model
 from .problem import BVP
 
@@ -234,7 +234,8 @@ class Engine:
         size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
         return (x, self.s.max_corrector) if np.isfinite(size) and size <= self.s.tol else (None, self.s.max_corrector)
 
-    def run(self, x0, tangent0=None, ds0=None, on_point=None, start_index: int = 0, grow: bool = False):
+    def run(self, x0, tangent0=None, ds0=None, on_point=None, start_index: int = 0, grow: bool = False,
+            keep_direction: bool = False):
         """Follow the branch from the solved point x0; calls ``on_point(index, x, info)``.
 
         Returns the list of events (dicts) and the reason the run stopped.
@@ -250,7 +251,7 @@ class Engine:
             _, sign0 = self.tangent(x0, previous=tangent0)
         if tangent0 is None:
             return [], "the Jacobian at the starting point is singular: no tangent"
-        if start_index == 0:
+        if start_index == 0 and not keep_direction:
             if grow:
                 # Away from the small orbit (a Hopf start): the direction in which the states spread.
                 flip = float(np.dot(tangent0[:-1], self.family.spread_direction(x0))) < 0
@@ -309,9 +310,10 @@ class Engine:
                     x_pred[-1] = label  # exactly, not to rounding: the natural corrector keeps it
             natural = (not s.arclength) or target_crossed or label is not None
             x_new, iterations = (None, 0) if x_pred is None else self.correct(x_pred, current.tangent, natural=natural)
-            if x_new is not None and not natural and s.at:
-                # The corrector may carry λ past a label the prediction fell short of: go back to it.
-                crossed = [value for value in s.at if (current.x[-1] - value) * (x_new[-1] - value) < 0]
+            if x_new is not None and not natural:
+                # The corrector may carry λ past a label or the target that the prediction fell
+                # short of: go back to the nearest one crossed, with a natural step.
+                crossed = [value for value in (*s.at, s.to) if (current.x[-1] - value) * (x_new[-1] - value) < 0]
                 if crossed:
                     value = min(crossed, key=lambda v: abs(v - current.x[-1]))
                     share = (value - current.x[-1]) / (x_new[-1] - current.x[-1])
@@ -319,8 +321,12 @@ class Engine:
                     x_label[-1] = value
                     landed, extra = self.correct(x_label, current.tangent, natural=True)
                     if landed is not None:
-                        x_new, label, natural = landed, value, True
+                        x_new, natural = landed, True
                         iterations = max(iterations, extra)
+                        if value == s.to:
+                            target_crossed, goal = True, s.to
+                        else:
+                            label = value
             where = f"{self.family.name} = {current.x[-1]:.8g}"
 
             def shrink(reason: str, restore: bool) -> bool:
@@ -521,6 +527,7 @@ class Engine:
 
             x, located, accuracy = self._located(old, new, bracket)
             events.append({"kind": "branch_point", "index": index, name: float(x[-1]), "located": located, **accuracy,
+                           "tangent": old.tangent.tolist(), **self.family.event_state(x),
                            "detail": f"branch point at {name} = {x[-1]:.10g}"
                                      f"{'' if located else ' (not refined: between the two points)'}: "
                                      "the augmented Jacobian's determinant changes sign without a fold "
@@ -719,6 +726,9 @@ class EquilibriumFamily:
                 "detail": f"Hopf point at {self.name} = {x[-1]:.10g}: eigenvalues ±{omega:.6g}i cross the imaginary "
                           f"axis (period of the born oscillation ≈ {2 * math.pi / omega:.6g} s); first Lyapunov "
                           f"coefficient {l1:.4g}, {criticality}: {what}"}
+
+    def event_state(self, x) -> dict:
+        return {}  # the state is the event's "y"
 
     def describe(self, x):
         from .stability import eigen_verdict
@@ -964,6 +974,11 @@ class _ShootingFamily:
     # The discretization settings the caller fixed (kept as given: the accuracy is then only checked).
     fixed: frozenset = frozenset()
 
+    def event_state(self, x) -> dict:
+        """What a special point needs to restart from it (a branch switch): the nodes and unknowns."""
+        Y, pu = self.tr.unpack(x)
+        return {"nodes": Y[: self.answer_states].tolist(), "unknowns": pu.tolist()}
+
     def error(self, x, lu, accuracy):
         """The estimated global error of the point x (accuracy.estimate), measured on the model's
         states and the unknowns (the period, λ): a phase quadrature state is not part of the answer."""
@@ -1141,6 +1156,45 @@ class PeriodicFamily(_ShootingFamily):
 
     def _rebuilt(self, x):
         return self.accept(x)  # the reference orbit's conditions rebuilt with the new flow
+
+    def _multipliers(self, x):
+        from .stability import floquet_multipliers
+
+        Y, pu = self.tr.unpack(x)
+        return floquet_multipliers(self._blocks(x, Y, self.tr.q_of(pu))).values
+
+    def tests(self, x):
+        """Period doubling: det(M + I) = Π(1 + μ) changes sign when a real multiplier passes -1
+        (a complex pair contributes |1 + μ|² > 0); Neimark-Sacker: Π(|μ|² - 1) over the complex
+        pairs, when one crosses the unit circle."""
+        try:
+            values = self._multipliers(x)
+        except InputError:
+            return {}
+        if not np.all(np.isfinite(values)):
+            return {}
+        out = {"period_doubling": float(np.prod(1.0 + values).real)}
+        pairs = values[values.imag > 1e-7 * np.maximum(1.0, np.abs(values))]
+        if pairs.size:
+            out["neimark_sacker"] = float(np.prod(np.abs(pairs) ** 2 - 1.0))
+        return out
+
+    def locate(self, engine, key, old, new, value_old, value_new):
+        x = engine.locate(key, old, new, value_old, value_new)
+        values = self._multipliers(x)
+        where = f"{self.name} = {x[-1]:.10g}"
+        if key == "period_doubling":
+            crossing = values[int(np.argmin(np.abs(values + 1.0)))]
+            detail = (f"period doubling at {where}: a multiplier passes -1 ({crossing.real:.6g}); an orbit of twice "
+                      f"the period ({2 * self.period_of(x):.6g} s) branches off")
+        else:
+            pairs = values[values.imag > 0]
+            crossing = pairs[int(np.argmin(np.abs(np.abs(pairs) - 1.0)))]
+            ratio = abs(math.atan2(crossing.imag, crossing.real)) / (2 * math.pi)
+            detail = (f"Neimark-Sacker (torus) point at {where}: multipliers {crossing.real:.6g}±{abs(crossing.imag):.6g}i "
+                      f"cross the unit circle; a torus with rotation number {ratio:.6g} branches off")
+        return {"kind": key, self.name: float(x[-1]), "multiplier": [float(crossing.real), float(crossing.imag)],
+                **self.event_state(x), **engine._special_point(x), "detail": detail}
 
     def period_of(self, x) -> float:
         return float(self.tr.unpack(x)[1][0])
@@ -1375,6 +1429,94 @@ def _half_ranges(orbit, states, samples: int) -> dict:
     return {state: float(0.5 * (values[k].max() - values[k].min())) for k, state in enumerate(states)}
 
 
+def _kernel(J, size: int) -> np.ndarray:
+    """An orthonormal basis (columns) of the two right singular vectors of least singular value of
+    the (N-1) x N Jacobian: its null space at a branch point."""
+    dense = J.toarray() if hasattr(J, "toarray") else np.asarray(J)
+    if dense.shape[1] > 6000:
+        raise InputError(f"branch switching here needs the null space of a {dense.shape[0]} x {dense.shape[1]} "
+                         "Jacobian: use fewer segments")
+    _, _, Vt = np.linalg.svd(dense)
+    return Vt[-2:].T
+
+
+def _switched(problem, param, event, *, params, inputs, segments, integrator, step, rtol, atol, jit):
+    """The family of the other branch through ``event`` and a known direction into it: at a branch
+    point the null-space direction orthogonal to the branch followed, at a period doubling the
+    period-1 orbit taken twice with its flip (Floquet) vector, δ(t + T) = -δ(t)."""
+    from .periodic import PeriodicSolution
+
+    kind = event.get("kind") if isinstance(event, dict) else None
+    if kind not in ("branch_point", "period_doubling"):
+        raise InputError(f"`switch` must be a branch_point or period_doubling event of a continuation, got "
+                         f"{kind or type(event).__name__}: there is no branch to switch to there")
+    if param not in event:
+        raise InputError(f"the {kind} event is not one of parameter {param!r}")
+    lam = float(event[param])
+    if isinstance(problem, Model):
+        if kind != "branch_point":
+            raise InputError("a period doubling is an event of orbits: switch from the PeriodicSolution's branch")
+        values = {**dict(params or {}), param: lam}
+        family = EquilibriumFamily(problem, param, params=values, inputs=inputs)
+        x = np.append(np.asarray(event["y"], dtype=float), lam)
+        known = np.asarray(event["tangent"], dtype=float)
+    elif isinstance(problem, PeriodicSolution):
+        if "nodes" not in event:
+            raise InputError(f"the {kind} event carries no orbit to switch from (it is not one of a periodic branch)")
+        Y = np.asarray(event["nodes"], dtype=float)
+        T = float(event["unknowns"][0]) if "unknowns" in event and not isinstance(event["unknowns"], dict) \
+            else float(event["period"])
+        model = problem.model
+        values = {**problem.params, param: lam}
+        flow = problem._flow
+        integ = integrator or flow.name
+        M = Y.shape[1] - 1
+        step_tau = flow.h if step is None and integ == flow.name and hasattr(flow, "steps_per_segment") else (
+            None if step is None else float(step) / T)
+        inputs = dict(problem.bvp.inputs) if problem.bvp is not None else inputs
+        if kind == "period_doubling":
+            single = PeriodicFamily(model, param, Y, T, values, inputs, segments=M, integrator=integ, step=step_tau,
+                                    rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None),
+                                    jit=jit)
+            x1 = single.tr.pack(single.start_nodes, np.array([T, lam]))
+            blocks = single._blocks(x1, single.start_nodes, single.tr.q_of(np.array([T, lam])))
+            monodromy = np.eye(model.n_states)
+            for k in range(blocks.shape[2]):
+                monodromy = blocks[:, :, k] @ monodromy
+            mus, vectors = np.linalg.eig(monodromy)
+            v = np.real(vectors[:, int(np.argmin(np.abs(mus + 1.0)))])
+            delta = [v]
+            for k in range(blocks.shape[2]):
+                delta.append(blocks[:, :, k] @ delta[-1])
+            delta = np.array(delta).T  # (n, M + 1), delta[:, M] ≈ -v
+            Y2 = np.hstack([Y[:, :M], Y[:, :M], Y[:, M:]])
+            D2 = np.hstack([delta[:, :M], -delta[:, :M], -delta[:, M:]])
+            # On τ ∈ [0, 1] with twice the period, half the step in τ keeps the step in time.
+            family = PeriodicFamily(model, param, Y2, 2 * T, values, inputs, segments=2 * M, integrator=integ,
+                                    step=None if step_tau is None else step_tau / 2, rtol=rtol or getattr(flow, "rtol", None),
+                                    atol=atol or getattr(flow, "atol", None), jit=jit)
+            x = family.tr.pack(family.start_nodes, np.array([2 * T, lam]))
+            guess_direction = family.tr.pack(D2, np.zeros(2))
+            _, J = family.jacobian(x)
+            K = _kernel(J, x.size)
+            direction = K @ (K.T @ guess_direction)
+            return family, x, direction / np.linalg.norm(direction)
+        family = PeriodicFamily(model, param, Y, T, values, inputs, segments=M, integrator=integ, step=step_tau,
+                                rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit)
+        x = family.tr.pack(family.start_nodes, np.array([T, lam]))
+        known = np.asarray(event["tangent"], dtype=float)
+    else:
+        raise InputError("`switch` needs the Model (equilibria) or a PeriodicSolution (orbits) the branch came from")
+    _, J = family.jacobian(x)
+    K = _kernel(J, x.size)
+    if known.shape != (x.size,):
+        raise InputError("the branch point's tangent does not fit this problem: switch with the problem it came from")
+    # The null-space direction orthogonal to the branch that was followed.
+    along = K.T @ known
+    other = K @ np.array([-along[1], along[0]])
+    return family, x, other / np.linalg.norm(other)
+
+
 def _node_shape(Y):
     """A periodic interpolant through node states (the last node repeats the first), for a
     reference orbit known only at its nodes."""
@@ -1394,7 +1536,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
                  phase: str | None = None, mirror: float | None = None, accuracy: float | None = None,
-                 estimate_error: bool = True, at=None, start=None):
+                 estimate_error: bool = True, at=None, start=None, switch=None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -1450,6 +1592,10 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         continuation of ``problem`` (a Model), whose curve in the two parameters is followed as
         ``vary`` goes to ``to`` (the stability boundary itself).  Codimension-two points on it are
         events: Bautin (l₁ changes sign), Bogdanov-Takens, zero-Hopf; cusp on a fold curve.
+    switch : dict, optional
+        A ``branch_point`` event (of equilibria: ``problem`` the Model; of orbits: a
+        PeriodicSolution of that branch) or a ``period_doubling`` event: follow the other branch
+        through it (at a period doubling, the orbit of twice the period) towards ``to``.
     at : sequence of float, optional
         Parameter values to land on exactly on the way (every time the branch passes one: on
         both sides of a fold, as often as it crosses), marked in the ``label`` column.
@@ -1490,9 +1636,19 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         accuracy = DEFAULT_ACCURACY if accuracy is None else check_accuracy(accuracy)
     else:
         accuracy = None
-    family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step, rtol=rtol,
-                         atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy,
-                         start=start)
+    switched = None
+    if switch is not None:
+        if not isinstance(param, str) or resume:
+            raise InputError("`switch` goes with one parameter name and a fresh branch (no resume)")
+        family, x_bp, switched = _switched(problem, param, switch, params=params, inputs=inputs, segments=segments,
+                                           integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
+        if isinstance(family, _ShootingFamily):
+            family.fixed = _fixed_settings(family.integrator, step, rtol, atol)
+        x0 = x_bp
+    else:
+        family, x0 = _family(problem, param, guess=guess, segments=segments, integrator=integrator, step=step,
+                             rtol=rtol, atol=atol, tol=tol, params=params, inputs=inputs, jit=jit, phase=phase,
+                             accuracy=accuracy, start=start)
     span = abs(float(to) - float(x0[-1]))
     if ds is None:
         ds = max(span, 1e-3 * (1 + abs(float(to)))) / 50.0
@@ -1521,7 +1677,15 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         if out_dir is not None:
             _save_state(out_dir, rows, point, index, start_value)
 
-    events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index, grow=grow)
+    if switched is not None:
+        # Off the branch point along the other branch's direction, onto that branch.
+        x1, _ = engine.correct(x0 + settings.ds * switched, switched, natural=False)
+        if x1 is None:
+            raise NotFoundError(f"no branch found off the {switch['kind'].replace('_', ' ')} at {param} = "
+                                f"{x0[-1]:.10g} in the switching direction: try a smaller `ds`")
+        x0, tangent0 = family.accept(x1), switched
+    events, stop = engine.run(x0, tangent0=tangent0, ds0=ds0, on_point=on_point, start_index=start_index, grow=grow,
+                              keep_direction=switched is not None)
     if resume and (out_dir / "events.json").exists():
         # The events of the runs before (written when each of them ended) stay with the branch.
         earlier = json.loads((out_dir / "events.json").read_text()).get("events", [])

@@ -307,3 +307,105 @@ def test_two_parameter_bad_input():
         casbvp.continuation(model, ("A", "C"), to=2.0, start=hopf)
     with pytest.raises(casbvp.InputError, match="give `param` as two names"):
         casbvp.continuation(model, "A", to=2.0, start=hopf)
+
+
+# -- period doubling and branch switching ------------------------------------------------------------
+A_ROSSLER = B_ROSSLER = 0.2
+
+
+def _rossler():
+    return casbvp.Model(["x", "y", "z"], lambda t, y, p: [-y["y"] - y["z"], y["x"] + p["a"] * y["y"],
+                                                          p["b"] + y["z"] * (y["x"] - p["c"])],
+                        {"a": A_ROSSLER, "b": B_ROSSLER, "c": 2.5})
+
+
+def _rossler_rhs(c):
+    def f(t, w):
+        x, y, z = w[:3]
+        dw = [-y - z, x + A_ROSSLER * y, B_ROSSLER + z * (x - c)]
+        if w.size == 3:
+            return dw
+        a = np.array([[0.0, -1.0, -1.0], [1.0, A_ROSSLER, 0.0], [z, 0.0, x - c]])
+        return np.concatenate([dw, (a @ w[3:].reshape(3, 3)).reshape(-1)])
+    return f
+
+
+def _rossler_return(u, c, returns=1):
+    """From (x, 0, z) on the plane y = 0 (crossed upwards) to its ``returns``-th return: the point,
+    the time, and the monodromy matrix over that time."""
+    def section(t, w):
+        return w[1]
+    section.direction = 1.0
+    w = np.concatenate([[u[0], 0.0, u[1]], np.eye(3).reshape(-1)])
+    elapsed = 0.0
+    for _ in range(returns):
+        # Leave the plane first (0.5 s is well under a period), then stop at the next crossing.
+        start = solve_ivp(_rossler_rhs(c), (0.0, 0.5), w, **TIGHT)
+        run = solve_ivp(_rossler_rhs(c), (0.5, 20.0), start.y[:, -1], events=section, **TIGHT)
+        elapsed += run.t_events[0][0]
+        w = run.y_events[0][0]
+    return np.array([w[0], w[2]]), elapsed, w[3:].reshape(3, 3)
+
+
+def _rossler_orbit(guess, c, returns=1):
+    u = fsolve(lambda u: _rossler_return(u, c, returns)[0] - u, guess, xtol=1e-13)
+    _, T, monodromy = _rossler_return(u, c, returns)
+    return u, T, monodromy
+
+
+@pytest.fixture(scope="module")
+def rossler_branch():
+    orbit = casbvp.periodic(_rossler(), guess=[1.0, 1.0, 0.0])
+    return orbit, casbvp.continuation(orbit, "c", to=3.5)
+
+
+def test_period_doubling_of_the_rossler_orbit_against_its_monodromy(rossler_branch):
+    from scipy.optimize import brentq
+
+    _, branch = rossler_branch
+    doubling = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
+    assert len(doubling) == 1 and doubling[0]["multiplier"][0] == pytest.approx(-1.0, abs=1e-9)
+    assert doubling[0]["error_estimate"] <= 0.5e-8
+    guess = [-4.0, 0.03]
+
+    def flip(c):
+        nonlocal guess
+        guess, _, monodromy = _rossler_orbit(guess, c)
+        return float(np.linalg.det(monodromy + np.eye(3)))  # 2(1 + μ2)(1 + μ3)
+
+    reference = brentq(flip, 2.82, 2.84, xtol=1e-13)
+    assert abs(doubling[0]["c"] - reference) <= 1e-8 * (1 + reference)
+    before = branch[branch["c"] < reference]
+    after = branch[branch["c"] > reference]
+    assert (before["stability"] == "stable").all() and (after["stability"] == "unstable").all()
+
+
+def test_switch_at_the_period_doubling_onto_the_doubled_orbit(rossler_branch):
+    orbit, branch = rossler_branch
+    doubling = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"][0]
+    doubled = casbvp.continuation(orbit, "c", to=3.2, switch=doubling, at=[3.0])
+    assert doubled.attrs["stop"] == "target reached"
+    # The first point is one step (ds) off the period-doubling point along the new branch.
+    assert doubled["period"].iloc[0] == pytest.approx(2 * doubling["period"], rel=1e-4)
+    assert doubled["c"].iloc[0] == pytest.approx(doubling["c"], abs=1e-3)
+    assert doubled["error_estimate"].max() <= 0.5e-8
+    row = doubled[doubled["label"] == 3.0].iloc[0]
+    # The doubled orbit at c = 3 as the fixed point of the second return to y = 0.
+    _, T, monodromy = _rossler_orbit([-4.0, 0.03], 3.0, returns=2)
+    single, _, _ = _rossler_orbit([-4.0, 0.03], 3.0, returns=1)
+    assert abs(_rossler_return(single, 3.0)[1] * 2 - T) > 1e-3  # not the period-1 orbit taken twice
+    assert row["period"] == pytest.approx(T, rel=1e-8)
+    assert row["stability"] == "stable" and np.sort(np.abs(np.linalg.eigvals(monodromy)))[1] < 1.0
+
+
+def test_switch_at_a_pitchfork_onto_the_other_branch():
+    model = casbvp.Model(["x"], lambda t, y, p: [p["lam"] * y["x"] - y["x"] ** 3], {"lam": -1.0})
+    branch = casbvp.continuation(model, "lam", to=1.0, guess=[0.0], params={"lam": -1.0})
+    point = [e for e in branch.attrs["events"] if e["kind"] == "branch_point"][0]
+    other = casbvp.continuation(model, "lam", to=1.0, switch=point, params={"lam": -1.0})
+    assert other.attrs["stop"] == "target reached"
+    assert np.all(np.abs(other["x"]) > 0) and abs(abs(other["x"].iloc[-1]) - 1.0) < 1e-9
+    np.testing.assert_allclose(other["x"] ** 2, other["lam"], atol=1e-8)  # x = ±√λ
+    assert (other["stability"] == "stable").all() and (branch.loc[branch["lam"] > 1e-6, "stability"] == "unstable").all()
+    with pytest.raises(casbvp.InputError, match="no branch to switch to there"):
+        casbvp.continuation(model, "lam", to=1.0, switch={"kind": "fold", "lam": 0.0}, params={"lam": -1.0})
