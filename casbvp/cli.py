@@ -146,7 +146,23 @@ def _parser() -> argparse.ArgumentParser:
     cont.add_argument("--ds", type=float, help="first step (default: 1/50 of the way)")
     cont.add_argument("--max-steps", type=int, default=200, dest="max_steps", help="default 200")
     cont.add_argument("--segments", type=int, help="shooting segments (BVPs, orbits)")
-    cont.add_argument("--step", type=float, help="fixed RK4 step in s (BVPs, orbits)")
+    cont.add_argument("--step", type=float, help="fixed RK4 step in s (BVPs, orbits); kept as given, so --accuracy "
+                                                 "is then only checked")
+    cont.add_argument("--accuracy", type=float, help="global error every point of a BVP or orbit branch must meet, "
+                                                     "relative to each state's largest value (default 1e-8)")
+    cont.add_argument("--at", type=float, nargs="+", metavar="VALUE",
+                      help="parameter values to land on exactly on the way (the rows with a `label`)")
+    cont.add_argument("--guess", help="comma-separated state: where the equilibrium search starts (--of equilibrium) or "
+                                      "where the simulated orbit guess starts (--of periodic); default: the file's")
+    cont.add_argument("--switch", choices=["branch_point", "period_doubling"],
+                      help="then follow the other branch through the first such point of the branch, to --to")
+    cont.add_argument("--curve", choices=["hopf", "fold"],
+                      help="then follow the first Hopf point (or fold) of the equilibrium branch in two parameters: "
+                           "--param free, --along varied to --along-to (the stability boundary itself)")
+    cont.add_argument("--along", metavar="PARAM", help="the varied parameter of --curve")
+    cont.add_argument("--along-to", type=float, dest="along_to", metavar="VALUE", help="where --along goes")
+    cont.add_argument("--map", metavar="SWEEP", help="a `casbvp sweep` output (Parquet) of the same plane: "
+                                                    "boundary.png draws the --curve over its stability map")
     cont.add_argument("--out", help="directory for branch.csv, events.json, bifurcation.png (and the resume state)")
     cont.add_argument("--resume", action="store_true", help="continue the branch saved in --out from its last point")
     cont.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
@@ -505,7 +521,7 @@ def _stability(args) -> int:
     from .stability import equilibrium
 
     system = load_system(args.file)
-    guess = None if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
+    guess = system.equilibrium_guess if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
     eq = equilibrium(system.model, params=_overrides(args.param, system), inputs=system.inputs, guess=guess)
     if args.json:
         print(json.dumps({"title": system.title, **eq.summary()}))
@@ -535,12 +551,34 @@ def _continue(args) -> int:
             raise InputError(f"{flag} must be a positive number, got {value:g}")
     if args.segments is not None and args.segments < 1:
         raise InputError(f"--segments must be a positive integer, got {args.segments}")
+    if args.accuracy is not None:
+        from .solvers import check_accuracy
+
+        check_accuracy(args.accuracy)
+    for flag, value in (("--along", args.along), ("--along-to", args.along_to)):
+        if (value is None) != (args.curve is None):
+            raise InputError(f"--curve needs --along and --along-to (and they go with --curve only): {flag} is "
+                             f"{'missing' if value is None else 'given without --curve'}")
+    if args.curve is not None and args.along == args.param:
+        raise InputError(f"--along must be another parameter than --param ({args.param!r}): a curve needs two")
+    if args.map is not None and (args.curve is None or args.out is None):
+        raise InputError("--map draws a --curve over a sweep's map: it needs --curve and --out")
     system = load_system(args.file)
     what = args.of or ("bvp" if system.bvp is not None else "equilibrium")
     if what == "bvp" and system.bvp is None:
         raise InputError(f"{args.file}: --of bvp needs [interval] and [bc] in the file")
     if args.follow_hopf and what != "equilibrium":
         raise InputError("--follow-hopf goes with --of equilibrium")
+    if args.curve is not None and what != "equilibrium":
+        raise InputError("--curve follows special points of equilibria: it goes with --of equilibrium")
+    if args.curve is not None and args.along not in system.model.param_names:
+        raise InputError(f"unknown parameter {args.along!r} for --along; expected one of: "
+                         f"{', '.join(system.model.param_names)}")
+    if args.switch == "period_doubling" and what != "periodic":
+        raise InputError("--switch period_doubling goes with --of periodic (a period doubling is an event of orbits)")
+    if args.switch is not None and what == "bvp":
+        raise InputError("--switch goes with --of equilibrium or --of periodic")
+    guess = None if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
     if what != "bvp" and args.param not in system.model.param_names:
         raise InputError(f"unknown parameter {args.param!r} to continue in; expected one of: "
                          f"{', '.join(system.model.param_names)}")
@@ -551,20 +589,43 @@ def _continue(args) -> int:
                              "value at the file's value")
         params[args.param] = args.start
     options = dict(to=args.to, arclength=not args.natural, ds=args.ds, max_steps=args.max_steps,
-                   progress=not args.quiet, out=args.out, resume=args.resume)
+                   progress=not args.quiet, out=args.out, resume=args.resume, accuracy=args.accuracy, at=args.at)
     branches = []
+    orbit = None
     if what == "bvp":
         bvp = system.bvp if args.start is None else system.bvp.replace(params={args.param: args.start})
         branch = continuation(bvp, args.param, segments=args.segments, step=args.step, **options)
     elif what == "equilibrium":
-        branch = continuation(system.model, args.param, params=params, inputs=system.inputs, **options)
+        branch = continuation(system.model, args.param, params=params, inputs=system.inputs,
+                              guess=guess if guess is not None else system.equilibrium_guess, **options)
     else:
         settings = {k: v for k, v in system.periodic.items() if k != "guess"}
-        settings.update({k: v for k, v in (("segments", args.segments), ("step", args.step)) if v is not None})
-        orbit = periodic(system.model, guess=system.periodic.get("guess"), params=params, inputs=system.inputs,
-                         **settings)
+        settings.update({k: v for k, v in (("segments", args.segments), ("step", args.step),
+                                           ("accuracy", args.accuracy)) if v is not None})
+        orbit = periodic(system.model, guess=guess if guess is not None else system.periodic.get("guess"),
+                         params=params, inputs=system.inputs, **settings)
         branch = continuation(orbit, args.param, segments=args.segments, step=args.step, **options)
     branches.append(branch)
+    extra = {}  # name -> (branch, subfolder)
+    if args.switch is not None:
+        points = [e for e in branch.attrs["events"] if e["kind"] == args.switch]
+        if not points:
+            raise InputError(f"--switch {args.switch}: the branch has no {args.switch.replace('_', ' ')} between "
+                             f"{args.param} = {branch[args.param].iloc[0]:g} and {branch[args.param].iloc[-1]:g}")
+        sub_out = None if args.out is None else f"{args.out}/switched"
+        extra["switched"] = continuation(orbit if orbit is not None else system.model, args.param, switch=points[0],
+                                         params=params, inputs=system.inputs,
+                                         **{**options, "out": sub_out, "resume": False})
+        branches.append(extra["switched"])
+    curve = None
+    if args.curve is not None:
+        points = [e for e in branch.attrs["events"] if e["kind"] == args.curve]
+        if not points:
+            raise InputError(f"--curve {args.curve}: the branch has no {args.curve} point between {args.param} = "
+                             f"{branch[args.param].iloc[0]:g} and {branch[args.param].iloc[-1]:g}")
+        curve = continuation(system.model, (args.along, args.param), to=args.along_to, start=points[0], params=params,
+                             inputs=system.inputs, ds=None, max_steps=args.max_steps, progress=not args.quiet,
+                             out=None if args.out is None else f"{args.out}/curve")
     hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
     if args.follow_hopf and not hopf and not args.json:
         print(f"no Hopf point on the equilibrium branch between {args.param} = {branch[args.param].iloc[0]:g} and "
@@ -591,8 +652,31 @@ def _continue(args) -> int:
         plot_bifurcation(branches, path, title=f"{system.title}\n{what}")
         files = {"branch": str(Path(args.out) / "branch.csv"), "events": str(Path(args.out) / "events.json"),
                  "bifurcation": str(path)}
-        if len(branches) > 1:
+        if args.follow_hopf and hopf:
             files.update(periodic_branch=f"{sub}/branch.csv", periodic_events=f"{sub}/events.json")
+        if "switched" in extra:
+            files.update(switched_branch=f"{args.out}/switched/branch.csv",
+                         switched_events=f"{args.out}/switched/events.json")
+        if curve is not None:
+            from .plotting import plot_boundary
+
+            sweep_map = None
+            if args.map is not None:
+                import pandas as pd
+
+                try:
+                    sweep_map = pd.read_parquet(args.map)
+                except (OSError, ValueError) as err:
+                    raise InputError(f"--map {args.map}: not a sweep output that can be read ({type(err).__name__})") \
+                        from None
+                sweep_map.attrs["params"] = [c for c in (args.along, args.param) if c in sweep_map.columns]
+            boundary = Path(args.out) / "boundary.png"
+            plot_boundary(curve, boundary, sweep=sweep_map,
+                          title=f"{system.title}\n{args.curve} curve in ({args.along}, {args.param})")
+            files.update(curve=f"{args.out}/curve/branch.csv", curve_events=f"{args.out}/curve/events.json",
+                         boundary=str(boundary))
+    if curve is not None:
+        branches.append(curve)
     reached = [b.attrs["stop"] == "target reached" for b in branches]
     if args.json:
         print(json.dumps({"title": system.title, "param": args.param, "success": reached[0], "reached": reached,
@@ -602,12 +686,17 @@ def _continue(args) -> int:
                           "wall_time": time.perf_counter() - started}, default=float))
     else:
         for b in branches:
-            print(f"{system.title}: {b.attrs['kind']} branch in {args.param}, {len(b)} points: {b.attrs['stop']}")
+            plane = f"({b.attrs['param']}, {b.attrs['free']})" if "free" in b.attrs else b.attrs["param"]
+            print(f"{system.title}: {b.attrs['kind'].replace('_', ' ')} branch in {plane}, {len(b)} points: "
+                  f"{b.attrs['stop']}")
             for event in b.attrs["events"]:
                 print(f"  {event['kind']}: {event['detail']}")
         if files:
             print(f"  wrote {', '.join(files.values())}")
-    return 0 if reached[0] else 1
+    # The branch asked for, and the switched branch or the curve asked for after it, must arrive (the
+    # periodic branch of --follow-hopf ends where its window does).
+    counted = [branch, *extra.values(), *([curve] if curve is not None else [])]
+    return 0 if all(b.attrs["stop"] == "target reached" for b in counted) else 1
 
 
 def _sweep(args) -> int:

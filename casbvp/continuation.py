@@ -1696,6 +1696,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     if isinstance(param, tuple):
         frame.attrs["free"] = param[1]
         param = param[0]
+    frame.attrs["forced"] = bool(getattr(family, "forced", False))
     frame.attrs.update(events=events, stop=stop, kind=family.kind, param=param, steps=engine.steps, accuracy=accuracy,
                        limit=engine.limit, seconds=time.perf_counter() - started, units=dict(model.units))
     if hasattr(family, "tr"):

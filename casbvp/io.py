@@ -18,7 +18,7 @@ from .problem import BVP
 
 MODEL_KINDS = ("chain", "ode", "van_der_pol", "rayleigh", "duffing")
 _TOP_KEYS = {"title", "description", "model", "params", "inputs", "interval", "bc", "unknowns", "solver", "periodic",
-             "control", "design"}
+             "control", "design", "equilibrium"}
 CONTROL_KEYS = {"start", "horizon", "umax", "bounds", "objective", "Q", "R", "terminal_cost", "intervals", "substeps",
                 "control", "initial", "terminal", "state_bounds", "A", "B", "C", "bisect_low"}
 DESIGN_KEYS = {"params", "margin", "objective", "verify", "starts", "orbit_start", "amplitude_state", "max_evaluations"}
@@ -126,6 +126,8 @@ class System:
         # [control]: {"problem": ControlProblem, "options": {...}}; [design]: keyword arguments of
         # passive_design.
         self.control, self.design = control, design
+        # [equilibrium] guess: where the search for the rest state starts (default: the origin).
+        self.equilibrium_guess = None
 
 
 def load_system(path) -> System:
@@ -149,7 +151,16 @@ def system_from_dict(data: dict, *, source: str | None = None) -> System:
     title = title or (bvp.title if bvp else model.name)
     control = _control(data["control"], model, params, title) if "control" in data else None
     design = _design(data["design"], model, params) if "design" in data else None
-    return System(model, values, inputs, title, periodic, bvp, source, control, design)
+    system = System(model, values, inputs, title, periodic, bvp, source, control, design)
+    section = _section(data, "equilibrium", {})
+    _check_keys(section, {"guess"}, "[equilibrium]")
+    if "guess" in section:
+        guess = _number_list(section["guess"], "equilibrium.guess")
+        if len(guess) != model.n_states:
+            raise ProblemFileError(f"[equilibrium] `guess` must have {model.n_states} entries (one per state), "
+                                   f"got {len(guess)}")
+        system.equilibrium_guess = guess
+    return system
 
 
 def _control(section, model: Model, params: dict, title: str) -> dict:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError
+
 
 def _pyplot():
     import matplotlib
@@ -342,14 +344,17 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     def label(text, name):
         return f"{text} ({units[name]})" if name in units else text
 
-    periodic = [b for b in branches if b.attrs.get("kind") in ("periodic", "bvp")]
-    fig, axes = plt.subplots(2 if periodic else 1, 1, figsize=(8, 6.5 if periodic else 4), sharex=True, squeeze=False)
+    # A forced response's period is the forcing's: its panel would say nothing (a frequency response
+    # is drawn as engineers draw it, amplitude against the forcing parameter).
+    periodic = [b for b in branches if b.attrs.get("kind") in ("periodic", "bvp") and not b.attrs.get("forced")]
+    fig, axes = plt.subplots(2 if periodic else 1, 1, figsize=(8, 6.5 if periodic else 4.5), sharex=True, squeeze=False)
     ax_amp = axes[0, 0]
     colors = iter(["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"])
     marked = set()
 
     def mark(ax, x, y, kind):
-        style = {"hopf": ("*", 13, "tab:orange"), "fold": ("v", 9, "k"), "branch_point": ("s", 8, "tab:gray")}
+        style = {"hopf": ("*", 13, "tab:orange"), "fold": ("v", 9, "k"), "branch_point": ("s", 8, "tab:gray"),
+                 "period_doubling": ("D", 8, "tab:purple"), "neimark_sacker": ("P", 10, "tab:green")}
         if kind not in style:
             return
         marker, size, color = style[kind]
@@ -374,10 +379,12 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
             column = "max_abs_state"
             ylabel = "max |state| over the nodes"
         for stability, xs, ys in _runs(branch, param, column):
-            ax_amp.plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4, marker=".", ms=4,
+            smooth_x, smooth_y = _smooth(xs, ys)
+            ax_amp.plot(smooth_x, smooth_y, _STYLE.get(stability, "-"), color=color, lw=1.4,
                         label=f"{kind}: {stability}" if kind != "bvp" else "BVP solutions")
+        ax_amp.plot(x, branch[column].to_numpy(float), ".", color=color, ms=4)  # the computed points
         for event in branch.attrs.get("events", []):
-            if event["kind"] in ("hopf", "fold", "branch_point"):
+            if event["kind"] in ("hopf", "fold", "branch_point", "period_doubling", "neimark_sacker"):
                 value = event.get(param)
                 y = np.interp(value, *(_monotone(x, branch[column].to_numpy(), event.get("index")))) \
                     if value is not None else None
@@ -393,7 +400,7 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
             axes[1, 0].set_ylabel("free values at t = a")
             axes[1, 0].legend(fontsize=8, loc="best")
             axes[1, 0].grid(alpha=0.3)
-        if kind == "periodic":
+        if kind == "periodic" and not branch.attrs.get("forced"):
             for stability, xs, ys in _runs(branch, param, "period"):
                 axes[1, 0].plot(xs, ys, _STYLE.get(stability, "-"), color=color, lw=1.4, marker=".", ms=4)
             period = branch["period"].to_numpy(float)
@@ -411,6 +418,91 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
     _suptitle(fig, title or f"branch in {param} ({what})")
     fig.tight_layout()
     return _finish(fig, path)
+
+
+def plot_boundary(curves, path=None, *, sweep=None, title=None):
+    """Curves of Hopf points and folds of equilibria in two parameters (the stability boundary
+    itself), over the stability map of a sweep of the same plane when ``sweep`` is given; a Hopf
+    curve solid where it is supercritical (soft), dashed where subcritical (hard); codimension-two
+    points marked."""
+    import pandas as pd
+
+    if isinstance(curves, pd.DataFrame):
+        curves = [curves]
+    vary, free = curves[0].attrs["param"], curves[0].attrs["free"]
+    units = curves[0].attrs.get("units", {})
+    if sweep is not None:
+        from .sweep import plot_map
+
+        params = list(sweep.attrs.get("params") or [])
+        x, y = (vary, free) if params[:1] != [free] else (free, vary)
+        missing = [name for name in (x, y) if name not in sweep.columns]
+        if missing:
+            raise InputError(f"the sweep does not vary {', '.join(missing)}: its map is of another plane")
+        fig = plot_map(sweep, x=x, y=y)
+        ax = fig.axes[0]
+    else:
+        plt = _pyplot()
+        fig, ax = plt.subplots(figsize=(7.5, 5.5))
+        x, y = vary, free
+    # Apart from the black contour a sweep map draws: the continued curve lies on it where both agree.
+    colors = {"hopf_curve": "tab:green", "fold_curve": "tab:purple"}
+    markers = {"bautin": ("o", "tab:red"), "bogdanov_takens": ("s", "tab:orange"), "zero_hopf": ("^", "tab:green"),
+               "cusp": ("D", "tab:blue")}
+    seen = set()
+    for curve in curves:
+        kind = curve.attrs.get("kind")
+        color = colors.get(kind, "k")
+        name = "Hopf curve" if kind == "hopf_curve" else "fold curve"
+        if kind == "hopf_curve" and "criticality" in curve:
+            frame = curve.rename(columns={"criticality": "stability"})
+            for criticality, xs, ys in _runs(frame, x, y):
+                label = f"{name} ({criticality})"
+                xs, ys = _smooth(xs, ys)
+                ax.plot(xs, ys, "--" if criticality == "subcritical" else "-", color=color, lw=2.2,
+                        label=None if label in seen else label)
+                seen.add(label)
+        else:
+            xs, ys = _smooth(curve[x].to_numpy(float), curve[y].to_numpy(float))
+            ax.plot(xs, ys, ":", color=color, lw=2.2, label=None if name in seen else name)
+            seen.add(name)
+        for event in curve.attrs.get("events", []):
+            if event["kind"] in markers and x in event and y in event:
+                marker, c = markers[event["kind"]]
+                label = event["kind"].replace("_", "-")
+                ax.plot([event[x]], [event[y]], marker, ms=9, color=c, zorder=6, label=None if label in seen else label)
+                seen.add(label)
+    if sweep is None:
+        ax.set_xlabel(f"{x} ({units[x]})" if x in units else x)
+        ax.set_ylabel(f"{y} ({units[y]})" if y in units else y)
+        ax.grid(alpha=0.3)
+        _suptitle(fig, title or f"stability boundary in ({x}, {y})")
+    elif title:
+        _suptitle(fig, title)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    return _finish(fig, path)
+
+
+def _smooth(xs, ys, per_interval: int = 12):
+    """The curve through computed points drawn smooth: monotone cubic (PCHIP) interpolation of x
+    and y in the chord length between them, which passes every point and does not overshoot (a
+    fold stays where it was found).  The points themselves are what was computed."""
+    from scipy.interpolate import PchipInterpolator
+
+    xs, ys = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    keep = np.isfinite(xs) & np.isfinite(ys)
+    xs, ys = xs[keep], ys[keep]
+    if xs.size < 3:
+        return xs, ys
+    span_x, span_y = max(np.ptp(xs), 1e-300), max(np.ptp(ys), 1e-300)
+    chord = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(xs) / span_x, np.diff(ys) / span_y))])
+    distinct = np.concatenate([[True], np.diff(chord) > 0])
+    chord, xs, ys = chord[distinct], xs[distinct], ys[distinct]
+    if chord.size < 3:
+        return xs, ys
+    fine = np.linspace(0.0, chord[-1], per_interval * (chord.size - 1) + 1)
+    return PchipInterpolator(chord, xs)(fine), PchipInterpolator(chord, ys)(fine)
 
 
 def _monotone(x, y, index):

@@ -337,9 +337,11 @@ def _stability_rows(system, names, points, options):
     Y = np.zeros((n, K))
     f0 = np.array(f_fun.map(K)(Y, P))
     rows, at_origin = [], np.all(np.abs(f0) <= 1e-14 * (1.0 + np.abs(f0).max()), axis=0)
+    start = getattr(system, "equilibrium_guess", None)  # the file's [equilibrium] guess, else the origin
     for j in np.nonzero(~at_origin)[0]:
-        try:  # the origin is not an equilibrium for these values: search from it
-            Y[:, j] = equilibrium(model, params=_params(system, names, points[j][1]), inputs=system.inputs).y
+        try:  # the origin is not an equilibrium for these values: search from the guess
+            Y[:, j] = equilibrium(model, params=_params(system, names, points[j][1]), inputs=system.inputs,
+                                  guess=start).y
         except CasbvpError:
             Y[:, j] = np.nan
     # The mapped Jacobians sit side by side, (n, n·K): block k is point k.
