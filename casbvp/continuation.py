@@ -301,10 +301,13 @@ class Engine:
                     if abs(current.tangent[-1]) > 1e-12 else x_pred
                 target_crossed = True
             label = None
-            if x_pred is not None and not target_crossed and s.at and abs(current.tangent[-1]) > 1e-12:
-                # A labelled value on the way: land on it exactly (a natural step), as AUTO's user values.
-                crossed = [value for value in s.at if (current.x[-1] - value) * (x_pred[-1] - value) < 0]
+            if x_pred is not None and s.at and abs(current.tangent[-1]) > 1e-12:
+                # A labelled value on the way (before the target, if this step lands there): land on
+                # it exactly (a natural step), as AUTO's user values.
+                reach = goal if target_crossed else x_pred[-1]
+                crossed = [value for value in s.at if (current.x[-1] - value) * (reach - value) < 0]
                 if crossed:
+                    target_crossed = False
                     label = min(crossed, key=lambda value: abs(value - current.x[-1]))
                     x_pred = current.x + current.tangent * ((label - current.x[-1]) / current.tangent[-1])
                     x_pred[-1] = label  # exactly, not to rounding: the natural corrector keeps it

@@ -161,6 +161,35 @@ def test_continue_command_bvp_and_exit_codes(capsys):
     assert "needs [interval] and [bc]" in capsys.readouterr().err
 
 
+def test_continue_command_curve_over_a_sweep_map_and_labels(tmp_path, capsys):
+    # The Brusselator's rest state, its Hopf point, and the Hopf curve B = 1 + A² drawn over the map
+    # of a sweep of the same plane.
+    sweep = tmp_path / "map.parquet"
+    assert main(["sweep", "brusselator", "--param", "A=0.5:1.5:6", "--param", "B=1:3:6", "--out", str(sweep),
+                 "--workers", "1"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "boundary"
+    code = main(["continue", "brusselator", "--param", "B", "--to", "3", "--at", "2.5", "--curve", "hopf",
+                 "--along", "A", "--along-to", "1.5", "--map", str(sweep), "--out", str(out), "--json", "-q"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["kind"] == ["equilibrium", "hopf_curve"]
+    curve = pd.read_csv(out / "curve" / "branch.csv")
+    np.testing.assert_allclose(curve["B"], 1 + curve["A"] ** 2, atol=1e-8)
+    branch = pd.read_csv(out / "branch.csv")
+    assert (branch["label"] == 2.5).sum() == 1
+    assert (out / "boundary.png").stat().st_size > 10_000
+    for flags, message in ((["--curve", "hopf"], "--curve needs --along and --along-to"),
+                           (["--curve", "hopf", "--along", "B", "--along-to", "2"], "another parameter than --param"),
+                           (["--curve", "hopf", "--along", "C", "--along-to", "2"], "unknown parameter 'C' for --along"),
+                           (["--switch", "period_doubling"], "goes with --of periodic"),
+                           (["--switch", "branch_point"], "the branch has no branch point"),
+                           (["--accuracy", "0"], "`accuracy` must be a number between 0 and 1"),
+                           (["--map", str(sweep)], "--map draws a --curve")):
+        assert main(["continue", "brusselator", "--param", "B", "--to", "3", "-q", *flags]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+
+
 def test_bundled_problem_names_are_unique_by_file_name():
     # `casbvp solve NAME` resolves a bare file name across folders: two files of one name would
     # make both unreachable by it.
