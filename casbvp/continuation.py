@@ -1499,11 +1499,20 @@ def _switched(problem, param, event, *, params, inputs, segments, integrator, st
                                     step=None if step_tau is None else step_tau / 2, rtol=rtol or getattr(flow, "rtol", None),
                                     atol=atol or getattr(flow, "atol", None), jit=jit)
             x = family.tr.pack(family.start_nodes, np.array([2 * T, lam]))
-            guess_direction = family.tr.pack(D2, np.zeros(2))
+            # The doubled system's null space at the point holds the period-1 branch taken twice and
+            # the flip direction; the former, from the period-1 family's own tangent, is the one to
+            # leave (a projection of the flip vector alone would mix it in: the phase row).
+            _, J1 = single.jacobian(x1)
+            tangent1 = _kernel(J1, x1.size)[:, -1]
+            tY, tpu = single.tr.unpack(tangent1)
+            known = family.tr.pack(np.hstack([tY[:, :M], tY[:, :M], tY[:, M:]]), np.array([2 * tpu[0], tpu[1]]))
+            flip = family.tr.pack(D2, np.zeros(2))
             _, J = family.jacobian(x)
             K = _kernel(J, x.size)
-            direction = K @ (K.T @ guess_direction)
-            return family, x, direction / np.linalg.norm(direction)
+            along = K.T @ known
+            other = K @ np.array([-along[1], along[0]])
+            other *= 1.0 if float(other @ flip) >= 0 else -1.0
+            return family, x, other / np.linalg.norm(other)
         family = PeriodicFamily(model, param, Y, T, values, inputs, segments=M, integrator=integ, step=step_tau,
                                 rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit)
         x = family.tr.pack(family.start_nodes, np.array([T, lam]))
