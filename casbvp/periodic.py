@@ -486,24 +486,47 @@ def _trace_integral(model, solution) -> float:
 def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:
     """∫ tr ∂f/∂y dt along the orbit through the nodes (Liouville's formula: it equals the sum
     of log|λ| of the multipliers): each segment integrated from its node, tightly and
-    independently of the solve's integrator (DOP853, rtol = atol = 1e-12)."""
-    from scipy.integrate import solve_ivp
+    independently of the solve's integrator (CVODES at rtol = atol = 1e-12 on the state and the
+    trace together, all segments in one mapped call)."""
+    t_nodes = np.asarray(t_nodes, dtype=float)
+    M = len(t_nodes) - 1
+    mapped = _trace_map(model, M)
+    starts = np.vstack([np.asarray(y_nodes, dtype=float)[:, :M], np.zeros((1, M))])
+    params = np.vstack([np.tile(np.asarray(p_values, dtype=float).reshape(-1, 1), (1, M)),
+                        np.tile(np.asarray(u_values, dtype=float).reshape(-1, 1), (1, M)),
+                        t_nodes[:-1][None, :], np.diff(t_nodes)[None, :]])
+    from .integrators import _native_stderr_silenced
 
+    try:
+        with _native_stderr_silenced():
+            ends = np.array(mapped(starts, params))
+    except RuntimeError:  # CVODES gave up on a segment (the orbit is not one of the model)
+        return math.nan
+    total = float(np.sum(ends[-1]))
+    return total if math.isfinite(total) else math.nan
+
+
+def _trace_map(model, segments: int):
+    """The augmented flow (y, ∫ tr J) over a segment of length dt from t0, mapped over segments."""
+    cache = model.__dict__.setdefault("_trace_maps", {})
+    if segments in cache:
+        return cache[segments]
     n = model.n_states
-    trace = ca.trace(ca.jacobian(model.f, model.y))
-    function = ca.Function("trace_rhs", [model.t, model.y, model.p, model.u], [ca.vertcat(model.f, trace)])
-
-    def rhs(time_, state):
-        return np.array(function(time_, state[:n], p_values, u_values)).reshape(-1)
-
-    total = 0.0
-    for i in range(len(t_nodes) - 1):
-        start = np.append(y_nodes[:, i], 0.0)
-        result = solve_ivp(rhs, (t_nodes[i], t_nodes[i + 1]), start, method="DOP853", rtol=1e-12, atol=1e-12)
-        if not result.success:
-            return math.nan
-        total += float(result.y[n, -1])
-    return total
+    y = ca.SX.sym("y", n + 1)
+    tau = ca.SX.sym("tau")
+    p, u = ca.SX.sym("p", len(model.param_names)), ca.SX.sym("u", len(model.inputs))
+    t0, dt = ca.SX.sym("t0"), ca.SX.sym("dt")
+    time_ = t0 + dt * tau
+    f = ca.substitute([model.f], [model.t, model.y, model.p, model.u], [time_, y[:n], p, u])[0]
+    trace = ca.substitute([ca.trace(ca.jacobian(model.f, model.y))], [model.t, model.y, model.p, model.u],
+                          [time_, y[:n], p, u])[0]
+    dae = {"x": y, "p": ca.vertcat(p, u, t0, dt), "t": tau, "ode": dt * ca.vertcat(f, trace)}
+    options = {"abstol": 1e-12, "reltol": 1e-12, "max_num_steps": 100000}
+    integrator = ca.integrator("liouville_trace", "cvodes", dae, 0.0, 1.0, options)
+    x0, q = ca.MX.sym("x0", n + 1), ca.MX.sym("q", len(model.param_names) + len(model.inputs) + 2)
+    segment = ca.Function("liouville_segment", [x0, q], [integrator(x0=x0, p=q)["xf"]])
+    cache[segments] = segment.map(segments)
+    return cache[segments]
 
 
 def _amplitudes(solution, evaluate=None) -> dict:
