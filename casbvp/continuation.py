@@ -1872,8 +1872,12 @@ def _load_state(directory: Path, family, x0):
         raise InputError(f"the saved branch in {directory} has {x.size} unknowns; this problem has {x0.size} "
                          "(other segments or another problem): start afresh without resume")
     rows = pd.read_csv(csv_path, float_precision="round_trip").to_dict("records")
+    index = int(data["index"])
+    # branch.csv is replaced before branch-state.npz: a run killed between the two leaves the table
+    # one point ahead of the state it resumes from, and that point is computed again.
+    rows = [row for row in rows if int(row.get("point", -1)) <= index]
     start = float(data["start"]) if "start" in data else float(rows[0][family.name]) if rows else float(x[-1])
-    return rows, x, np.asarray(data["tangent"], dtype=float), float(data["ds"]), int(data["index"]), start
+    return rows, x, np.asarray(data["tangent"], dtype=float), float(data["ds"]), index, start
 
 
 def _write_events(directory: Path, frame) -> None:

@@ -661,12 +661,16 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
         end = result.y[:, -1]
         if float(np.max(np.abs(end))) > 1e8 * (1.0 + float(np.max(np.abs(y0)))):
             raise NotFoundError(f"no periodic orbit found by simulation: the motion from {_state_text(y0)} grows "
-                             f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s)")
+                             f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s); an "
+                             f"unstable orbit needs guess=(function of t, period) or a PeriodicSolution")
         if t0 + length >= limit:
             spread = float(np.ptp(result.y[:, result.t >= result.t[-1] - length / 2], axis=1).max())
             what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
             raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
-                             f"{_state_text(y0)} {what}; give a start state near the orbit or a guess")
+                             f"{_state_text(y0)} {what}. A simulation finds stable orbits only: for an unstable one "
+                                f"give guess=(function of t, period) or a PeriodicSolution (Newton from there, no "
+                                f"simulation), or follow it by continuation from a Hopf point (hopf_orbit) or a "
+                                f"stable orbit")
         t0, y = result.t[-1], end
         length *= 2.0
 

@@ -618,3 +618,39 @@ def test_fuzzed_problem_files_long(long_fuzz, data):
 @given(expression=broken_expressions())
 def test_fuzzed_expressions_long(long_fuzz, expression):
     _fuzz_expressions(expression)
+
+
+def test_a_continuation_killed_between_its_two_saves_resumes_without_a_duplicate(tmp_path, monkeypatch):
+    # branch.csv is replaced first, branch-state.npz second: a kill between them leaves the table
+    # one point ahead of the state.  Resuming must not repeat that point.
+    import importlib
+
+    continuation_module = importlib.import_module("casbvp.continuation")
+    model = casbvp.load_system("hopf-2dof").model
+    out = tmp_path / "branch"
+    real_save = continuation_module._save_state
+    saves = {"count": 0}
+
+    def save_then_die(directory, rows, point, index, start_value):
+        saves["count"] += 1
+        if saves["count"] == 4:  # the table of point 3 written, its state not
+            import pandas as pd
+
+            pd.DataFrame(rows).to_csv(directory / "branch.csv", index=False, float_format="%.17g")
+            raise KeyboardInterrupt
+        real_save(directory, rows, point, index, start_value)
+
+    monkeypatch.setattr(continuation_module, "_save_state", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        casbvp.continuation(model, "beta[1]", to=0.3, params={"beta[1]": 0.0}, out=out)
+    monkeypatch.setattr(continuation_module, "_save_state", real_save)
+    assert list(pd_read(out / "branch.csv")["point"]) == [0, 1, 2, 3]
+    whole = casbvp.continuation(model, "beta[1]", to=0.3, params={"beta[1]": 0.0}, out=out, resume=True)
+    assert whole.attrs["stop"] == "target reached"
+    assert list(whole["point"]) == list(range(len(whole)))  # point 3 once, not twice
+
+
+def pd_read(path):
+    import pandas as pd
+
+    return pd.read_csv(path)
