@@ -734,9 +734,9 @@ def _forced_guess(model, y0, p, u, T, transient):
 
 
 def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None, amplitude: float | None = None,
-               segments: int | None = None, integrator: str = "rk4", step: float | None = None, rtol=None, atol=None,
-               tol: float = 1e-9, max_iter: int = 50, jit: bool = False, throw: bool = True,
-               verbose: int = 0) -> PeriodicSolution:
+               segments: int | None = None, integrator: str | None = None, step: float | None = None, rtol=None,
+               atol=None, tol: float = 1e-9, accuracy: float | None = None, max_iter: int = 50, jit: bool = False,
+               throw: bool = True, verbose: int = 0) -> PeriodicSolution:
     """The small periodic orbit born at a Hopf point, to start its branch.
 
     From the Hopf event of an equilibrium continuation (``y``, ``omega``, ``eigenvector`` and the
@@ -753,6 +753,8 @@ def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None
         The parameter that was continued.
     amplitude : float, optional
         ε, by default 1e-2·(1 + |y_H|).
+    accuracy, integrator, step
+        As in :func:`periodic`: the orbit's error is controlled to ``accuracy`` (default 1e-8).
     """
     from .solvers import solve
 
@@ -803,7 +805,8 @@ def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None
     tau = np.linspace(0.0, 1.0, segments + 1)
     guess = y_h[:, None] + eps * (np.outer(v.real, np.cos(2 * math.pi * tau)) - np.outer(v.imag, np.sin(2 * math.pi * tau)))
     inner = solve(bvp, "newton", segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
-                  max_iter=max_iter, guess=guess, jit=jit, throw=False, verbose=verbose, fallback=None)
+                  accuracy=accuracy, max_iter=max_iter, guess=guess, jit=jit, throw=False, verbose=verbose,
+                  fallback=None)
     solution = _finish(model, inner, name, True, f"phase: plane through the Hopf equilibrium orthogonal to Im v; "
                        f"amplitude ⟨y(0) - y_H, Re v⟩ = {eps:g}", started)
     if throw and not solution.success:
