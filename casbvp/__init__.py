@@ -7,6 +7,7 @@ globalized Newton method or IPOPT, and solutions checked by casbvp's own recompu
 from .bc import LinearBC, NonlinearBC
 from .comparison import compare
 from .errors import CasbvpError, ExpressionError, InputError, NotFoundError, ProblemFileError, SolveError
+from .fit import FitResult, FitStatus, fit
 from .io import bundled_problems, load, load_system
 from .models import Model, chain, duffing, rayleigh, van_der_pol
 from .continuation import continuation
@@ -28,6 +29,8 @@ __all__ = [
     "ControlSolution",
     "Equilibrium",
     "ExpressionError",
+    "FitResult",
+    "FitStatus",
     "InputError",
     "LQRBaseline",
     "LinearBC",
@@ -46,6 +49,7 @@ __all__ = [
     "continuation",
     "duffing",
     "equilibrium",
+    "fit",
     "floquet_multipliers",
     "hopf_orbit",
     "load",
