@@ -31,7 +31,7 @@ def _parser() -> argparse.ArgumentParser:
                      epilog="Exit codes: 0 solved, 1 not solved, 2 bad input. `casbvp COMMAND --help` for details.")
     parser.add_argument("--version", action="version", version=f"casbvp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
-                                metavar="{solve,simulate,compare,periodic,stability,continue,sweep,control,reproduce,list}")
+                                metavar="{solve,simulate,compare,periodic,stability,continue,sweep,control,fit,reproduce,list}")
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
@@ -220,6 +220,32 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("-v", "--verbose", action="count", default=0,
                      help="print IPOPT's iteration log on stdout (not with --json)")
 
+    fit = sub.add_parser("fit", help="estimate model parameters (and the initial state) from measurements",
+                         description="Fit the file's model to measured states by multiple-shooting least squares "
+                                     "(generalized Gauss-Newton): estimates with standard errors, 95 % confidence "
+                                     "intervals and correlations, residuals, the fitted trajectory and a figure.",
+                         epilog="Exit codes: 0 converged (estimate determined), 1 not converged or not identifiable, "
+                                "2 bad input.")
+    fit.add_argument("file", help="problem file (its model; its parameter values start the estimated ones), or a "
+                                  "bundled name")
+    fit.add_argument("--data", required=True, help="CSV with a column t, measured states (x1, ...) and optional "
+                                                   "sigma_<state> standard deviations")
+    fit.add_argument("--estimate", action="append", required=True, metavar="NAME[=LO:HI]",
+                     help="a parameter to estimate, with bounds (a side may be empty), e.g. 'beta[1]=0:1' (repeatable)")
+    fit.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                     help="a parameter value: fixed ones, and the start of estimated ones (repeatable)")
+    fit.add_argument("--initial", help="'free' (default: y(a) is estimated) or known initial values STATE=VALUE,...")
+    fit.add_argument("--weight", action="append", default=[], metavar="STATE=W",
+                     help="relative weight of a measured state when the data give no sigmas (repeatable)")
+    fit.add_argument("--interval", metavar="A:B", help="time interval (default: the file's, else the data's)")
+    fit.add_argument("--integrator", choices=["rk4", "rk8"], help="fixed-step flow map (default rk4)")
+    fit.add_argument("--step", type=float, help="fixed step in s, kept as given (default: refined until the "
+                                                "integration error is 1 %% of each standard error)")
+    fit.add_argument("--max-iter", type=int, dest="max_iter", help="Gauss-Newton iterations per step (default 50)")
+    fit.add_argument("--out", help="directory for trajectory.csv, residuals.csv, fit.png and summary.json")
+    fit.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    fit.add_argument("-v", "--verbose", action="count", default=0, help="print the iteration log on stderr")
+
     rep = sub.add_parser("reproduce", help="solve every case of the thesis and write trajectories, figures and a summary",
                          epilog="Exit codes: 0 every selected case solved and verified, 1 some not, 2 bad input.")
     rep.add_argument("what", choices=["thesis"], help="what to reproduce")
@@ -268,7 +294,7 @@ def main(argv=None) -> int:
     try:
         commands = {"list": lambda a: _list(), "solve": _solve, "compare": _compare, "periodic": _periodic,
                     "stability": _stability, "continue": _continue, "sweep": _sweep, "reproduce": _reproduce,
-                    "control": _control, "simulate": _simulate}
+                    "control": _control, "simulate": _simulate, "fit": _fit}
         return commands[args.command](args)
     except InputError as err:
         print(f"casbvp: error: {err}", file=sys.stderr)
@@ -929,6 +955,57 @@ def _design_study(args, system, report) -> dict:
     if not args.json:
         print(f"  design: {result.message}")
     return {"summary": result.summary(), "files": files, "ok": result.success}
+
+
+def _fit(args) -> int:
+    from .errors import InputError
+    from .fit import estimate_from_text, fit, initial_from_text, weights_from_text
+    from .io import load_system
+
+    started = time.perf_counter()
+    _check_out(args.out)
+    system = load_system(args.file)
+    interval = system.bvp.interval if system.bvp is not None else None
+    if args.interval is not None:
+        lo, sep, hi = args.interval.partition(":")
+        try:
+            interval = (float(lo), float(hi)) if sep else None
+        except ValueError:
+            interval = None
+        if interval is None:
+            raise InputError(f"--interval must be A:B (two numbers), got {args.interval!r}")
+    options = {"integrator": args.integrator, "step": args.step, "max_iter": args.max_iter}
+    result = fit(system.model, args.data, estimate_from_text(args.estimate), initial=initial_from_text(args.initial),
+                 weights=weights_from_text(args.weight), params=_overrides(args.param, system), inputs=system.inputs,
+                 interval=interval, title=f"{system.title}: fit", verbose=args.verbose,
+                 **{k: v for k, v in options.items() if v is not None})
+    summary = result.summary()
+    summary["wall_time"] = time.perf_counter() - started
+    if args.out:
+        summary["files"] = _written(lambda: result.save(args.out), args.out)
+    if args.json:
+        print(json.dumps(summary))
+        return 0 if result.success else 1
+    print(result.title)
+    print(f"  {result.message}")
+    width = max(len(k) for k in [*result.names, "parameter"])
+    print(f"  {'parameter':{width}s} {'estimate':>13s} {'std. error':>11s}   95 % confidence interval")
+    for k in result.names:
+        lo, hi = result.ci[k]
+        interval_text = "n/a" if math.isnan(lo) else f"[{lo:.8g}, {hi:.8g}]"
+        print(f"  {k:{width}s} {result.estimates[k]:13.8g} {_fmt(result.std_errors[k]):>11s}   {interval_text}")
+    print("  y(a): " + ", ".join(f"{s} {v:.6g}" + ("" if result.initial_std_errors[s] == 0 else
+                                                    f" ± {_fmt(result.initial_std_errors[s])}")
+                                 for s, v in result.initial_state.items()))
+    print("  residuals: " + ", ".join(f"{s} rms {v['rms']:.3g}" for s, v in summary["residuals"].items()))
+    for warning in result.warnings:
+        print(f"  warning: {warning}")
+    stats = result.stats
+    print(f"  iterations {stats['iterations']}, {stats['integrator']} step {stats['step']:.4g} s, "
+          f"{stats['segments']} segments, wall time {summary['wall_time']:.2f} s")
+    if args.out:
+        print(f"  wrote {', '.join(summary['files'].values())}")
+    return 0 if result.success else 1
 
 
 def _written(write, out) -> dict:

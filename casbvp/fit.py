@@ -646,16 +646,27 @@ def _statistics(lin: _Linear, problem: _Problem, active: np.ndarray) -> dict:
             "undetermined": undetermined, "null": nulls, "singular_values": sv}
 
 
-def _active_bounds(problem: _Problem, p: np.ndarray, lin: _Linear) -> np.ndarray:
-    """Unknowns held at a bound: at it, and the unconstrained step pushes beyond it."""
+def _at_bounds(problem: _Problem, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which parameters sit at their lower and at their upper bound."""
+    with np.errstate(invalid="ignore"):
+        margin = 1e-12 * (1 + np.abs(np.where(np.isfinite(problem.lower), problem.lower, 0.0)))
+        at_lower = np.isfinite(problem.lower) & (p <= problem.lower + margin)
+        margin = 1e-12 * (1 + np.abs(np.where(np.isfinite(problem.upper), problem.upper, 0.0)))
+        at_upper = np.isfinite(problem.upper) & (p >= problem.upper - margin)
+    return at_lower, at_upper
+
+
+def _active_bounds(problem: _Problem, p: np.ndarray, lin: _Linear, z: np.ndarray) -> np.ndarray:
+    """Unknowns held at a bound: at it, the bounded step z keeps them there, and the gradient of
+    the linearized problem at z points beyond it (a positive multiplier of the bound)."""
     n0 = len(problem.free0)
     active = np.zeros(n0 + len(p), dtype=bool)
-    at_lower = p <= problem.lower + 1e-12 * (1 + np.abs(problem.lower))
-    at_upper = p >= problem.upper - 1e-12 * (1 + np.abs(problem.upper))
+    at_lower, at_upper = _at_bounds(problem, p)
     if not (np.any(at_lower) or np.any(at_upper)):
         return active
-    free = _free_step(lin, 0.0)
-    active[n0:] = (at_lower & (free[n0:] < 0)) | (at_upper & (free[n0:] > 0))
+    gradient = (lin.J.T @ (lin.r_lin + lin.J @ z))[n0:]
+    stays = np.abs(z[n0:]) <= 1e-12 * (1 + np.abs(p))
+    active[n0:] = stays & ((at_lower & (gradient > 0)) | (at_upper & (gradient < 0)))
     return active
 
 
@@ -678,9 +689,9 @@ def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose) -> dict:
                 "active": None, "z": None}
     iterations = 0
     for iteration in range(max_iter + 1):
-        active = _active_bounds(problem, p, lin)
-        stats = _statistics(lin, problem, active)
         z = _bounded_step(lin, problem, 0.0)
+        active = _active_bounds(problem, p, lin, z)
+        stats = _statistics(lin, problem, active)
         values = np.concatenate([Y[problem.free0, 0], p])
         se = np.sqrt(np.abs(np.diag(stats["cov"])))
         z_check = np.where(active | stats["undetermined"], 0.0, z)
@@ -834,7 +845,7 @@ def _result(problem, flow, outcome, check, note, refinements, log, iterations, s
                                     f"determine mainly a combination of them")
         for k, name in enumerate(names):
             if active[n0 + k]:
-                side = "lower" if p[k] <= problem.lower[k] + 1e-12 * (1 + abs(problem.lower[k])) else "upper"
+                side = "lower" if _at_bounds(problem, p)[0][k] else "upper"
                 bound = problem.lower[k] if side == "lower" else problem.upper[k]
                 warnings.append(f"{name} is held at its {side} bound {bound:g} (the data ask for a value beyond "
                                 f"it): no confidence interval")
@@ -848,7 +859,9 @@ def _result(problem, flow, outcome, check, note, refinements, log, iterations, s
         for s, name in enumerate(data.states):
             series = residual[s] - residual[s].mean()
             denominator = float(series @ series)
-            if denominator > 0 and series.size > 10:
+            # Residuals at the level of the integration error (data without noise) are smooth by nature.
+            exact = math.sqrt(denominator / series.size) <= 1e-8 * float(np.max(np.abs(data.values[s])))
+            if denominator > 0 and series.size > 10 and not exact:
                 lag1 = float(series[1:] @ series[:-1]) / denominator
                 if abs(lag1) > max(0.2, 4 / math.sqrt(series.size)):
                     warnings.append(f"the residuals of {name} are correlated in time (lag-1 autocorrelation "
@@ -859,6 +872,9 @@ def _result(problem, flow, outcome, check, note, refinements, log, iterations, s
     if status is FitStatus.NOT_IDENTIFIABLE:
         undetermined_names = [k for k in problem.names if undetermined[labels.index(k)]]
         message += f" (not identifiable: {', '.join(undetermined_names)})"
+    held = [k for i, k in enumerate(problem.names) if active[n0 + i]]
+    if held:
+        message += f" ({', '.join(held)} held at a bound, not by the data)"
     result_stats = {
         "iterations": iterations, "wall_time": wall, "log": log, "refinements": refinements,
         "integrator": flow.name, "step": flow.h, "steps_per_segment": flow.steps_per_segment,
@@ -1094,3 +1110,56 @@ def plot_fit(result: FitResult, path=None, *, states=None):
     estimates = ", ".join(f"{k} = {v:.5g} ± {result.std_errors[k]:.2g}" for k, v in result.estimates.items())
     _suptitle(fig, f"{result.title}\n{result.status.value}: {estimates}", fontsize=9)
     return _finish(fig, path)
+
+
+# -- command-line values ----------------------------------------------------------------------------
+def estimate_from_text(items: list[str]) -> dict:
+    """``--estimate`` values ``NAME`` (no bounds) or ``NAME=LO:HI`` (a side may be empty) as the
+    ``estimate`` mapping of :func:`fit`."""
+    out = {}
+    for item in items:
+        name, sep, bounds = item.partition("=")
+        name = name.strip()
+        if not sep:
+            out[name] = None
+            continue
+        lo, colon, hi = bounds.partition(":")
+        if not colon:
+            raise InputError(f"--estimate must be NAME or NAME=LO:HI (e.g. 'beta[1]=0:1', 'c3[1]=0:'), got {item!r}")
+        try:
+            out[name] = (float(lo) if lo.strip() else -math.inf, float(hi) if hi.strip() else math.inf)
+        except ValueError:
+            raise InputError(f"--estimate {name}: bounds must be numbers LO:HI, got {bounds!r}") from None
+    return out
+
+
+def initial_from_text(text: str | None):
+    """``--initial``: ``free`` or ``STATE=VALUE,...`` (the known initial values)."""
+    if text is None or text.strip() == "free":
+        return "free"
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise InputError(f"--initial must be 'free' or STATE=VALUE,... (e.g. x1=0.2,v1=0), got {text!r}") from None
+    return out
+
+
+def weights_from_text(items: list[str]) -> dict | None:
+    """``--weight STATE=W`` values as the ``weights`` mapping of :func:`fit`."""
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise InputError(f"--weight must be STATE=W (e.g. x1=2), got {item!r}") from None
+    return out
