@@ -238,6 +238,8 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--weight", action="append", default=[], metavar="STATE=W",
                      help="relative weight of a measured state when the data give no sigmas (repeatable)")
     fit.add_argument("--interval", metavar="A:B", help="time interval (default: the file's, else the data's)")
+    fit.add_argument("--method", choices=["gauss-newton", "ipopt"], help="generalized Gauss-Newton (default) or "
+                                                                         "IPOPT; either is verified by casbvp")
     fit.add_argument("--integrator", choices=["rk4", "rk8"], help="fixed-step flow map (default rk4)")
     fit.add_argument("--step", type=float, help="fixed step in s, kept as given (default: refined until the "
                                                 "integration error is 1 %% of each standard error)")
@@ -974,7 +976,7 @@ def _fit(args) -> int:
             interval = None
         if interval is None:
             raise InputError(f"--interval must be A:B (two numbers), got {args.interval!r}")
-    options = {"integrator": args.integrator, "step": args.step, "max_iter": args.max_iter}
+    options = {"integrator": args.integrator, "step": args.step, "max_iter": args.max_iter, "method": args.method}
     result = fit(system.model, args.data, estimate_from_text(args.estimate), initial=initial_from_text(args.initial),
                  weights=weights_from_text(args.weight), params=_overrides(args.param, system), inputs=system.inputs,
                  interval=interval, title=f"{system.title}: fit", verbose=args.verbose,

@@ -46,6 +46,7 @@ from .errors import InputError
 from .models.ode import Model, _finite_float
 
 FIT_INTEGRATORS = ("rk4", "rk8")
+FIT_METHODS = ("gauss-newton", "ipopt")
 # A grid of at most this many points carries the data (every grid point is a shooting node).
 MAX_GRID = 200_000
 # Singular values of the column-scaled reduced Jacobian below this fraction of the largest are
@@ -70,6 +71,7 @@ class FitStatus(Enum):
     NOT_IDENTIFIABLE = "not_identifiable"
     ACCURACY_NOT_REACHED = "accuracy_not_reached"
     MAX_ITER = "max_iter"
+    NOT_CONVERGED = "not_converged"
     NO_PROGRESS = "no_progress"
     NON_FINITE = "non_finite"
 
@@ -83,6 +85,8 @@ class FitStatus(Enum):
                                     "errors: give a smaller step, or leave the step free",
             "max_iter": "the iteration did not converge within max_iter: raise max_iter, start nearer, or "
                         "tighten the bounds",
+            "not_converged": "IPOPT's point does not meet casbvp's optimality and continuity conditions: raise "
+                             "max_iter, or use method='gauss-newton' from it",
             "no_progress": "no step decreased the merit function: start nearer, or check that the model can "
                            "describe the data",
             "non_finite": "the trajectory is not finite at the start: start nearer or use a smaller step",
@@ -287,7 +291,8 @@ def _weights(weights, data: _Data) -> np.ndarray:
 # -- the fit ----------------------------------------------------------------------------------------
 def fit(model: Model, data, estimate, *, initial="free", weights=None, params=None, inputs=None, interval=None,
         integrator: str = "rk4", step: float | None = None, tol: float = 1e-9, integration_error: float = 0.01,
-        max_iter: int = 50, guess: str | None = None, title: str | None = None, verbose: int = 0) -> FitResult:
+        max_iter: int = 50, method: str = "gauss-newton", guess: str | None = None, title: str | None = None,
+        verbose: int = 0) -> FitResult:
     """Estimate model parameters (and the initial state) from measurements.
 
     Parameters
@@ -324,7 +329,12 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
         The largest estimated integration error of an estimate, as a fraction of its standard error
         (default 0.01; or 1e-8 relative to 1 + |value| where that is larger).
     max_iter : int
-        Gauss-Newton iterations per step size.
+        Iterations (of Gauss-Newton, or of IPOPT) per step size.
+    method : {"gauss-newton", "ipopt"}
+        Generalized Gauss-Newton (default), or IPOPT on the same multiple-shooting problem (node
+        states and parameters as variables, continuity as equality constraints, the bounds as
+        bounds, exact Hessian by CasADi's AD); its result is verified by casbvp like Gauss-Newton's,
+        without a step of Gauss-Newton, and the verdict is casbvp's.
     guess : None or "simulate"
         Where the nodes start: None (default) at the data (measured states interpolated to the grid,
         the velocity of a measured position by differentiating it smoothed, other states from a
@@ -349,6 +359,8 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
             raise InputError(f"`{name}` must be a number in ({low:g}, 1), got {value!r}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
         raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")
+    if method not in FIT_METHODS:
+        raise InputError(f"`method` must be one of {', '.join(FIT_METHODS)}, got {method!r}")
     if guess not in (None, "simulate"):
         raise InputError(f"`guess` must be None (start at the data) or 'simulate', got {guess!r}")
     p_all = model.param_values(params)
@@ -387,12 +399,20 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
     Y = problem.start_nodes(guess)
     omega = problem.omega(Y)
     p = p_all[problem.param_index].copy()
-    refinements, log = [], []
+    refinements, log, backends = [], [], []
     steps = None
     total_iterations = 0
     while True:
         flow, note = problem.flow(step, omega, steps)
-        outcome = _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose)
+        if method == "ipopt":
+            Y, p, backend = _ipopt(problem, flow, Y, p, tol, max_iter, verbose)
+            backends.append(backend)
+            # casbvp's own check of IPOPT's point: the Gauss-Newton conditions, and no step taken.
+            outcome = _gauss_newton(problem, flow, Y, p, tol, 0, log, verbose)
+            if outcome["status"] is FitStatus.MAX_ITER:
+                outcome["status"] = FitStatus.NOT_CONVERGED
+        else:
+            outcome = _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose)
         total_iterations += outcome["iterations"]
         Y, p = outcome["Y"], outcome["p"]
         if outcome["status"] not in (FitStatus.CONVERGED, FitStatus.NOT_IDENTIFIABLE):
@@ -408,8 +428,14 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
 
         factor = (max(check["ratio"], 1.0) / TARGET) ** (1.0 / check["order"]) if check["trusted"] else 2.0
         steps = flow.steps_per_segment * int(min(16, max(2, math.ceil(factor))))
-    return _result(problem, flow, outcome, check, note, refinements, log, total_iterations, step, title,
-                   time.perf_counter() - started)
+    result = _result(problem, flow, outcome, check, note, refinements, log, total_iterations, step, title,
+                     time.perf_counter() - started)
+    result.stats["method"] = method
+    if backends:
+        result.stats["backend"] = backends
+        result.stats["iterations"] = sum(b["iterations"] for b in backends)
+        result.message += f" (IPOPT: {backends[-1]['return_status']})"
+    return result
 
 
 _MAX_REFINEMENTS = 4
@@ -525,15 +551,20 @@ def _derivative(x: np.ndarray, dt: float, omega: float) -> np.ndarray:
     return out
 
 
-def _condense(S: np.ndarray, c: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _condense(S: np.ndarray, c: np.ndarray, n: int, offsets_only: bool = False):
     """Node sensitivities G_i = ∂y_i/∂(y_0, p) and offsets e_i of the linearized continuity
-    constraints Δy_{i+1} = A_i Δy_i + B_i Δp + c_i (S: (n, n + n_e, K), c: (n, K))."""
+    constraints Δy_{i+1} = A_i Δy_i + B_i Δp + c_i (S: (n, n + n_e, K), c: (n, K)); with
+    ``offsets_only`` the offsets alone (G is None)."""
     K = S.shape[2]
     blocks = np.ascontiguousarray(S.transpose(2, 0, 1))
-    G = np.empty((K + 1, n, S.shape[1]))
     e = np.empty((K + 1, n))
-    G[0] = np.eye(n, S.shape[1])
     e[0] = 0.0
+    if offsets_only:
+        for i in range(K):
+            e[i + 1] = blocks[i, :, :n] @ e[i] + c[:, i]
+        return None, e
+    G = np.empty((K + 1, n, S.shape[1]))
+    G[0] = np.eye(n, S.shape[1])
     for i in range(K):
         A = blocks[i, :, :n]
         np.matmul(A, G[i], out=G[i + 1])
@@ -646,27 +677,35 @@ def _statistics(lin: _Linear, problem: _Problem, active: np.ndarray) -> dict:
             "undetermined": undetermined, "null": nulls, "singular_values": sv}
 
 
-def _at_bounds(problem: _Problem, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Which parameters sit at their lower and at their upper bound."""
+# A parameter this close to a bound (relative to 1 + |bound|) sits at it: Gauss-Newton's bounded
+# steps land on it exactly, IPOPT's interior points stop a little inside.
+BOUND_MARGIN = 1e-8
+
+
+def _at_bounds(problem: _Problem, p: np.ndarray, slack=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Which parameters sit at their lower and at their upper bound (within ``slack`` more)."""
+    lower = np.where(np.isfinite(problem.lower), problem.lower, -np.inf)
+    upper = np.where(np.isfinite(problem.upper), problem.upper, np.inf)
     with np.errstate(invalid="ignore"):
-        margin = 1e-12 * (1 + np.abs(np.where(np.isfinite(problem.lower), problem.lower, 0.0)))
-        at_lower = np.isfinite(problem.lower) & (p <= problem.lower + margin)
-        margin = 1e-12 * (1 + np.abs(np.where(np.isfinite(problem.upper), problem.upper, 0.0)))
-        at_upper = np.isfinite(problem.upper) & (p >= problem.upper - margin)
+        at_lower = np.isfinite(lower) & (p <= lower + BOUND_MARGIN * (1 + np.abs(np.nan_to_num(lower))) + slack)
+        at_upper = np.isfinite(upper) & (p >= upper - BOUND_MARGIN * (1 + np.abs(np.nan_to_num(upper))) - slack)
     return at_lower, at_upper
 
 
-def _active_bounds(problem: _Problem, p: np.ndarray, lin: _Linear, z: np.ndarray) -> np.ndarray:
-    """Unknowns held at a bound: at it, the bounded step z keeps them there, and the gradient of
-    the linearized problem at z points beyond it (a positive multiplier of the bound)."""
+def _active_bounds(problem: _Problem, p: np.ndarray, lin: _Linear, z: np.ndarray, se: np.ndarray) -> np.ndarray:
+    """Unknowns held at a bound: within the convergence test's resolution of it (a fraction of the
+    standard error ``se`` they would have if free: an interior point stops a little inside), the
+    bounded step z takes them onto it, and the gradient of the linearized problem at z points beyond
+    it (a positive multiplier of the bound)."""
     n0 = len(problem.free0)
     active = np.zeros(n0 + len(p), dtype=bool)
-    at_lower, at_upper = _at_bounds(problem, p)
+    slack = np.where(np.isfinite(se[n0:]), STEP_SE_FRACTION * se[n0:], 0.0)
+    at_lower, at_upper = _at_bounds(problem, p, slack)
     if not (np.any(at_lower) or np.any(at_upper)):
         return active
     gradient = (lin.J.T @ (lin.r_lin + lin.J @ z))[n0:]
-    stays = np.abs(z[n0:]) <= 1e-12 * (1 + np.abs(p))
-    active[n0:] = stays & ((at_lower & (gradient > 0)) | (at_upper & (gradient < 0)))
+    onto_lower, onto_upper = _at_bounds(problem, p + z[n0:])
+    active[n0:] = (at_lower & onto_lower & (gradient > 0)) | (at_upper & onto_upper & (gradient < 0))
     return active
 
 
@@ -690,8 +729,9 @@ def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose) -> dict:
     iterations = 0
     for iteration in range(max_iter + 1):
         z = _bounded_step(lin, problem, 0.0)
-        active = _active_bounds(problem, p, lin, z)
-        stats = _statistics(lin, problem, active)
+        free = _statistics(lin, problem, np.zeros(lin.J.shape[1], dtype=bool))
+        active = _active_bounds(problem, p, lin, z, np.sqrt(np.abs(np.diag(free["cov"]))))
+        stats = free if not np.any(active) else _statistics(lin, problem, active)
         values = np.concatenate([Y[problem.free0, 0], p])
         se = np.sqrt(np.abs(np.diag(stats["cov"])))
         z_check = np.where(active | stats["undetermined"], 0.0, z)
@@ -750,6 +790,38 @@ def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose) -> dict:
             "active": active, "z": z}
 
 
+def _ipopt(problem, flow, Y, p, tol, max_iter, verbose):
+    """IPOPT on the multiple-shooting problem: the node states and the parameters are the variables,
+    continuity the equality constraints, 1/2·|r|² the objective; warm-started from (Y, p)."""
+    import casadi as ca
+
+    n, K, n_e = problem.n, len(problem.grid) - 1, len(p)
+    w = ca.MX.sym("w", n * (K + 1) + n_e)
+    Y_sym = ca.reshape(w[: n * (K + 1)], n, K + 1)
+    p_sym = w[n * (K + 1):]
+    q = ca.vertcat(*[p_sym[problem.param_index.index(i)] if i in problem.param_index else problem.q_base[i]
+                     for i in range(len(problem.q_base))])
+    end = flow.symbolic_flow_map(Y_sym[:, :-1], ca.DM(problem.grid[None, :-1]), q)
+    at = problem.at.tolist()
+    r = ca.vertcat(*[ca.DM(problem.w[s]) * (Y_sym[int(i), at].T - ca.DM(problem.data.values[s]))
+                     for s, i in enumerate(problem.obs)])
+    options = {"ipopt.print_level": 5 if verbose else 0, "print_time": False, "ipopt.sb": "yes",
+               "ipopt.max_iter": int(max_iter), "ipopt.tol": 1e-10, "ipopt.constr_viol_tol": tol * 1e-2,
+               "error_on_fail": False, "show_eval_warnings": False}
+    solver = ca.nlpsol("casbvp_fit_ipopt", "ipopt", {"x": w, "f": 0.5 * ca.sumsqr(r), "g": ca.vec(end - Y_sym[:, 1:])},
+                       options)
+    lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)
+    for i, value in problem.fixed.items():
+        lbx[i] = ubx[i] = value
+    lbx[n * (K + 1):], ubx[n * (K + 1):] = problem.lower, problem.upper
+    x0 = np.concatenate([Y.T.ravel(), p])
+    out = solver(x0=np.clip(x0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    stats = solver.stats()
+    x = np.array(out["x"]).reshape(-1)
+    backend = {"return_status": str(stats.get("return_status", "unknown")), "iterations": int(stats.get("iter_count", 0))}
+    return x[: n * (K + 1)].reshape(K + 1, n).T.copy(), np.clip(x[n * (K + 1):], problem.lower, problem.upper), backend
+
+
 def _integration_check(problem, flow, outcome, fraction) -> dict:
     """Integration error of the estimates: the linearized change of z towards the solution with
     half the step and with a quarter of it; for order p the first is (1 - 2^-p) of the error and
@@ -766,7 +838,7 @@ def _integration_check(problem, flow, outcome, fraction) -> dict:
 
     def change(finer):
         c = finer.propagate(lin.Y[:, :-1], q) - lin.Y[:, 1:]
-        _, e = _condense(lin.S, c, problem.n)
+        _, e = _condense(lin.S, c, problem.n, offsets_only=True)
         e_obs = (problem.w * e[problem.at][:, problem.obs].T).ravel()
         dz = np.zeros(lin.J.shape[1])
         if np.any(keep):
@@ -845,7 +917,7 @@ def _result(problem, flow, outcome, check, note, refinements, log, iterations, s
                                     f"determine mainly a combination of them")
         for k, name in enumerate(names):
             if active[n0 + k]:
-                side = "lower" if _at_bounds(problem, p)[0][k] else "upper"
+                side = "lower" if abs(p[k] - problem.lower[k]) < abs(p[k] - problem.upper[k]) else "upper"
                 bound = problem.lower[k] if side == "lower" else problem.upper[k]
                 warnings.append(f"{name} is held at its {side} bound {bound:g} (the data ask for a value beyond "
                                 f"it): no confidence interval")

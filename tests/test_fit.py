@@ -183,6 +183,25 @@ def test_a_bound_holds_a_parameter(chain):
     assert result.stats["gradient"] <= 1e-6
 
 
+def test_ipopt_reaches_the_same_estimates_and_is_judged_alike(chain):
+    sparse = chain["noisy"].iloc[::5]  # every 0.25 s: IPOPT's exact Hessian over fewer nodes
+    gauss_newton = fit(chain["model"], sparse, BOUNDS, params=START)
+    result = fit(chain["model"], sparse, BOUNDS, params=START, method="ipopt")
+    assert result.success and result.stats["method"] == "ipopt"
+    assert result.stats["backend"][-1]["return_status"] == "Solve_Succeeded"
+    # Two solutions of the same problem, each verified to within 1e-3 of a standard error (and
+    # each integrated within 1 % of one, possibly on different steps).
+    for name in TRUTH:
+        assert result.estimates[name] == pytest.approx(gauss_newton.estimates[name],
+                                                       abs=0.011 * gauss_newton.std_errors[name])
+        assert result.std_errors[name] == pytest.approx(gauss_newton.std_errors[name], rel=1e-2)
+    held = fit(chain["model"], sparse, {"beta[1]": (0.0, 1.0), "c3[1]": (0.6, 5)}, params={"c3[1]": 1.0},
+               method="ipopt")
+    # An interior point stops a little inside the bound; the bound is recognized all the same.
+    assert held.estimates["c3[1]"] == pytest.approx(0.6, abs=1e-3 * held.std_errors["beta[1]"] + 1e-6)
+    assert "(c3[1] held at a bound, not by the data)" in held.message
+
+
 def test_given_sigmas_scale_the_covariance_and_are_checked(chain, noisy_fit):
     data = chain["noisy"].assign(sigma_x1=chain["sigma"][0], sigma_x2=chain["sigma"][1])
     result = fit(chain["model"], data, BOUNDS, params=START)
