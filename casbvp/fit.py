@@ -265,7 +265,7 @@ def _initial_spec(initial, model: Model) -> dict[int, float]:
     return {i: _finite_float(v, f"initial value of {model.states[i]!r}") for i, v in enumerate(values)}
 
 
-def _weights(weights, data: _Data) -> np.ndarray:
+def _weights(weights, data: _Data, model: Model) -> np.ndarray:
     """Per measured state and time: 1/sigma, or the given relative weights (default 1)."""
     if data.sigma is not None:
         if weights is not None:
@@ -277,8 +277,8 @@ def _weights(weights, data: _Data) -> np.ndarray:
     if not isinstance(weights, Mapping):
         raise InputError(f"`weights` must map measured states to positive numbers, got {type(weights).__name__}")
     for name, value in weights.items():
-        key = data.states[data.states.index(name)] if name in data.states else None
-        if key is None:
+        key = model.aliases.get(name, name)
+        if key not in data.states:
             raise InputError(f"`weights` names {name!r}, which is not a measured state; measured: "
                              f"{', '.join(data.states)}")
         value = _finite_float(value, f"weight of {name!r}")
@@ -382,7 +382,7 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
             raise InputError(f"{data.where}: times must lie in the interval [{a:g}, {b:g}]; row {row + 1} "
                              f"(t = {data.t[row]:g}) is outside")
     fixed = _initial_spec(initial, model)
-    w = _weights(weights, data)
+    w = _weights(weights, data, model)
     grid, at = _uniform_grid(data.t, a, b, data.where)
     n, n_e = model.n_states, len(names)
     free0 = [i for i in range(n) if i not in fixed]
@@ -428,7 +428,7 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
 
         factor = (max(check["ratio"], 1.0) / TARGET) ** (1.0 / check["order"]) if check["trusted"] else 2.0
         steps = flow.steps_per_segment * int(min(16, max(2, math.ceil(factor))))
-    result = _result(problem, flow, outcome, check, note, refinements, log, total_iterations, step, title,
+    result = _result(problem, flow, outcome, check, note, refinements, log, total_iterations, step, tol, title,
                      time.perf_counter() - started)
     result.stats["method"] = method
     if backends:
@@ -863,7 +863,7 @@ def _integration_check(problem, flow, outcome, fraction) -> dict:
 
 
 # -- the result -------------------------------------------------------------------------------------
-def _result(problem, flow, outcome, check, note, refinements, log, iterations, step, title, wall):
+def _result(problem, flow, outcome, check, note, refinements, log, iterations, step, tol, title, wall):
     from scipy import special
 
     data = problem.data
@@ -951,7 +951,7 @@ def _result(problem, flow, outcome, check, note, refinements, log, iterations, s
         "iterations": iterations, "wall_time": wall, "log": log, "refinements": refinements,
         "integrator": flow.name, "step": flow.h, "steps_per_segment": flow.steps_per_segment,
         "segments": flow.n_segments, "step_note": note,
-        "max_defect": lin.defect if lin_ok else math.nan, "tol": None,
+        "max_defect": lin.defect if lin_ok else math.nan, "tol": tol,
         "optimality": log[-1]["step_over_se"] if log else math.nan,
         "gradient": _gradient_cosine(lin, active) if lin_ok else math.nan,
         "conditioning": lin.growth if lin_ok else math.nan,

@@ -249,6 +249,23 @@ def test_a_coarse_fixed_step_is_reported(chain):
     assert free.success and free.stats["step"] < 0.5
 
 
+def test_iterations_run_out(chain):
+    result = fit(chain["model"], chain["noisy"], BOUNDS, params=START, max_iter=1)
+    assert result.status is FitStatus.MAX_ITER and not result.success
+    assert "raise max_iter" in result.message
+    ipopt = fit(chain["model"], chain["noisy"].iloc[::5], BOUNDS, params=START, method="ipopt", max_iter=1)
+    assert ipopt.status is FitStatus.NOT_CONVERGED and "Maximum_Iterations_Exceeded" in ipopt.message
+
+
+def test_a_trajectory_through_a_singularity_is_non_finite():
+    model = casbvp.Model(["x"], {"x": "p/(x - 1)"}, {"p": 1.0})
+    t = np.linspace(0.0, 2.0, 21)  # the data pass through x = 1, where the right-hand side is infinite
+    result = fit(model, pd.DataFrame({"t": t, "x": t}), {"p": None})
+    assert result.status is FitStatus.NON_FINITE and not result.success
+    assert all(math.isnan(v) for v in result.std_errors.values())
+    json.dumps(result.summary())  # what is not finite is reported as null
+
+
 def test_result_exports(chain, noisy_fit, tmp_path):
     result = noisy_fit
     summary = json.loads(json.dumps(result.summary()))
