@@ -12,7 +12,8 @@ one seed per draw); velocities are not measured.
    each true value lies in its 95 % confidence interval, and in how many all four do; single shooting
    from the same starts over the first ``--ss-draws`` draws, with its success rate and time.
 2. **How far the start may be.**  For each factor f in ``--starts``, ``--start-draws`` starts
-   ``truth·(1 + f·s)`` (random signs s, clipped to the bounds) for both methods, on the four
+   ``truth·(1 + f·s)`` (random signs s, clipped to the bounds) for casbvp (Gauss-Newton, and IPOPT
+   with max_iter 200) and single shooting, on the four
    damping-type parameters, and again with the stiffness k[2] estimated too (it sets the
    frequencies, so a wrong start puts the simulated response out of phase with the data).
 
@@ -83,9 +84,10 @@ def covered(estimates: dict, ci: dict) -> dict:
     return {k: bool(ci[k][0] < TRUTH[k] < ci[k][1]) for k in estimates}
 
 
-def fit_casbvp(data, names, start) -> dict:
+def fit_casbvp(data, names, start, method="gauss-newton") -> dict:
     started = time.perf_counter()
-    result = casbvp.fit(MODEL, data, {k: BOUNDS[k] for k in names}, params=start)
+    result = casbvp.fit(MODEL, data, {k: BOUNDS[k] for k in names}, params=start, method=method,
+                        max_iter=50 if method == "gauss-newton" else 200)
     seconds = time.perf_counter() - started
     inside = covered(result.estimates, result.ci)
     return {"converged": result.success, "covered": inside, "success": result.success and all(inside.values()),
@@ -178,20 +180,23 @@ def main() -> None:
 
     factors = [float(f) for f in args.starts.split(",")]
     print("\n## How far the start may be: truth·(1 + f·s), random signs s\n")
-    print("| parameters | f | casbvp success | casbvp median s | single shooting success | single shooting median s |")
-    print("|---|---|---|---|---|---|")
+    print("| parameters | f | casbvp success | median s | casbvp ipopt success | median s | single shooting success "
+          "| median s |")
+    print("|---|---|---|---|---|---|---|---|")
     for label, names in (("beta[1], gamma[2], c3[1], c3[2]", DAMPING), ("... and k[2]", WITH_STIFFNESS)):
         for f in factors:
-            ms, ss = [], []
+            ms, ip, ss = [], [], []
             for j in range(args.start_draws):
                 data = measurements(Y, 500 + j)
                 start = start_values(names, f, 10_000 + 100 * j + int(10 * f))
                 ms.append(fit_casbvp(data, names, start))
+                ip.append(fit_casbvp(data, names, start, method="ipopt"))
                 ss.append(fit_single_shooting(data, names, start))
                 record["starts"].append({"names": names, "factor": f, "start": start, "casbvp": ms[-1],
-                                         "single_shooting": ss[-1]})
-            a, b = summary(ms), summary(ss)
+                                         "casbvp_ipopt": ip[-1], "single_shooting": ss[-1]})
+            a, i, b = summary(ms), summary(ip), summary(ss)
             print(f"| {label} | {f:g} | {a['success']}/{a['runs']} | {a['median_seconds']:.2f} | "
+                  f"{i['success']}/{i['runs']} | {i['median_seconds']:.2f} | "
                   f"{b['success']}/{b['runs']} | {b['median_seconds']:.1f} |", flush=True)
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
     if args.json:

@@ -87,8 +87,8 @@ class FitStatus(Enum):
                         "tighten the bounds",
             "not_converged": "IPOPT's point does not meet casbvp's optimality and continuity conditions: raise "
                              "max_iter, or use method='gauss-newton' from it",
-            "no_progress": "no step decreased the merit function: start nearer, or check that the model can "
-                           "describe the data",
+            "no_progress": "no step decreased the merit function: start nearer, try method='ipopt' (its filter "
+                           "line search), or check that the model can describe the data",
             "non_finite": "the trajectory is not finite at the start: start nearer or use a smaller step",
         }[self.value]
 
