@@ -1209,22 +1209,19 @@ def initial_from_text(text: str | None):
     """``--initial``: ``free`` or ``STATE=VALUE,...`` (the known initial values)."""
     if text is None or text.strip() == "free":
         return "free"
-    out = {}
-    for item in text.split(","):
-        name, sep, value = item.partition("=")
-        try:
-            if not sep:
-                raise ValueError
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise InputError(f"--initial must be 'free' or STATE=VALUE,... (e.g. x1=0.2,v1=0), got {text!r}") from None
-    return out
+    return _named_numbers(text.split(","), lambda item: f"--initial must be 'free' or STATE=VALUE,... "
+                                                        f"(e.g. x1=0.2,v1=0), got {text!r}")
 
 
 def weights_from_text(items: list[str]) -> dict | None:
     """``--weight STATE=W`` values as the ``weights`` mapping of :func:`fit`."""
     if not items:
         return None
+    return _named_numbers(items, lambda item: f"--weight must be STATE=W (e.g. x1=2), got {item!r}")
+
+
+def _named_numbers(items, message) -> dict:
+    """``NAME=NUMBER`` items as a mapping; an InputError with ``message(bad item)`` otherwise."""
     out = {}
     for item in items:
         name, sep, value = item.partition("=")
@@ -1233,5 +1230,5 @@ def weights_from_text(items: list[str]) -> dict | None:
                 raise ValueError
             out[name.strip()] = float(value)
         except ValueError:
-            raise InputError(f"--weight must be STATE=W (e.g. x1=2), got {item!r}") from None
+            raise InputError(message(item)) from None
     return out

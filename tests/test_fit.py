@@ -85,6 +85,15 @@ def test_start_far_from_the_truth_reaches_the_same_optimum(chain, noisy_fit):
         assert far.estimates[name] == pytest.approx(noisy_fit.estimates[name], abs=1e-3 * noisy_fit.std_errors[name])
 
 
+def test_nodes_started_from_a_simulation_reach_the_same_optimum(chain, noisy_fit):
+    """guess='simulate' starts every node on single shooting's first trajectory, not at the data."""
+    simulated = fit(chain["model"], chain["noisy"], BOUNDS, params=START, guess="simulate")
+    assert simulated.success
+    for name in TRUTH:
+        assert simulated.estimates[name] == pytest.approx(noisy_fit.estimates[name],
+                                                          abs=1e-3 * noisy_fit.std_errors[name])
+
+
 def test_reduced_jacobian_matches_finite_differences(chain, noisy_fit):
     """The condensed sensitivities d r / d (y(a), p) against central differences of the same flow map
     marched from y(a) (the shooting nodes' own derivatives are the flow's, cross-checked here)."""
