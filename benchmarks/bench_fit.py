@@ -91,7 +91,8 @@ def fit_casbvp(data, names, start, method="gauss-newton") -> dict:
     seconds = time.perf_counter() - started
     inside = covered(result.estimates, result.ci)
     return {"converged": result.success, "covered": inside, "success": result.success and all(inside.values()),
-            "seconds": seconds, "estimates": result.estimates, "status": result.status.value,
+            "seconds": seconds, "estimates": result.estimates, "std_errors": result.std_errors,
+            "status": result.status.value,
             "cost": 0.5 * float((result.residuals[["x1", "x2"]].to_numpy() ** 2).sum())}
 
 
@@ -136,7 +137,8 @@ def fit_single_shooting(data, names, start) -> dict:
     ci = {k: (v - q * s, v + q * s) for k, v, s in zip(names, ls.x[4:], se)}
     inside = covered(estimates, ci)
     return {"converged": bool(ls.status > 0), "covered": inside, "success": bool(ls.status > 0 and all(inside.values())),
-            "seconds": seconds, "estimates": estimates, "status": int(ls.status), "cost": float(ls.cost),
+            "seconds": seconds, "estimates": estimates, "std_errors": dict(zip(names, se.tolist())),
+            "status": int(ls.status), "cost": float(ls.cost),
             "evaluations": int(ls.nfev)}
 
 
@@ -167,18 +169,25 @@ def main() -> None:
         if draw < args.ss_draws:
             record["coverage"]["single_shooting"].append(fit_single_shooting(data, DAMPING, start))
     for method, runs in record["coverage"].items():
+        if not runs:
+            continue
         s = summary(runs)
         per = {k: sum(r["covered"][k] for r in runs) for k in DAMPING}
         print(f"{method}: {s['success']}/{s['runs']} succeeded (converged {s['converged']}); true value in its 95 % "
               f"interval: " + ", ".join(f"{k} {v}/{s['runs']}" for k, v in per.items())
               + f"; median {s['median_seconds']:.2f} s per fit, {s['total_seconds']:.0f} s in all")
+    runs = record["coverage"]["casbvp"]
+    if len(runs) > 1:
+        print("spread of casbvp's estimates over the draws against their standard errors: "
+              + ", ".join(f"{k} sd {np.std([r['estimates'][k] for r in runs], ddof=1):.2g} / median se "
+                          f"{np.median([r['std_errors'][k] for r in runs]):.2g}" for k in DAMPING))
     pairs = list(zip(record["coverage"]["casbvp"], record["coverage"]["single_shooting"]))
     if pairs:
         same = sum(all(abs(a["estimates"][k] - b["estimates"][k]) <= 1e-3 * abs(TRUTH[k]) for k in DAMPING)
                    for a, b in pairs)
         print(f"single shooting reached casbvp's estimates (to 0.1 % of the true values) in {same}/{len(pairs)} draws")
 
-    factors = [float(f) for f in args.starts.split(",")]
+    factors = [float(f) for f in args.starts.split(",") if f.strip()]
     print("\n## How far the start may be: truth·(1 + f·s), random signs s\n")
     print("| parameters | f | casbvp success | median s | casbvp ipopt success | median s | single shooting success "
           "| median s |")
