@@ -999,6 +999,8 @@ class FitResult:
         Of the estimated parameters.
     initial_state : dict
         y(a) as fitted (free components estimated, fixed ones as given); ``initial_std_errors``.
+    params : dict
+        Every parameter of the model, the estimated ones at their estimates.
     trajectory : pandas.DataFrame
         The fitted states at the grid points (``t`` and one column per state).
     residuals : pandas.DataFrame

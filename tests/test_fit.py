@@ -68,6 +68,26 @@ def test_noisy_chain_recovers_the_parameters_within_their_intervals(chain, noisy
     assert np.allclose(np.diag(corr), 1.0) and np.allclose(corr, corr.T) and np.all(np.abs(corr) <= 1 + 1e-12)
 
 
+@pytest.mark.slow
+def test_standard_errors_match_the_spread_over_noise_draws(chain):
+    """Over 30 noise draws the estimates scatter as their standard errors say, and the intervals
+    cover the truth about 95 % of the time (the sample sd of 30 draws is known to about ±13 %)."""
+    Y, sigma, t = chain["Y"], chain["sigma"], chain["t"]
+    estimates, errors, covered = [], [], []
+    for draw in range(30):
+        rng = np.random.default_rng(draw)
+        data = pd.DataFrame({"t": t, "x1": Y[0] + sigma[0] * rng.standard_normal(t.size),
+                             "x2": Y[2] + sigma[1] * rng.standard_normal(t.size)})
+        result = fit(chain["model"], data, BOUNDS, params=START)
+        assert result.success
+        estimates.append([result.estimates[k] for k in TRUTH])
+        errors.append([result.std_errors[k] for k in TRUTH])
+        covered.append([result.ci[k][0] < v < result.ci[k][1] for k, v in TRUTH.items()])
+    spread = np.std(estimates, axis=0, ddof=1)
+    assert np.all(np.abs(spread / np.median(errors, axis=0) - 1) <= 0.4), spread / np.median(errors, axis=0)
+    assert np.all(np.sum(covered, axis=0) >= 25)  # P(fewer | 95 %) < 2 % per parameter
+
+
 def test_exact_data_give_the_true_parameters(chain):
     """Without noise the estimates are the truth, to the integration error of the fit (whose target
     is then 1e-8 relative: the standard errors are at the level of that error)."""
