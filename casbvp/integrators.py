@@ -469,6 +469,13 @@ class CvodesFlow(_CasadiIntegratorFlow):
     def __init__(self, model, t_nodes, rtol: float, atol: float, sens_index=()):
         self.rtol, self.atol = float(rtol), float(atol)
         options = {"reltol": self.rtol, "abstol": self.atol, "max_num_steps": 1_000_000,
+                   # Steps are in the segment's local time tau in [0, 1].  Approaching a blow-up
+                   # inside a segment (a Newton trial point of a softening chain), the steps shrink
+                   # until t + h == t and CVODES then ran all of max_num_steps without progress:
+                   # 12-20 s per such segment, 129 s for one 292-segment solve.  With a floor of
+                   # 1e-14 it fails within milliseconds; the shortest step seen on the bundled
+                   # problems' solutions, the first at rtol = 1e-14, is 7e-11.
+                   "min_step_size": 1e-14,
                    "fsens_err_con": True, "scale_abstol": False, "show_eval_warnings": False,
                    # A blow-up is reported as a non-finite flow; SUNDIALS' per-step warnings on the
                    # way there only flood stderr.

@@ -131,12 +131,11 @@ def test_jit_cache_tells_apart_constants_that_differ_in_the_seventh_digit():
         np.testing.assert_allclose(compiled.y_a, plain.y_a, rtol=0, atol=1e-12)
 
 
-# CVODES spends its whole max_num_steps (1e6 steps, about 19 s a call) at the singularity before it
-# gives up, so that case is slow; by default the collocation case shows the failure as a status, and
-# NON_FINITE from a blow-up is also reached in test_cli.py::test_not_solved_exits_1.
-@pytest.mark.parametrize("integrator", [pytest.param("cvodes", marks=pytest.mark.slow), "collocation"])
+@pytest.mark.parametrize("integrator", ["cvodes", "collocation"])
 def test_integrator_failure_is_a_status_not_an_exception(integrator):
-    # x' = x^2 from x(0) = 1 blows up at t = 1: CVODES gives up, the collocation Newton fails.
+    # x' = x^2 from x(0) = 1 blows up at t = 1: CVODES gives up, the collocation Newton fails.  (CVODES
+    # used to run all of its 1e6 steps at the singularity, 19 s a call; its floor on the step, 1e-14
+    # of the segment, stops it at once.)
     model = casbvp.Model(["x"], {"x": "x^2"})
     bvp = casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC([[1.0]], [[0.0]], [1.0]))
     sol = casbvp.solve(bvp, integrator=integrator, segments=1, step=0.01, max_iter=5, throw=False, fallback=None)
