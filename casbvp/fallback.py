@@ -113,7 +113,8 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_
         t0 = time.perf_counter()
         options = {**attempt, "segments": segments}
         try:
-            solution = solve_once(bvp, "newton", guess_, **options)
+            # Within the time limit to one Newton iteration: the solve stops at the deadline.
+            solution = solve_once(bvp, "newton", guess_, deadline=deadline, **options)
         except InputError as err:
             record(step, "not applicable", t0, detail=str(err))
             return None

@@ -87,3 +87,57 @@ def test_ipopt_bounds_that_hold_at_the_solution_do_not_change_it():
     free = casbvp.solve(bvp)
     bounded = casbvp.solve(bvp, "ipopt", bounds={"x1": (-1.0, 1.0), "v2": (-5.0, None)})
     assert np.max(np.abs(free.y_nodes - bounded.y_nodes)) < 1e-9
+
+
+def test_a_deadline_stops_newton_within_one_iteration():
+    import time
+
+    from casbvp.solvers.newton import newton
+    from casbvp.solvers.shooting import Transcription
+
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x - x^3"})
+    bvp = casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC.from_values(model, {"x": 0.0}, {"x": 0.5}))
+    tr = Transcription(bvp, segments=4, step=0.01)
+    z0 = tr.initial(None)
+    free = newton(tr, z0)
+    assert free.status is Status.SOLVED and free.iterations >= 3
+    stopped = newton(tr, z0, deadline=time.perf_counter())
+    assert stopped.status is Status.NOT_CONVERGED and stopped.iterations == 0
+    assert "time limit" in stopped.detail
+    np.testing.assert_array_equal(stopped.z, z0)  # the iterate it had
+    # An iterate within tol is no less solved after the deadline.
+    assert newton(tr, free.z, deadline=time.perf_counter()).status is Status.SOLVED
+
+
+def test_the_fallback_time_limit_reaches_into_its_newton_solves(monkeypatch):
+    # van der Pol, mu = 1: direct Newton and the fallback's "more segments" and "simulated guess"
+    # solves fail, the continuation in the conditions' values solves it.  Newton's clock is made to
+    # say that every deadline has passed: the direct solve has none and runs as before; the
+    # fallback's own solves get the fallback's deadline and stop at the first iterate that is not
+    # within tol, and the continuation (on the real clock, within its budget) still solves.
+    import math
+    import types
+
+    import casbvp.solvers
+    import sys
+
+    newton_module = sys.modules["casbvp.solvers.newton"]  # the attribute `newton` of casbvp.solvers is the function
+
+    calls = []
+    plain = casbvp.solvers.METHODS["newton"]
+
+    def spy(tr, z0, **options):
+        result = plain(tr, z0, **options)
+        calls.append((options.get("deadline"), result))
+        return result
+
+    monkeypatch.setitem(casbvp.solvers.METHODS, "newton", spy)
+    monkeypatch.setattr(newton_module, "time", types.SimpleNamespace(perf_counter=lambda: math.inf))
+    sol = casbvp.solve(casbvp.load("table1-mu100"), throw=False, fallback_budget=1e6)
+    assert sol.success and "continuation" in sol.stats["fallback"][-1]["step"]
+    assert calls[0][0] is None and calls[0][1].status is not Status.SOLVED  # the direct solve
+    limited = [result for deadline, result in calls if deadline is not None]
+    assert len(limited) >= 3  # more segments, simulated guess, the continuation's final solve
+    for result in limited:
+        assert result.status is Status.SOLVED or (result.iterations == 0 and "time limit" in result.detail)
+    assert any(result.status is not Status.SOLVED for result in limited)

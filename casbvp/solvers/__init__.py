@@ -174,14 +174,27 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                    rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, accuracy=accuracy,
                    max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options)
     solution = _solve_once(bvp, name, settings["guess"], started=started, **attempt)
-    if not solution.discretely_solved and fallback == "auto" and name == "newton":
+    # The limits cover the fallback steps together: every run of the fallback in this solve (the
+    # retry with rk4, a refined step solved afresh) gets the seconds and continuation steps that
+    # the earlier ones left.
+    used = {"seconds": 0.0, "steps": 0}
+
+    def run_fallback_within_budget(first, tried):
         from ..fallback import MAX_STEPS, run_fallback
 
-        def rescue(first, tried):
-            return run_fallback(bvp, first, tried, settings["guess"],
-                                budget=None if fallback_budget is None else float(fallback_budget),
-                                max_steps=MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps),
-                                started=started, solve_once=_solve_once)
+        budget = None if fallback_budget is None else max(0.0, float(fallback_budget) - used["seconds"])
+        steps = (MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps)) - used["steps"]
+        begun = time.perf_counter()
+        try:
+            found = run_fallback(bvp, first, tried, settings["guess"], budget=budget, max_steps=max(0, steps),
+                                 started=started, solve_once=_solve_once)
+        finally:
+            used["seconds"] += time.perf_counter() - begun
+        used["steps"] += found.stats.get("fallback_steps", 0)
+        return found
+
+    if not solution.discretely_solved and fallback == "auto" and name == "newton":
+        rescue = run_fallback_within_budget
 
         solution = rescue(solution, attempt)
         if not solution.discretely_solved and settings["integrator"] is None and integrator == "rk8":
@@ -200,15 +213,10 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
             def afresh(finer):
                 """A solve from the caller's guess, fallback and all, at finer settings: the coarse
                 solution may be a spurious one of the discrete equations with nothing near it."""
-                from ..fallback import MAX_STEPS, run_fallback
-
                 first = _solve_once(bvp, name, settings["guess"], started=started, **finer)
                 if first.discretely_solved:
                     return first
-                return run_fallback(bvp, first, finer, settings["guess"],
-                                    budget=None if fallback_budget is None else float(fallback_budget),
-                                    max_steps=MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps),
-                                    started=started, solve_once=_solve_once)
+                return run_fallback_within_budget(first, finer)
         solution = _refine_to_accuracy(bvp, name, solution, attempt, fixed, started, afresh)
     if verbose:
         import sys
@@ -354,13 +362,16 @@ def _describe_settings(settings: dict) -> str:
 
 
 def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, accuracy, max_iter, verbose,
-                estimate_error, method_options, started=None) -> Solution:
-    """One solve with fixed settings (no fallback)."""
+                estimate_error, method_options, started=None, deadline=None) -> Solution:
+    """One solve with fixed settings (no fallback); ``deadline`` (a ``time.perf_counter()`` value,
+    newton only) stops its iteration once passed."""
     started = time.perf_counter() if started is None else started
     tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
     z0 = tr.initial(guess)
     build_done = time.perf_counter()
     lazy_before = tr.flow.build_seconds
+    if deadline is not None and name == "newton":
+        method_options = {**method_options, "deadline": deadline}
     result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, **method_options)
     solve_done = time.perf_counter()
     # The flow's CasADi graphs are built on first use, inside the method: count that as building.
@@ -373,7 +384,8 @@ def _is_number(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
-_SHARED = {"tr", "z0", "tol", "max_iter", "verbose"}
+# Not method options a caller sets: the deadline comes from the fallback's time limit.
+_SHARED = {"tr", "z0", "tol", "max_iter", "verbose", "deadline"}
 
 
 @functools.lru_cache(maxsize=None)  # a method's signature does not change; inspect is slow per solve

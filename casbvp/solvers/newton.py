@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,7 +45,7 @@ QUASI_NEWTON_MAX_CONTRACTION = 0.5  # Deuflhard's bound for the quasi-Newton ite
 
 
 def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_tol: float = 1e-10,
-           lambda_min: float = 1e-8, verbose: int = 0) -> NewtonResult:
+           lambda_min: float = 1e-8, verbose: int = 0, deadline: float | None = None) -> NewtonResult:
     """Solve ``r(z) = 0`` for the transcription ``tr`` from ``z0``.
 
     Converged when every scaled residual is ≤ ``tol`` and the next correction is small (scaled
@@ -53,6 +54,10 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     computed, so a converged iterate costs no new Jacobian.  Where Jacobians are expensive (many
     states) and the iteration already contracts fast, further steps reuse the last factors with
     Broyden updates (`_quasi_newton_steps`), each kept only while it contracts.
+
+    ``deadline`` (a ``time.perf_counter()`` value) stops the iteration once it has passed: an
+    iterate not yet within ``tol`` is then returned as not converged, so a time limit is kept to
+    within one iteration.
     """
     from scipy.sparse.linalg import splu
 
@@ -74,6 +79,9 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
             return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the iteration limit", log, None, J)
         if iteration >= max_iter:
             return NewtonResult(z, Status.MAX_ITERATIONS, iteration, f"max scaled residual {res:.3e} after {iteration} iterations", log, lu, J)
+        if deadline is not None and res > tol and time.perf_counter() > deadline:
+            return NewtonResult(z, Status.NOT_CONVERGED, iteration, f"stopped at the time limit after {iteration} "
+                                f"iterations; max scaled residual {res:.3e}", log, lu, J)
         try:
             lu = splu(J.tocsc())
         except RuntimeError as err:
@@ -151,7 +159,7 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
         if lam == 1.0 and _quasi_newton_pays(theta, _norm(dz_bar, scale), step_tol, jacobian_cost):
             z, steps, solved = _quasi_newton_steps(tr, z, r_try, dz, dz_bar, lu, scale, tol=tol, step_tol=step_tol,
                                                    budget=max_iter - iteration, cost=jacobian_cost, log=log,
-                                                   verbose=verbose, first_iteration=iteration)
+                                                   verbose=verbose, first_iteration=iteration, deadline=deadline)
             iteration += steps
             if solved:
                 return NewtonResult(z, Status.SOLVED, iteration, "", log, lu, J)
@@ -174,7 +182,7 @@ def _quasi_newton_pays(theta: float, correction: float, step_tol: float, cost: f
 
 
 def _quasi_newton_steps(tr, z, r, newton_step, dz_bar, lu, scale, *, tol, step_tol, budget, cost, log, verbose,
-                        first_iteration):
+                        first_iteration, deadline=None):
     """Quasi-Newton steps from the Newton step that led to ``z``, with the factors ``lu`` of that
     step's Jacobian and Broyden's good rank-1 updates in the error-oriented form of Deuflhard's
     QNERR (P. Deuflhard, *Newton Methods for Nonlinear Problems*, Springer 2004, sec. 2.1.4):
@@ -193,7 +201,7 @@ def _quasi_newton_steps(tr, z, r, newton_step, dz_bar, lu, scale, *, tol, step_t
     v = dz_bar
     s_next = v / (1.0 - dot(steps_taken[0], v) / dot(steps_taken[0], steps_taken[0]))
     accepted = 0
-    while accepted < budget:
+    while accepted < budget and not (deadline is not None and time.perf_counter() > deadline):
         steps_taken.append(s_next)
         step = s_next
         step_norm = _norm(step, scale)
