@@ -140,9 +140,9 @@ class _Untrusted(Exception):
     """A cached library that is not loaded: no recorded hash, another hash, or a failed load."""
 
 
-def _load(names: list[str], library: Path) -> list[ca.Function]:
-    """The functions from ``library`` -- only when its content has the sha256 that casbvp recorded
-    when it built it (nothing else is ever loaded: loading runs the library's code)."""
+def _check_trusted(library: Path) -> None:
+    """Raises _Untrusted unless ``library`` has the sha256 that casbvp recorded when it built it
+    (nothing else is ever loaded: loading runs the library's code)."""
     recorded = _digest_file(library)
     try:
         _check_private(library, "library")
@@ -153,11 +153,21 @@ def _load(names: list[str], library: Path) -> list[ca.Function]:
         raise _Untrusted(str(err)) from None
     if _digest(library) != expected:
         raise _Untrusted("content differs from the hash recorded when it was built")
+
+
+def _first_line(err: Exception) -> str:
+    # Loader texts run over many lines: the first says what failed.
+    first = next((line.strip() for line in str(err).splitlines() if line.strip()), "load failed")
+    return f"load failed: {first[:200]}"
+
+
+def _load(names: list[str], library: Path) -> list[ca.Function]:
+    """The functions ``names`` from a trusted ``library``."""
+    _check_trusted(library)
     try:
         return [ca.external(name, str(library)) for name in names]
-    except RuntimeError as err:  # CasADi's loader text runs over many lines: its first says what failed
-        first = next((line.strip() for line in str(err).splitlines() if line.strip()), "load failed")
-        raise _Untrusted(f"load failed: {first[:200]}") from None
+    except RuntimeError as err:
+        raise _Untrusted(_first_line(err)) from None
 
 
 def compile_functions(names: list[str], build, stem: str, identity: str) -> tuple[list[ca.Function], dict]:
@@ -171,12 +181,20 @@ def compile_functions(names: list[str], build, stem: str, identity: str) -> tupl
     """
     started = time.perf_counter()
     try:
-        return _compile(names, build, stem, identity, started)
+        return _compile(lambda: _casadi_source(build(), stem), lambda library: _load(names, library), stem, identity,
+                        started)
     except OSError as err:  # no compiler binary, an unwritable cache folder, ...
         raise RuntimeError(f"{err.__class__.__name__}: {err}") from None
 
 
-def _compile(names, build, stem, identity, started):
+def _casadi_source(functions, stem: str) -> str:
+    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    for function in functions:
+        generator.add(function)
+    return generator.dump()
+
+
+def _compile(generate, load, stem, identity, started):
     compiler = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or ""]
     if not compiler[0]:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
@@ -187,15 +205,15 @@ def _compile(names, build, stem, identity, started):
     rebuilt = None
     if library.exists():
         try:
-            compiled = _load(names, library)
+            compiled = load(library)
         except _Untrusted as why:
             rebuilt = str(why)  # built again, once: a truncated or foreign file is replaced
         else:
             return compiled, {"compiled": False, "cached": True, "seconds": time.perf_counter() - started,
                               "path": str(library), "flags": None, "c_seconds": None, "rebuilt": None}
-    flags, c_seconds = _build(build, stem, compiler, directory, library)
+    flags, c_seconds = _build(generate, stem, compiler, directory, library)
     try:
-        compiled = _load(names, library)
+        compiled = load(library)
     except _Untrusted as why:
         raise RuntimeError(f"the library just built, {library.name}, was not loaded: {why}") from None
     # seconds: code generation and C compilation (or loading); c_seconds: the C compiler alone.
@@ -204,12 +222,9 @@ def _compile(names, build, stem, identity, started):
     return compiled, report
 
 
-def _build(build, stem, compiler, directory, library):
-    """Generate and compile the code into ``library``, its sha256 recorded beside it; (flags, seconds)."""
-    generator = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
-    for function in build():
-        generator.add(function)
-    source = generator.dump()
+def _build(generate, stem, compiler, directory, library):
+    """Compile the source ``generate()`` into ``library``, its sha256 recorded beside it; (flags, seconds)."""
+    source = generate()
     with tempfile.TemporaryDirectory(dir=directory) as work:
         c_file = Path(work) / f"{stem}.c"
         c_file.write_text(source)
@@ -233,3 +248,158 @@ def _build(build, stem, compiler, directory, library):
         _write_atomically(_digest_file(library), _digest(built) + "\n")
         os.replace(built, library)
     return flags, c_seconds
+
+
+# -- repeated steps with run-time counts ------------------------------------------------------------
+# A fixed-step flow map is one step function repeated: generated with CasADi's mapaccum, the step and
+# segment counts are constants of the code, so every refined step (and the error estimate's finer
+# and coarser flows) compiled a library of its own.  Here the step function alone is generated and a
+# small C loop repeats it with the counts and the step length given at run time: one library per
+# model serves every discretization.  The loop calls the generated function exactly as CasADi's own
+# map would, so the numbers are the same.
+_STEPPER_C = r"""
+#include <stdlib.h>
+#include <string.h>
+
+typedef int (*casbvp_eval)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+typedef int (*casbvp_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
+
+/* From each of the M start states (rows of `starts`, `width` entries each), `steps` steps of the
+   step function (state, q, h) -> state: the last state of each start in row i of `out` or, with
+   `record`, every state in rows i*steps ... (i+1)*steps - 1.  Returns 0, or nonzero when a step
+   failed or memory ran out. */
+static int casbvp_repeat(casbvp_eval eval, casbvp_work work, casadi_int width, const casadi_real* starts,
+                         const casadi_real* q, casadi_real h, casadi_int M, casadi_int steps, int record,
+                         casadi_real* out) {
+  casadi_int sz_arg = 0, sz_res = 0, sz_iw = 0, sz_w = 0, i, k;
+  const casadi_real** arg = 0;
+  casadi_real **res = 0, *w = 0, *a, *b, *swap;
+  casadi_int* iw = 0;
+  int flag = 0;
+  if (work(&sz_arg, &sz_res, &sz_iw, &sz_w)) return 1;
+  if (sz_arg < 3) sz_arg = 3;
+  if (sz_res < 1) sz_res = 1;
+  arg = malloc(sz_arg * sizeof *arg);
+  res = malloc(sz_res * sizeof *res);
+  iw = malloc((sz_iw + 1) * sizeof *iw);
+  w = malloc((sz_w + 2 * width) * sizeof *w);
+  if (!arg || !res || !iw || !w) {
+    flag = 2;
+    goto done;
+  }
+  for (i = 0; i < M; ++i) {
+    a = w + sz_w;  /* the generated code reads its input while it writes its output: two buffers */
+    b = a + width;
+    memcpy(a, starts + i * width, width * sizeof *a);
+    for (k = 0; k < steps; ++k) {
+      arg[0] = a;
+      arg[1] = q;
+      arg[2] = &h;
+      res[0] = b;
+      if (eval(arg, res, iw, w, 0)) {
+        flag = 1;
+        goto done;
+      }
+      swap = a;
+      a = b;
+      b = swap;
+      if (record) memcpy(out + (i * steps + k) * width, a, width * sizeof *a);
+    }
+    if (!record) memcpy(out + i * width, a, width * sizeof *a);
+  }
+done:
+  free(arg);
+  free(res);
+  free(iw);
+  free(w);
+  return flag;
+}
+"""
+_STEPPER_KIND_C = r"""
+CASADI_SYMBOL_EXPORT int casbvp_steps_{kind}(const casadi_real* starts, const casadi_real* q, casadi_real h,
+                                          casadi_int M, casadi_int steps, int record, casadi_real* out) {{
+  return casbvp_repeat({name}, {name}_work, {width}, starts, q, h, M, steps, record, out);
+}}
+CASADI_SYMBOL_EXPORT casadi_int casbvp_width_{kind}(void) {{ return {width}; }}
+CASADI_SYMBOL_EXPORT casadi_int casbvp_n_q_{kind}(void) {{ return {n_q}; }}
+"""
+# Part of the cache key: the driver is part of the code.
+_STEPPER_DIGEST = hashlib.sha256((_STEPPER_C + _STEPPER_KIND_C).encode()).hexdigest()[:16]
+# Steppers loaded in this process, by library path: each flow of a model (every refinement, the
+# estimate's finer and coarser flows) uses the one library, checked and loaded once.
+_STEPPERS: dict[str, "Stepper"] = {}
+
+
+class Stepper:
+    """The compiled step functions of one library: ``run(kind, starts, q, h, steps, record)``."""
+
+    def __init__(self, library: Path, kinds):
+        import ctypes
+
+        try:
+            handle = ctypes.CDLL(str(library))
+            self._run, self.width, self._n_q = {}, {}, {}
+            for kind in kinds:
+                run = getattr(handle, f"casbvp_steps_{kind}")
+                run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_longlong,
+                                ctypes.c_longlong, ctypes.c_int, ctypes.c_void_p]
+                run.restype = ctypes.c_int
+                self._run[kind] = run
+                for table, what in ((self.width, "width"), (self._n_q, "n_q")):
+                    size = getattr(handle, f"casbvp_{what}_{kind}")
+                    size.restype = ctypes.c_longlong
+                    table[kind] = int(size())
+        except (OSError, AttributeError) as err:
+            raise _Untrusted(_first_line(err)) from None
+        self._handle = handle  # kept: the functions live as long as the library stays loaded
+
+    def run(self, kind: str, starts, q, h: float, steps: int, record: bool = False):
+        """``steps`` steps of length ``h`` from each row of ``starts`` (M x width): the last
+        states (M x width) or, with ``record``, every state (M·steps x width)."""
+        import numpy as np
+
+        starts = np.ascontiguousarray(starts, dtype=float)
+        q = np.ascontiguousarray(q, dtype=float).reshape(-1)
+        width = self.width[kind]
+        if starts.ndim != 2 or starts.shape[1] != width or q.size != self._n_q[kind]:
+            raise ValueError(f"compiled {kind} steps take starts of shape (M, {width}) and {self._n_q[kind]} "
+                             f"parameters, got {starts.shape} and {q.size}")
+        M, steps = starts.shape[0], int(steps)
+        out = np.empty((M * steps if record else M, width))
+        if M and steps:
+            flag = self._run[kind](starts.ctypes.data, q.ctypes.data, float(h), M, steps, int(record),
+                                   out.ctypes.data)
+            if flag:
+                raise RuntimeError(f"compiled {kind} steps failed ({'out of memory' if flag == 2 else 'a step'})")
+        elif not record:
+            out[:] = starts
+        return out
+
+
+def compile_stepper(build, kinds: tuple[str, ...], stem: str, identity: str) -> tuple[Stepper, dict]:
+    """The compiled step functions ``build()`` ({kind: CasADi function (state, q, h) -> state} for
+    each of ``kinds``) in one library, repeated by a C loop with run-time counts (see ``Stepper``),
+    and a report like `compile_functions`' (the same cache and trust rules).  ``identity`` describes
+    everything the step functions depend on; ``build`` is called only when the library is built."""
+    started = time.perf_counter()
+
+    def generate():
+        functions = build()
+        source = _casadi_source(functions.values(), stem) + _STEPPER_C
+        for kind, function in functions.items():
+            source += _STEPPER_KIND_C.format(kind=kind, name=function.name(), width=function.nnz_in(0),
+                                             n_q=function.nnz_in(1))
+        return source
+
+    def load(library: Path) -> Stepper:
+        known = _STEPPERS.get(str(library))
+        if known is not None:
+            return known
+        _check_trusted(library)
+        stepper = _STEPPERS[str(library)] = Stepper(library, kinds)
+        return stepper
+
+    try:
+        return _compile(generate, load, stem, f"{identity}|{kinds}|stepper {_STEPPER_DIGEST}", started)
+    except OSError as err:
+        raise RuntimeError(f"{err.__class__.__name__}: {err}") from None

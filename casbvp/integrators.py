@@ -166,8 +166,13 @@ class FlowMap:
 class RK4Flow(FlowMap):
     """Classical fixed-step RK4 with step ``h = H / steps_per_segment``.
 
-    The CasADi functions are built on first use: a solve whose compiled library is already in
-    the cache never builds the symbolic sensitivity graph at all.
+    One step is a CasADi function of the state, the parameters and the step length; a segment
+    repeats it ``steps_per_segment`` times (``mapaccum``).  The step functions depend on neither
+    the step length nor the count, so they are built once per model and shared by every flow of
+    it (the refined steps, the error estimate's finer and coarser flows), and with ``jit`` one
+    compiled library of them serves every step and segment count, which are loop bounds given at
+    run time (`casbvp._jit.compile_stepper`).  The mapped graphs are built on first use: a solve
+    whose compiled library is already in the cache never builds the symbolic sensitivity graph.
     """
 
     name = "rk4"
@@ -178,14 +183,23 @@ class RK4Flow(FlowMap):
         started = time.perf_counter()
         self.steps_per_segment = int(steps_per_segment)
         self.h = self.H / self.steps_per_segment
-        n, q = self.n, self._q
-        self._y = ca.SX.sym("y", n)
-        self._t = ca.SX.sym("t")
-        h = ca.SX.sym("h")
-        y_next = self._step(self._y, self._t, q, h)
-        self._step_h = ca.Function("rk4_step_h", [self._y, self._t, h, q], [y_next])
-        self._y_fixed = ca.substitute(y_next, h, ca.SX(self.h))
+        shared = model.__dict__.setdefault("_step_graphs", {})
+        key = (self.name, self.sens_index)
+        if key not in shared:
+            shared[key] = self._step_graphs()
+        self._graphs = shared[key]
+        self._y, self._t, self._hs, self._q = (self._graphs[name] for name in ("y", "t", "h", "q"))
+        self._y_next = self._graphs["y_next"]
+        self._step_h = self._graphs["step_h"]
+        self._stepper = None  # the compiled steps, after jit()
         self.build_seconds = time.perf_counter() - started
+
+    def _step_graphs(self) -> dict:
+        y, t, h, q = ca.SX.sym("y", self.n), ca.SX.sym("t"), ca.SX.sym("h"), self._q
+        y_next = self._step(y, t, q, h)
+        return {"y": y, "t": t, "h": h, "q": q, "y_next": y_next,
+                "step_h": ca.Function("rk4_step_h", [y, t, h, q], [y_next]),
+                "step": ca.Function("rk4_step", [ca.vertcat(y, t), q, h], [ca.vertcat(y_next, t + h)])}
 
     def _timed(self, build):
         started = time.perf_counter()
@@ -193,19 +207,38 @@ class RK4Flow(FlowMap):
         self.build_seconds += time.perf_counter() - started
         return value
 
+    @property
+    def _sens_step(self) -> ca.Function:
+        """One step of the state and its sensitivities: ((y, t, vec(S)), q, h) -> the same after it."""
+        graphs = self._graphs
+        if "sens_step" not in graphs:
+            graphs["sens_step"] = self._timed(self._build_sens_step)
+        return graphs["sens_step"]
+
+    def _build_sens_step(self) -> ca.Function:
+        n, y, t, h, q = self.n, self._y, self._t, self._hs, self._q
+        if n > DENSE_STEP_JACOBIAN_MAX_STATES:
+            return self._large_sens_step()
+        # Small systems: the step's Jacobian times S, inlined as one expression, is about 20%
+        # cheaper than n directional derivatives.
+        S = ca.SX.sym("S", n, self.n_sens)
+        S_next = ca.mtimes(ca.jacobian(self._y_next, y), S)
+        if self.sens_index:
+            S_next[:, n:] += ca.jtimes(self._y_next, q, _selection(self.n_q, self.sens_index))
+        return ca.Function("rk4_sens_step", [ca.vertcat(y, t, ca.vec(S)), q, h],
+                           [ca.vertcat(self._y_next, t + h, ca.vec(S_next))])
+
     @functools.cached_property
     def _trajectory(self) -> ca.Function:
-        def build():
-            state = ca.vertcat(self._y, self._t)
-            step = ca.Function("rk4_step", [state, self._q], [ca.vertcat(self._y_fixed, self._t + self.h)])
-            return step.mapaccum("rk4_steps", self.steps_per_segment)
-        return self._timed(build)
+        """((y0, t0), q, h) -> the states and times after each of the segment's steps."""
+        return self._timed(lambda: self._graphs["step"].mapaccum("rk4_steps", self.steps_per_segment))
 
     @functools.cached_property
     def _flow_segment(self) -> ca.Function:
         def build():
             y0, t0, qm = ca.MX.sym("y0", self.n), ca.MX.sym("t0"), ca.MX.sym("q", self.n_q)
-            return ca.Function("rk4_flow_segment", [y0, t0, qm], [self._trajectory(ca.vertcat(y0, t0), qm)[: self.n, -1]])
+            end = self._trajectory(ca.vertcat(y0, t0), qm, self.h)[: self.n, -1]
+            return ca.Function("rk4_flow_segment", [y0, t0, qm], [end])
         return self._timed(build)
 
     @functools.cached_property
@@ -219,23 +252,11 @@ class RK4Flow(FlowMap):
     @functools.cached_property
     def _sens_segment(self) -> ca.Function:
         def build():
-            n, q, y, t = self.n, self._q, self._y, self._t
-            S = ca.SX.sym("S", n, self.n_sens)
-            sens_state = ca.vertcat(y, t, ca.vec(S))
-            if n <= DENSE_STEP_JACOBIAN_MAX_STATES:
-                # Small systems: the step's Jacobian times S, inlined as one expression, is about
-                # 20% cheaper than n directional derivatives.
-                S_next = ca.mtimes(ca.jacobian(self._y_fixed, y), S)
-                if self.sens_index:
-                    S_next[:, n:] += ca.jtimes(self._y_fixed, q, _selection(self.n_q, self.sens_index))
-                sens_step = ca.Function("rk4_sens_step", [sens_state, q],
-                                        [ca.vertcat(self._y_fixed, t + self.h, ca.vec(S_next))])
-            else:
-                sens_step = self._large_sens_step()
-            sens_steps = sens_step.mapaccum("rk4_sens_steps", self.steps_per_segment)
+            n = self.n
+            sens_steps = self._sens_step.mapaccum("rk4_sens_steps", self.steps_per_segment)
             y0, t0, qm = ca.MX.sym("y0", n), ca.MX.sym("t0"), ca.MX.sym("q", self.n_q)
             start = ca.vertcat(y0, t0, ca.vec(ca.horzcat(ca.DM.eye(n), ca.DM.zeros(n, len(self.sens_index)))))
-            last = sens_steps(start, qm)[:, -1]
+            last = sens_steps(start, qm, self.h)[:, -1]
             return ca.Function("rk4_sens_segment", [y0, t0, qm], [last[:n], last[n + 1:]])
         return self._timed(build)
 
@@ -244,58 +265,87 @@ class RK4Flow(FlowMap):
         function, multiplied into S by CasADi's sparse product at run time.  Inlining that product
         symbolically (or n directional derivatives) for N = 50 masses generated code that took
         about 6 minutes to compile; this form compiles in seconds and runs about 5x faster."""
-        n, y, t, q = self.n, self._y, self._t, self._q
-        outputs = [self._y_fixed, ca.jacobian(self._y_fixed, y)]
+        n, y, t, h, q = self.n, self._y, self._t, self._hs, self._q
+        outputs = [self._y_next, ca.jacobian(self._y_next, y)]
         if self.sens_index:
-            outputs.append(ca.jtimes(self._y_fixed, q, _selection(self.n_q, self.sens_index)))
-        parts = ca.Function("rk4_step_parts", [y, t, q], outputs)
+            outputs.append(ca.jtimes(self._y_next, q, _selection(self.n_q, self.sens_index)))
+        parts = ca.Function("rk4_step_parts", [y, t, q, h], outputs)
         state = ca.MX.sym("state", n + 1 + n * self.n_sens)
-        qm = ca.MX.sym("q", self.n_q)
+        qm, hm = ca.MX.sym("q", self.n_q), ca.MX.sym("h")
         ym, tm = state[:n], state[n]
         S = ca.reshape(state[n + 1:], n, self.n_sens)
-        values = parts(ym, tm, qm)
+        values = parts(ym, tm, qm, hm)
         S_next = ca.mtimes(values[1], S)
         if self.sens_index:
             S_next = ca.horzcat(S_next[:, :n], S_next[:, n:] + values[2])
-        return ca.Function("rk4_sens_step", [state, qm], [ca.vertcat(values[0], tm + self.h, ca.vec(S_next))])
+        return ca.Function("rk4_sens_step", [state, qm, hm], [ca.vertcat(values[0], tm + hm, ca.vec(S_next))])
+
+    def _step_identity(self) -> str:
+        """Everything the compiled steps depend on: the step's expressions, the sensitivities it
+        carries, this file.  serialize() is exact: printing the expression rounds its constants to
+        ~6 digits, and two models differing in the 7th digit would share one compiled library."""
+        graphs = self._graphs
+        if "identity" not in graphs:
+            graphs["identity"] = "|".join([self.name, graphs["step"].serialize(), str(self.sens_index), str(self.n_q),
+                                           _SOURCE_DIGEST])
+        return graphs["identity"]
 
     def _code_identity(self) -> str:
-        """Everything the generated code depends on (the expressions, step, counts, this file)."""
-        # serialize() is exact: printing the expression rounds its constants to ~6 digits, and two
-        # models differing in the 7th digit would share one compiled library.
-        step = ca.Function("rk4_step_identity", [self._y, self._t, self._q], [self._y_fixed])
-        return "|".join([self.name, step.serialize(), repr(self.h), str(self.steps_per_segment), str(self.n_segments),
-                         str(self.sens_index), str(self.n_q), _SOURCE_DIGEST])
+        """Everything code that unrolls this flow's segments depends on (the steps, their length and
+        count, the segments): the key of the NLP residual compiled for IPOPT."""
+        return "|".join([self._step_identity(), repr(self.h), str(self.steps_per_segment), str(self.n_segments)])
 
     def jit(self) -> None:
-        from ._jit import compile_functions
+        """Evaluate the flow and its sensitivities with compiled steps (one library per model, for
+        every step and segment count), bit for bit the numbers of CasADi's virtual machine."""
+        from ._jit import compile_stepper
 
-        names = [f"rk4_flow_{self.n_segments}", f"rk4_sens_{self.n_segments}"]
-
-        def build():
-            # Serial maps: generated OpenMP maps from this CasADi build crashed when called (the
-            # work memory it reports is sized for one thread).
-            return [self._flow_map, self._sens_map]
-
-        compiled, self.compile_report = compile_functions(names, build, f"casbvp_{self.name}", self._code_identity())
-        self.__dict__["_flow_map"], self.__dict__["_sens_map"] = compiled
+        # Serial loops: generated OpenMP maps from this CasADi build crashed when called (the work
+        # memory it reports is sized for one thread).
+        self._stepper, self.compile_report = compile_stepper(
+            lambda: {"flow": self._graphs["step"], "sens": self._sens_step}, ("flow", "sens"), f"casbvp_{self.name}",
+            self._step_identity())
         self._jitted = True
 
-    def symbolic_sens_map(self, *args):
-        """The mapped sensitivity sweep as a CasADi graph (for code generation), even after ``jit``."""
-        if "_symbolic_sens_map" not in self.__dict__:
-            self.__dict__["_symbolic_sens_map"] = self._timed(
-                lambda: _renamed(self._sens_segment.map(self.n_segments), f"rk4_sens_{self.n_segments}"))
-        return self.__dict__["_symbolic_sens_map"](*args)
+    def _compiled(self, kind: str, Y0: np.ndarray, t0: np.ndarray, q: np.ndarray, steps: int | None = None,
+                  record: bool = False) -> np.ndarray:
+        """The compiled steps from the states Y0 (n x M) at the times t0: the last state of each
+        start (M x width), or with ``record`` every one (M·steps x width)."""
+        n = self.n
+        Y0 = np.asarray(Y0, dtype=float).reshape(n, -1)
+        q = np.asarray(q, dtype=float).reshape(-1)
+        if q.size != self.n_q:
+            raise ValueError(f"q must have {self.n_q} entries, got {q.size}")
+        starts = np.empty((Y0.shape[1], self._stepper.width[kind]))
+        starts[:, :n] = Y0.T
+        starts[:, n] = t0
+        if kind == "sens":
+            starts[:, n + 1:] = np.vstack([np.eye(n), np.zeros((len(self.sens_index), n))]).reshape(-1)
+        return self._stepper.run(kind, starts, q, self.h, self.steps_per_segment if steps is None else steps, record)
 
-    @property
-    def symbolic_flow_map(self) -> ca.Function:
-        if not getattr(self, "_jitted", False):
-            return self._flow_map
-        if "_symbolic_flow_map" not in self.__dict__:  # compiled code has no derivatives: rebuild the graph
-            self.__dict__["_symbolic_flow_map"] = self._timed(
-                lambda: _renamed(self._flow_segment.map(self.n_segments), f"rk4_flow_{self.n_segments}"))
-        return self.__dict__["_symbolic_flow_map"]
+    def propagate(self, Y0: np.ndarray, q: np.ndarray) -> np.ndarray:
+        if self._stepper is None:
+            return super().propagate(Y0, q)
+        self.n_flow_evaluations += 1
+        return self._compiled("flow", Y0, self.t_nodes[:-1], q)[:, : self.n].T
+
+    def propagate_one(self, y0: np.ndarray, segment: int, q: np.ndarray) -> np.ndarray:
+        if self._stepper is None:
+            return super().propagate_one(y0, segment, q)
+        return self._compiled("flow", y0, self.t_nodes[segment: segment + 1], q)[0, : self.n]
+
+    def sensitivities(self, Y0: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._stepper is None:
+            return super().sensitivities(Y0, q)
+        self.n_sensitivity_evaluations += 1
+        out = self._compiled("sens", Y0, self.t_nodes[:-1], q)
+        n, M = self.n, out.shape[0]
+        # Row i holds vec(S_i), column-major: S[r, c, i] = out[i, n + 1 + c·n + r].
+        return out[:, :n].T, out[:, n + 1:].reshape(M, self.n_sens, n).transpose(2, 1, 0)
+
+    def symbolic_sens_map(self, *args):
+        """The mapped sensitivity sweep as a CasADi graph (for code generation)."""
+        return self._sens_map(*args)
 
     def _step(self, y, t, q, h):
         """One classical RK4 step."""
@@ -304,6 +354,12 @@ class RK4Flow(FlowMap):
         k3 = self._rhs(t + h / 2, y + h / 2 * k2, q)
         k4 = self._rhs(t + h, y + h * k3, q)
         return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def _segment_grid(self, y0: np.ndarray, t0: float, q: np.ndarray, steps: int) -> np.ndarray:
+        """The states after each of the first ``steps`` steps of a segment, n x steps."""
+        if self._stepper is not None:
+            return self._compiled("flow", y0, np.array([t0]), q, steps=steps, record=True)[:, : self.n].T
+        return np.array(self._trajectory(np.append(y0, t0), q, self.h))[: self.n, :steps]
 
     def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
@@ -317,12 +373,16 @@ class RK4Flow(FlowMap):
         for i, lo, hi in zip(touched, bounds[:-1], bounds[1:]):
             mask = order[lo:hi]
             t_i = self.t_nodes[i]
-            grid = np.array(self._trajectory(np.append(Y_nodes[:, i], t_i), q))[: self.n]
-            grid = np.hstack([Y_nodes[:, i : i + 1], grid])
             offset = (t[mask] - t_i) / self.h
             k = np.clip(np.floor(offset + 1e-9).astype(int), 0, self.steps_per_segment)
             remainder = t[mask] - (t_i + k * self.h)
             remainder[np.abs(remainder) < 1e-12 * max(1.0, self.h)] = 0.0
+            # Only as many steps as the latest time needs: none for times at the node itself (a
+            # guess from a solution on the same nodes).
+            last = int(k.max())
+            grid = Y_nodes[:, i: i + 1]
+            if last:
+                grid = np.hstack([grid, self._segment_grid(Y_nodes[:, i], t_i, q, last)])
             starts = grid[:, k]
             need = remainder != 0.0
             values = starts.copy()
@@ -338,6 +398,48 @@ class RK4Flow(FlowMap):
                 "steps_per_segment": self.steps_per_segment}
 
 
+# DOP853's propagating formula (its stages 0-11 and weights b) as scipy ships it in
+# scipy/integrate/_ivp/dop853_coefficients.py (from Hairer's DOP853), the decimal literals copied so
+# the doubles are the same (a test checks them against scipy's): importing scipy.integrate for them
+# costs more than an eighth-order solve.  _DOP853_A[i] = {j: a_ij} for the nonzero a_ij.
+_DOP853_C = (0.0, 0.526001519587677318785587544488e-01, 0.789002279381515978178381316732e-01,
+             0.118350341907227396726757197510, 0.281649658092772603273242802490, 0.333333333333333333333333333333,
+             0.25, 0.307692307692307692307692307692, 0.651282051282051282051282051282, 0.6,
+             0.857142857142857142857142857142, 1.0)
+_DOP853_A = {
+    1: {0: 5.26001519587677318785587544488e-2},
+    2: {0: 1.97250569845378994544595329183e-2, 1: 5.91751709536136983633785987549e-2},
+    3: {0: 2.95875854768068491816892993775e-2, 2: 8.87627564304205475450678981324e-2},
+    4: {0: 2.41365134159266685502369798665e-1, 2: -8.84549479328286085344864962717e-1, 3:
+        9.24834003261792003115737966543e-1},
+    5: {0: 3.7037037037037037037037037037e-2, 3: 1.70828608729473871279604482173e-1, 4:
+        1.25467687566822425016691814123e-1},
+    6: {0: 3.7109375e-2, 3: 1.70252211019544039314978060272e-1, 4: 6.02165389804559606850219397283e-2, 5:
+        -1.7578125e-2},
+    7: {0: 3.70920001185047927108779319836e-2, 3: 1.70383925712239993810214054705e-1, 4:
+        1.07262030446373284651809199168e-1, 5: -1.53194377486244017527936158236e-2, 6:
+        8.27378916381402288758473766002e-3},
+    8: {0: 6.24110958716075717114429577812e-1, 3: -3.36089262944694129406857109825, 4:
+        -8.68219346841726006818189891453e-1, 5: 2.75920996994467083049415600797e1, 6:
+        2.01540675504778934086186788979e1, 7: -4.34898841810699588477366255144e1},
+    9: {0: 4.77662536438264365890433908527e-1, 3: -2.48811461997166764192642586468, 4:
+        -5.90290826836842996371446475743e-1, 5: 2.12300514481811942347288949897e1, 6:
+        1.52792336328824235832596922938e1, 7: -3.32882109689848629194453265587e1, 8:
+        -2.03312017085086261358222928593e-2},
+    10: {0: -9.3714243008598732571704021658e-1, 3: 5.18637242884406370830023853209, 4:
+        1.09143734899672957818500254654, 5: -8.14978701074692612513997267357, 6: -1.85200656599969598641566180701e1,
+        7: 2.27394870993505042818970056734e1, 8: 2.49360555267965238987089396762, 9: -3.0467644718982195003823669022},
+    11: {0: 2.27331014751653820792359768449, 3: -1.05344954667372501984066689879e1, 4:
+        -2.00087205822486249909675718444, 5: -1.79589318631187989172765950534e1, 6: 2.79488845294199600508499808837e1,
+        7: -2.85899827713502369474065508674, 8: -8.87285693353062954433549289258, 9:
+        1.23605671757943030647266201528e1, 10: 6.43392746015763530355970484046e-1},
+}
+_DOP853_B = {0: 5.42937341165687622380535766363e-2, 5: 4.45031289275240888144113950566, 6:
+             1.89151789931450038304281599044, 7: -5.8012039600105847814672114227, 8:
+             3.1116436695781989440891606237e-1, 9: -1.52160949662516078556178806805e-1, 10:
+             2.01365400804030348374776537501e-1, 11: 4.47106157277725905176885569043e-2}
+
+
 class RK8Flow(RK4Flow):
     """Fixed-step explicit Runge-Kutta of order 8: the 12-stage propagating formula of Dormand and
     Prince's DOP853 (Hairer, Nørsett, Wanner, *Solving ODEs I*, 2nd ed.), with the coefficients
@@ -346,28 +448,19 @@ class RK8Flow(RK4Flow):
 
     name = "rk8"
 
-    @staticmethod
-    def _tableau():
-        from scipy.integrate._ivp import dop853_coefficients as dop853
-
-        stages = dop853.N_STAGES
-        return dop853.A[:stages, :stages], dop853.B, dop853.C[:stages]
-
     def _step(self, y, t, q, h):
-        A, b, c = self._tableau()
         zero = ca.SX.zeros(self.n) if isinstance(y, ca.SX) else ca.MX.zeros(self.n)
-        k = []
-        for i in range(len(b)):
-            increment = sum((A[i, j] * k[j] for j in range(i) if A[i, j] != 0.0), zero)
-            k.append(self._rhs(t + c[i] * h, y + h * increment, q))
-        return y + h * sum((b[i] * k[i] for i in range(len(b)) if b[i] != 0.0), zero)
+        k = [self._rhs(t, y, q)]
+        for i in range(1, len(_DOP853_C)):
+            increment = sum((a * k[j] for j, a in _DOP853_A[i].items()), zero)
+            k.append(self._rhs(t + _DOP853_C[i] * h, y + h * increment, q))
+        return y + h * sum((b * k[i] for i, b in _DOP853_B.items()), zero)
 
     def _large_sens_step(self) -> ca.Function:
         """Sensitivity step for large chains, stage by stage: dK_i = J(Y_i)·dY_i with the model's own
         sparse (banded) Jacobian, called as a function at each stage.  The Jacobian of the whole
         12-stage step as one expression (RK4's way) has a band 12 times wider and, for N = 50
         masses, 15 MB of C that gcc needs minutes and gigabytes for."""
-        A, b, c = self._tableau()
         n, y, t, q = self.n, self._y, self._t, self._q
         f = self._rhs(t, y, q)
         outputs = [f, ca.jacobian(f, y)]
@@ -375,23 +468,23 @@ class RK8Flow(RK4Flow):
             outputs.append(ca.jtimes(f, q, _selection(self.n_q, self.sens_index)))
         parts = ca.Function("rk8_stage_parts", [y, t, q], outputs)
         state = ca.MX.sym("state", n + 1 + n * self.n_sens)
-        qm = ca.MX.sym("q", self.n_q)
+        qm, h = ca.MX.sym("q", self.n_q), ca.MX.sym("h")
         ym, tm = state[:n], state[n]
         S = ca.reshape(state[n + 1:], n, self.n_sens)
-        h = self.h
         k, dk = [], []
-        for i in range(len(b)):
-            Yi = ym + h * sum((A[i, j] * k[j] for j in range(i) if A[i, j] != 0.0), ca.MX.zeros(n))
-            dYi = S + h * sum((A[i, j] * dk[j] for j in range(i) if A[i, j] != 0.0), ca.MX.zeros(n, self.n_sens))
-            values = parts(Yi, tm + c[i] * h, qm)
+        for i in range(len(_DOP853_C)):
+            row = _DOP853_A.get(i, {})
+            Yi = ym + h * sum((a * k[j] for j, a in row.items()), ca.MX.zeros(n))
+            dYi = S + h * sum((a * dk[j] for j, a in row.items()), ca.MX.zeros(n, self.n_sens))
+            values = parts(Yi, tm + _DOP853_C[i] * h, qm)
             dKi = ca.mtimes(values[1], dYi)
             if self.sens_index:
                 dKi = ca.horzcat(dKi[:, :n], dKi[:, n:] + values[2])
             k.append(values[0])
             dk.append(dKi)
-        y_next = ym + h * sum((b[i] * k[i] for i in range(len(b)) if b[i] != 0.0), ca.MX.zeros(n))
-        S_next = S + h * sum((b[i] * dk[i] for i in range(len(b)) if b[i] != 0.0), ca.MX.zeros(n, self.n_sens))
-        return ca.Function("rk4_sens_step", [state, qm], [ca.vertcat(y_next, tm + h, ca.vec(S_next))])
+        y_next = ym + h * sum((b * k[i] for i, b in _DOP853_B.items()), ca.MX.zeros(n))
+        S_next = S + h * sum((b * dk[i] for i, b in _DOP853_B.items()), ca.MX.zeros(n, self.n_sens))
+        return ca.Function("rk4_sens_step", [state, qm, h], [ca.vertcat(y_next, tm + h, ca.vec(S_next))])
 
 
 class _CasadiIntegratorFlow(FlowMap):

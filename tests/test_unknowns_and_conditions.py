@@ -113,6 +113,72 @@ def test_jit_gives_the_same_answer_and_is_cached():
     assert other.success and not other.stats["compiled"]
 
 
+def test_one_compiled_library_serves_every_step_and_segment_count(tmp_path, monkeypatch):
+    # The step count is a loop bound at run time, not a constant of the code: refined steps, the error
+    # estimate's finer and coarser flows and other segment counts load the library compiled once.
+    monkeypatch.setenv("CASBVP_CACHE", str(tmp_path))
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x - 0.2*v + 0.1*x^3"}, {})
+    bvp = casbvp.BVP(model, (0.0, 3.0), casbvp.LinearBC.from_values(model, {"x": 0.1}, {"x": 0.05}))
+    for integrator in ("rk4", "rk8"):
+        first = casbvp.solve(bvp, segments=4, integrator=integrator, step=0.01, jit=True, accuracy=1e-6)
+        assert first.stats["jit"] and first.stats["compiled"]
+        for segments, step in ((4, 0.005), (7, 0.03), (1, 0.001)):
+            compiled = casbvp.solve(bvp, segments=segments, integrator=integrator, step=step, jit=True, accuracy=1e-6,
+                                    throw=False)
+            plain = casbvp.solve(bvp, segments=segments, integrator=integrator, step=step, accuracy=1e-6, throw=False)
+            assert compiled.stats["jit"] and not compiled.stats["compiled"]
+            assert compiled.status is plain.status
+            # The loop calls the generated step as CasADi's map does (no FMA contraction): the same
+            # numbers, up to eps x conditioning x |y| for a compiler that fuses anyway (see above).
+            np.testing.assert_allclose(compiled.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
+            assert compiled.error_estimate == pytest.approx(plain.error_estimate, rel=1e-6, abs=1e-14)
+            t = np.linspace(0.0, 3.0, 301)
+            np.testing.assert_allclose(compiled(t), plain(t), rtol=0, atol=1e-13)
+    assert len(list((tmp_path / "jit").glob("*.so"))) == 2  # one library per integrator
+
+
+@pytest.mark.parametrize("flow, sens_index, masses", [("rk4", (), 2), ("rk8", (2, 5), 2), ("rk4", (3,), 7), ("rk8", (), 7)])
+def test_compiled_sensitivities_equal_the_virtual_machine_s(flow, sens_index, masses):
+    # 2 masses: the step's Jacobian inlined; 7 (14 states): the large chains' sparse form.
+    from casbvp.integrators import RK4Flow, RK8Flow
+
+    model = casbvp.chain([1.0 + i for i in range(masses)], [2.0] * masses, k3=[0.5] * masses, c=[0.1] * masses,
+                         gamma=[0.05] * masses)  # nonlinear: the sensitivities depend on the state
+    q = np.concatenate([model.param_values(), np.zeros(len(model.inputs))])
+    Y = np.random.default_rng(5).normal(size=(model.n_states, 6)) * 0.5
+    flow_class = {"rk4": RK4Flow, "rk8": RK8Flow}[flow]
+    plain = flow_class(model, np.linspace(0.0, 12.0, 7), 30, sens_index)
+    compiled = flow_class(model, np.linspace(0.0, 12.0, 7), 30, sens_index)
+    compiled.jit()
+    end, S = plain.sensitivities(Y, q)
+    end_c, S_c = compiled.sensitivities(Y, q)
+    assert S_c.shape == S.shape == (model.n_states, model.n_states + len(sens_index), 6)
+    np.testing.assert_allclose(end_c, end, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(S_c, S, rtol=1e-13, atol=1e-14 * np.abs(S).max())
+    np.testing.assert_allclose(compiled.propagate(Y, q), end, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(compiled.propagate_one(Y[:, 2], 2, q), end[:, 2], rtol=1e-14, atol=1e-15)
+
+
+def test_the_eighth_order_tableau_is_scipy_s_dop853():
+    # casbvp keeps DOP853's coefficients as text (importing scipy.integrate costs more than a solve).
+    from scipy.integrate._ivp import dop853_coefficients as dop853
+
+    from casbvp.integrators import _DOP853_A, _DOP853_B, _DOP853_C
+
+    stages = dop853.N_STAGES
+    A = np.zeros((stages, stages))
+    for i, row in _DOP853_A.items():
+        for j, value in row.items():
+            A[i, j] = value
+    B = np.zeros(stages)
+    for i, value in _DOP853_B.items():
+        B[i] = value
+    # Decimal literals parse to the same doubles everywhere.
+    np.testing.assert_array_equal(A, dop853.A[:stages, :stages])
+    np.testing.assert_array_equal(B, dop853.B)
+    np.testing.assert_array_equal(np.array(_DOP853_C), dop853.C[:stages])
+
+
 def test_step_that_does_not_divide_the_segment_is_reported():
     bvp = casbvp.load("table4-set1-fdv")
     sol = casbvp.solve(bvp, segments=10, step=0.03, throw=False)
