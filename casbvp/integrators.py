@@ -17,6 +17,7 @@ CVODES and collocation use CasADi's integrators and their own sensitivity machin
 
 from __future__ import annotations
 
+import cmath
 import functools
 import hashlib
 import math
@@ -635,9 +636,26 @@ def choose_step(omega_max: float, H: float, step: float | None, h_omega: float =
 MAX_TOTAL_STEPS = 10_000_000
 
 
+def oscillation_step_error(integrator: str, h_omega: float) -> float:
+    """|exp(iθ) - R(iθ)| at θ = h·ω: the error one step of the fixed-step method (R its stability
+    function) makes on a harmonic oscillation of frequency ω and unit amplitude."""
+    z = 1j * h_omega
+    if integrator == "rk4":
+        R = 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+    elif integrator == "rk8":
+        k = []  # the stages' values on y' = λy, y = 1, as multiples of y
+        for i in range(len(_DOP853_C)):
+            k.append(1 + z * sum(a * k[j] for j, a in _DOP853_A.get(i, {}).items()))
+        R = 1 + z * sum(b * k[i] for i, b in _DOP853_B.items())
+    else:
+        raise ValueError(f"no stability function for {integrator!r}")
+    return abs(cmath.exp(z) - R)
+
+
 def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, atol=None, sens_index=(),
-              omega_max: float = 1.0, degree: int = 3):
-    """Build the flow map named ``integrator``; returns (flow, note about the step or None)."""
+              omega_max: float = 1.0, degree: int = 3, h_omega: float | None = None):
+    """Build the flow map named ``integrator``; returns (flow, note about the step or None).
+    Without ``step``, the step is h·ω_max = ``h_omega`` (default: DEFAULT_H_OMEGA's)."""
     if integrator not in INTEGRATORS:
         raise InputError(f"unknown integrator {integrator!r}; expected one of: {', '.join(INTEGRATORS)}")
     H = float(t_nodes[1] - t_nodes[0])
@@ -648,7 +666,7 @@ def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, 
             if not (value > 0 and math.isfinite(value)):
                 raise InputError(f"`{name}` must be a positive number, got {value}")
         return CvodesFlow(model, t_nodes, rtol, atol, sens_index), None
-    count, used, note = choose_step(omega_max, H, step, DEFAULT_H_OMEGA[integrator])
+    count, used, note = choose_step(omega_max, H, step, h_omega or DEFAULT_H_OMEGA[integrator])
     total = count * (len(t_nodes) - 1)
     if total > MAX_TOTAL_STEPS:
         raise InputError(f"`step` {used:.3g} s over {t_nodes[-1] - t_nodes[0]:g} s means {total:.2e} steps in all; "

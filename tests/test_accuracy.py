@@ -247,6 +247,27 @@ def test_refinement_is_recorded_and_starts_from_the_last_solution():
     assert sol.stats["iterations"] <= 3
 
 
+def test_the_first_step_is_predicted_where_that_saves_a_solve():
+    from casbvp.integrators import DEFAULT_H_OMEGA
+    from casbvp.solvers.accuracy import first_h_omega
+
+    bvp = casbvp.load("table4-set1-fdv").replace(solver_options={})  # the integrator left to the accuracy: rk8
+    omega, _ = bvp.horizon_rates()
+    predicted = first_h_omega("rk8", 1e-8, omega, 100.0)
+    # The default step's error is tens of times the accuracy: shortened, by at most half.
+    assert 0.5 * DEFAULT_H_OMEGA["rk8"] <= predicted < DEFAULT_H_OMEGA["rk8"]
+    # RK4's default step is far from what 1e-8 needs (its solve is cheap, and its measured error aims
+    # the refinement); at 1e-4 the default step is fine.
+    assert first_h_omega("rk4", 1e-8, omega, 100.0) is None
+    assert first_h_omega("rk8", 1e-4, omega, 100.0) is None
+    sol = casbvp.solve(bvp, accuracy=1e-8)
+    assert sol.stats["integrator"] == "rk8" and len(sol.stats["refinements"]) == 1
+    assert sol.stats["step"] * omega == pytest.approx(predicted, rel=0.1)  # whole steps per segment
+    bc = bvp.bc
+    exact = exact_linear(bvp.model, bvp.param_vector, bc.A, bc.B, bc.C, 0.0, 100.0)
+    assert sol.success and _true_error(sol, exact) <= 1e-8
+
+
 def test_a_fixed_step_is_kept_and_the_verdict_still_applies():
     bvp = casbvp.load("table4-set1-fdv")
     sol = casbvp.solve(bvp, step=0.02, throw=False)

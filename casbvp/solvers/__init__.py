@@ -19,7 +19,7 @@ from .newton import newton
 from .scipy_bvp import scipy_bvp
 from ..stability import finite_time_growth
 from .accuracy import (DEFAULT_ACCURACY, MAX_REFINEMENTS, MIN_ACCURACY, RK8_BELOW, SAFETY, conditioning_converges,
-                       estimate, refined_settings, residual_error, rounding_floor, state_scales)
+                       estimate, first_h_omega, refined_settings, residual_error, rounding_floor, state_scales)
 from .shooting import Transcription, conditioning, default_segments, factorize, segment_blocks, simulate_nodes, verify
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
@@ -172,7 +172,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         integrator = "rk4" if rk4 else "rk8"
     attempt = dict(segments=settings["segments"], integrator=integrator, step=settings["step"],
                    rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, accuracy=accuracy,
-                   max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options)
+                   max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options,
+                   h_omega=_first_h_omega(bvp, integrator, settings["step"], accuracy, estimate_error))
     solution = _solve_once(bvp, name, settings["guess"], started=started, **attempt)
     # The limits cover the fallback steps together: every run of the fallback in this solve (the
     # retry with rk4, a refined step solved afresh) gets the seconds and continuation steps that
@@ -201,7 +202,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
             # The eighth-order step chosen for the accuracy is long: on large-amplitude nonlinear
             # solutions (the thesis's 3-DOF chains at 1e4 m/s) Newton and the continuation lose their
             # way where RK4's shorter default step keeps them; the error control then refines it.
-            attempt = {**attempt, "integrator": "rk4"}
+            attempt = {**attempt, "integrator": "rk4",
+                       "h_omega": _first_h_omega(bvp, "rk4", settings["step"], accuracy, estimate_error)}
             second = rescue(_solve_once(bvp, name, settings["guess"], started=started, **attempt), attempt)
             if second.discretely_solved:
                 second.message += " (the eighth-order default step did not solve it; solved with rk4)"
@@ -361,12 +363,24 @@ def _describe_settings(settings: dict) -> str:
     return ", ".join(f"{key} {value:.3g}" for key, value in settings.items())
 
 
+def _first_h_omega(bvp, integrator, step, accuracy, estimate_error) -> float | None:
+    """The first step's h·ω_max when the error control picks the step (see accuracy.first_h_omega)."""
+    if step is not None or not estimate_error:
+        return None
+    try:
+        omega, _ = bvp.horizon_rates()
+    except InputError:  # said where the step is chosen
+        return None
+    return first_h_omega(integrator, accuracy, omega, bvp.b - bvp.a)
+
+
 def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, accuracy, max_iter, verbose,
-                estimate_error, method_options, started=None, deadline=None) -> Solution:
+                estimate_error, method_options, started=None, deadline=None, h_omega=None) -> Solution:
     """One solve with fixed settings (no fallback); ``deadline`` (a ``time.perf_counter()`` value,
-    newton only) stops its iteration once passed."""
+    newton only) stops its iteration once passed; ``h_omega`` sets the step where none is given."""
     started = time.perf_counter() if started is None else started
-    tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
+    tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit,
+                       h_omega=h_omega)
     z0 = tr.initial(guess)
     build_done = time.perf_counter()
     lazy_before = tr.flow.build_seconds

@@ -276,3 +276,36 @@ def refined_settings(flow, error: float, accuracy: float) -> dict | None:
     if per_segment * flow.n_segments > MAX_TOTAL_STEPS:
         return None
     return {"step": flow.H / per_segment}
+
+
+def first_h_omega(integrator: str, accuracy: float, omega: float, length: float) -> float | None:
+    """The h·ω_max of the error control's first solve where it is predicted to save a refinement;
+    None: the integrator's default (DEFAULT_H_OMEGA).
+
+    The prediction is the linearization's: its fastest mode, an oscillation of frequency ω over
+    the whole interval, drifts by the method's error per step on it times the number of steps,
+    ``length·ω/θ · |exp(iθ) - R(iθ)|`` at θ = h·ω, relative to its amplitude.  That bounds the error
+    of the solutions seen (the fastest mode is rarely the largest: 7x above the estimate on the
+    benchmark's table4-set1-fdv, for RK4 and rk8 alike), so it is trusted only to shorten the
+    default step by at most half: where it asks for more, the default step's solve costs at most
+    half the final one, and its measured error aims the refinement better than the prediction.
+    Where it shortens the step, the first solve is usually the last (rk8 at 1e-8 and the
+    default's error tens of times the accuracy: the default step's solve was thrown away).
+    """
+    from ..integrators import DEFAULT_H_OMEGA, oscillation_step_error
+
+    if integrator not in ORDERS or not (omega > 0 and math.isfinite(omega) and length > 0):
+        return None
+    default = DEFAULT_H_OMEGA[integrator]
+    target = TARGET * accuracy
+
+    def predicted(theta: float) -> float:
+        return length * omega / theta * oscillation_step_error(integrator, theta)
+
+    if predicted(default) <= target or predicted(0.5 * default) > target:
+        return None
+    low, high = 0.5 * default, default  # predicted(low) <= target < predicted(high)
+    for _ in range(40):
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if predicted(middle) <= target else (low, middle)
+    return low

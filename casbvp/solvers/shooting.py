@@ -103,7 +103,8 @@ def jacobian_layout(n: int, M: int, q: int, r: int) -> tuple[np.ndarray, ...]:
 class Transcription:
     """The multiple-shooting system of one BVP for one integrator and segment count."""
 
-    def __init__(self, bvp, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None, jit=False):
+    def __init__(self, bvp, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None, jit=False,
+                 h_omega=None):
         started = time.perf_counter()
         self.bvp = bvp
         model = bvp.model
@@ -128,10 +129,11 @@ class Transcription:
                 omega, _ = bvp.horizon_rates()
             except InputError:
                 omega = 0.0
-        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit))
+        h_omega = None if step is not None else h_omega  # a given step wins
+        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit), h_omega)
         self.flow, self.step_note, self.jit_note, self.compile_report = _flow_for(
             model, key, lambda: make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
-                                          sens_index=self.unknown_index, omega_max=omega), jit)
+                                          sens_index=self.unknown_index, omega_max=omega, h_omega=h_omega), jit)
         self._bc = bvp.bc_derivatives()
         self._bc_values = bvp.bc_numeric()
         self.n_rows_bc = self._bc.size1_out(0)
@@ -236,7 +238,13 @@ class Transcription:
         elif isinstance(guess, str):
             raise InputError(f"unknown guess {guess!r}; expected 'zeros', 'simulate', a number, an array, a callable or a Solution")
         elif hasattr(guess, "y_nodes") and callable(guess):
-            Y = np.asarray(guess(t), dtype=float)
+            nodes = getattr(guess, "t_nodes", None)
+            if nodes is not None and np.shape(nodes) == t.shape and np.array_equal(nodes, t):
+                # A solution on these very nodes (a refined step starts from the last one): its node
+                # states, not a re-integration of every segment from them.
+                Y = np.array(guess.y_nodes, dtype=float)
+            else:
+                Y = np.asarray(guess(t), dtype=float)
             known = getattr(guess, "params", {})
             p_unknown = np.array([known.get(name, bvp.unknowns[name]) for name in bvp.unknowns], dtype=float)
         elif callable(guess):
