@@ -265,12 +265,12 @@ typedef int (*casbvp_eval)(const casadi_real**, casadi_real**, casadi_int*, casa
 typedef int (*casbvp_work)(casadi_int*, casadi_int*, casadi_int*, casadi_int*);
 
 /* From each of the M start states (rows of `starts`, `width` entries each), `steps` steps of the
-   step function (state, q, h) -> state: the last state of each start in row i of `out` or, with
-   `record`, every state in rows i*steps ... (i+1)*steps - 1.  Returns 0, or nonzero when a step
-   failed or memory ran out. */
+   step function (state, q, h) -> state, of length h or, where `hs` is given, hs[i] from start i:
+   the last state of each start in row i of `out` or, with `record`, every state in rows
+   i*steps ... (i+1)*steps - 1.  Returns 0, or nonzero when a step failed or memory ran out. */
 static int casbvp_repeat(casbvp_eval eval, casbvp_work work, casadi_int width, const casadi_real* starts,
-                         const casadi_real* q, casadi_real h, casadi_int M, casadi_int steps, int record,
-                         casadi_real* out) {
+                         const casadi_real* q, casadi_real h, const casadi_real* hs, casadi_int M,
+                         casadi_int steps, int record, casadi_real* out) {
   casadi_int sz_arg = 0, sz_res = 0, sz_iw = 0, sz_w = 0, i, k;
   const casadi_real** arg = 0;
   casadi_real **res = 0, *w = 0, *a, *b, *swap;
@@ -294,7 +294,7 @@ static int casbvp_repeat(casbvp_eval eval, casbvp_work work, casadi_int width, c
     for (k = 0; k < steps; ++k) {
       arg[0] = a;
       arg[1] = q;
-      arg[2] = &h;
+      arg[2] = hs ? hs + i : &h;
       res[0] = b;
       if (eval(arg, res, iw, w, 0)) {
         flag = 1;
@@ -317,8 +317,9 @@ done:
 """
 _STEPPER_KIND_C = r"""
 CASADI_SYMBOL_EXPORT int casbvp_steps_{kind}(const casadi_real* starts, const casadi_real* q, casadi_real h,
-                                          casadi_int M, casadi_int steps, int record, casadi_real* out) {{
-  return casbvp_repeat({name}, {name}_work, {width}, starts, q, h, M, steps, record, out);
+                                          const casadi_real* hs, casadi_int M, casadi_int steps, int record,
+                                          casadi_real* out) {{
+  return casbvp_repeat({name}, {name}_work, {width}, starts, q, h, hs, M, steps, record, out);
 }}
 CASADI_SYMBOL_EXPORT casadi_int casbvp_width_{kind}(void) {{ return {width}; }}
 CASADI_SYMBOL_EXPORT casadi_int casbvp_n_q_{kind}(void) {{ return {n_q}; }}
@@ -341,8 +342,8 @@ class Stepper:
             self._run, self.width, self._n_q = {}, {}, {}
             for kind in kinds:
                 run = getattr(handle, f"casbvp_steps_{kind}")
-                run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_longlong,
-                                ctypes.c_longlong, ctypes.c_int, ctypes.c_void_p]
+                run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p,
+                                ctypes.c_longlong, ctypes.c_longlong, ctypes.c_int, ctypes.c_void_p]
                 run.restype = ctypes.c_int
                 self._run[kind] = run
                 for table, what in ((self.width, "width"), (self._n_q, "n_q")):
@@ -353,9 +354,9 @@ class Stepper:
             raise _Untrusted(_first_line(err)) from None
         self._handle = handle  # kept: the functions live as long as the library stays loaded
 
-    def run(self, kind: str, starts, q, h: float, steps: int, record: bool = False):
-        """``steps`` steps of length ``h`` from each row of ``starts`` (M x width): the last
-        states (M x width) or, with ``record``, every state (M·steps x width)."""
+    def run(self, kind: str, starts, q, h, steps: int, record: bool = False):
+        """``steps`` steps of length ``h`` (a number, or one per start) from each row of ``starts``
+        (M x width): the last states (M x width) or, with ``record``, every state (M·steps x width)."""
         import numpy as np
 
         starts = np.ascontiguousarray(starts, dtype=float)
@@ -365,10 +366,15 @@ class Stepper:
             raise ValueError(f"compiled {kind} steps take starts of shape (M, {width}) and {self._n_q[kind]} "
                              f"parameters, got {starts.shape} and {q.size}")
         M, steps = starts.shape[0], int(steps)
+        hs = None
+        if np.ndim(h):
+            hs = np.ascontiguousarray(h, dtype=float).reshape(-1)
+            if hs.size != M:
+                raise ValueError(f"one step length per start: {M} expected, got {hs.size}")
         out = np.empty((M * steps if record else M, width))
         if M and steps:
-            flag = self._run[kind](starts.ctypes.data, q.ctypes.data, float(h), M, steps, int(record),
-                                   out.ctypes.data)
+            flag = self._run[kind](starts.ctypes.data, q.ctypes.data, 0.0 if hs is not None else float(h),
+                                   None if hs is None else hs.ctypes.data, M, steps, int(record), out.ctypes.data)
             if flag:
                 raise RuntimeError(f"compiled {kind} steps failed ({'out of memory' if flag == 2 else 'a step'})")
         elif not record:

@@ -309,9 +309,10 @@ class RK4Flow(FlowMap):
         self._jitted = True
 
     def _compiled(self, kind: str, Y0: np.ndarray, t0: np.ndarray, q: np.ndarray, steps: int | None = None,
-                  record: bool = False) -> np.ndarray:
-        """The compiled steps from the states Y0 (n x M) at the times t0: the last state of each
-        start (M x width), or with ``record`` every one (M·steps x width)."""
+                  record: bool = False, h=None) -> np.ndarray:
+        """The compiled steps (of length ``h``: the flow's, or one per start) from the states Y0
+        (n x M) at the times t0: the last state of each start (M x width), or with ``record`` every
+        one (M·steps x width)."""
         n = self.n
         Y0 = np.asarray(Y0, dtype=float).reshape(n, -1)
         q = np.asarray(q, dtype=float).reshape(-1)
@@ -322,7 +323,8 @@ class RK4Flow(FlowMap):
         starts[:, n] = t0
         if kind == "sens":
             starts[:, n + 1:] = np.vstack([np.eye(n), np.zeros((len(self.sens_index), n))]).reshape(-1)
-        return self._stepper.run(kind, starts, q, self.h, self.steps_per_segment if steps is None else steps, record)
+        return self._stepper.run(kind, starts, q, self.h if h is None else h,
+                                 self.steps_per_segment if steps is None else steps, record)
 
     def propagate(self, Y0: np.ndarray, q: np.ndarray) -> np.ndarray:
         if self._stepper is None:
@@ -356,42 +358,45 @@ class RK4Flow(FlowMap):
         k4 = self._rhs(t + h, y + h * k3, q)
         return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    def _segment_grid(self, y0: np.ndarray, t0: float, q: np.ndarray, steps: int) -> np.ndarray:
-        """The states after each of the first ``steps`` steps of a segment, n x steps."""
+    def _grids(self, Y_nodes: np.ndarray, segments: np.ndarray, q: np.ndarray, steps: int) -> np.ndarray:
+        """The states after each of the first ``steps`` steps of the given segments, n x steps x len(segments)."""
+        n = self.n
+        if self._stepper is not None:  # a call for as many segments as about 16 MB of states hold
+            chunk = max(1, 2_000_000 // (steps * (n + 1)))
+            parts = []
+            for first in range(0, segments.size, chunk):
+                part = segments[first: first + chunk]
+                out = self._compiled("flow", Y_nodes[:, part], self.t_nodes[part], q, steps=steps, record=True)
+                parts.append(out[:, :n].reshape(part.size, steps, n).transpose(2, 1, 0))
+            return np.concatenate(parts, axis=2)
+        return np.stack([np.array(self._trajectory(np.append(Y_nodes[:, i], self.t_nodes[i]), q, self.h))[:n, :steps]
+                         for i in segments], axis=2)
+
+    def _partial_steps(self, Y0: np.ndarray, t0: np.ndarray, h: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """One step of its own length from each column of Y0 at the times t0."""
         if self._stepper is not None:
-            return self._compiled("flow", y0, np.array([t0]), q, steps=steps, record=True)[:, : self.n].T
-        return np.array(self._trajectory(np.append(y0, t0), q, self.h))[: self.n, :steps]
+            return self._compiled("flow", Y0, t0, q, steps=1, h=h)[:, : self.n].T
+        return np.array(self._step_h.map(h.size)(Y0, t0[None, :], h[None, :], q))
 
     def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         segments = self.segment_of(t)
-        out = np.empty((self.n, t.size))
-        # Group the times by segment once (sorting), so the work is one pass over the segments
-        # touched plus one over the times, not their product.
-        order = np.argsort(segments, kind="stable")
-        touched, starts = np.unique(segments[order], return_index=True)
-        bounds = np.append(starts, order.size)
-        for i, lo, hi in zip(touched, bounds[:-1], bounds[1:]):
-            mask = order[lo:hi]
-            t_i = self.t_nodes[i]
-            offset = (t[mask] - t_i) / self.h
-            k = np.clip(np.floor(offset + 1e-9).astype(int), 0, self.steps_per_segment)
-            remainder = t[mask] - (t_i + k * self.h)
-            remainder[np.abs(remainder) < 1e-12 * max(1.0, self.h)] = 0.0
-            # Only as many steps as the latest time needs: none for times at the node itself (a
-            # guess from a solution on the same nodes).
-            last = int(k.max())
-            grid = Y_nodes[:, i: i + 1]
-            if last:
-                grid = np.hstack([grid, self._segment_grid(Y_nodes[:, i], t_i, q, last)])
-            starts = grid[:, k]
-            need = remainder != 0.0
-            values = starts.copy()
-            if np.any(need):
-                step = self._step_h.map(int(need.sum()))
-                values[:, need] = np.array(step(starts[:, need], (t_i + k[need] * self.h)[None, :],
-                                                remainder[need][None, :], q))
-            out[:, mask] = values
+        t_i = self.t_nodes[segments]
+        k = np.clip(np.floor((t - t_i) / self.h + 1e-9).astype(int), 0, self.steps_per_segment)
+        remainder = t - (t_i + k * self.h)
+        remainder[np.abs(remainder) < 1e-12 * max(1.0, self.h)] = 0.0
+        out = Y_nodes[:, segments].astype(float)
+        # Whole steps from the node that precedes each time, as many as the latest time of a segment
+        # needs (none for times at a node: a guess read from a solution on the same nodes).
+        later = k > 0
+        if np.any(later):
+            touched, where = np.unique(segments[later], return_inverse=True)
+            grids = self._grids(Y_nodes, touched, q, int(k[later].max()))
+            out[:, later] = grids[:, k[later] - 1, where]
+        # Then one partial step for the times between the steps' ends, all at once.
+        need = remainder != 0.0
+        if np.any(need):
+            out[:, need] = self._partial_steps(out[:, need], t_i[need] + k[need] * self.h, remainder[need], q)
         return out
 
     def describe(self) -> dict:

@@ -16,6 +16,7 @@ along the trajectory; unknown parameters (a period, an eigenvalue) relative to `
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -278,6 +279,7 @@ def refined_settings(flow, error: float, accuracy: float) -> dict | None:
     return {"step": flow.H / per_segment}
 
 
+@functools.lru_cache(maxsize=256)  # the same problem solved again (sweeps, continuation, benchmarks)
 def first_h_omega(integrator: str, accuracy: float, omega: float, length: float) -> float | None:
     """The h·ω_max of the error control's first solve where it is predicted to save a refinement;
     None: the integrator's default (DEFAULT_H_OMEGA).
@@ -305,7 +307,7 @@ def first_h_omega(integrator: str, accuracy: float, omega: float, length: float)
     if predicted(default) <= target or predicted(0.5 * default) > target:
         return None
     low, high = 0.5 * default, default  # predicted(low) <= target < predicted(high)
-    for _ in range(40):
+    for _ in range(24):  # to 3e-8 of the step: far finer than whole steps per segment
         middle = 0.5 * (low + high)
         low, high = (middle, high) if predicted(middle) <= target else (low, middle)
     return low
