@@ -1,14 +1,25 @@
 """What the accuracy control costs, and how fast casbvp reaches 1e-8 against solve_bvp.
 
-On the bundled table4-set1-fdv (linear 2-DOF chain over 100 s, exact by the matrix exponential):
+On the benchmark suite's problems (a) and (b) (benchmarks/bench_suite.py):
 
-* ``casbvp.solve(bvp, accuracy=1e-8, jit=True)`` with the integrator left free (rk8), warm cache:
-  the refinement picks the step; the true error is measured on 2001 points;
+(a) the bundled table4-set1-fdv (linear 2-DOF chain over 100 s, exact by the matrix exponential);
+(b) Table 10 set 1, combination 4, case d (nonlinear, damped 2-DOF) over 100 s, conditions read off an
+    IVP; its reference is newton with CVODES at rtol = atol = 1e-14, checked against an rk8 solve to
+    1e-11 (the difference is printed).
+
+For each:
+
+* ``casbvp.solve(bvp, accuracy=1e-8, jit=True)`` with the integrator left free (rk8), warm cache: the
+  error control picks the step; the true error is measured on 2001 points;
 * the same solve at the step it ended on, given by hand (one solve, error estimate included), and
   the ratio of the two: the accuracy control's overhead;
-* scipy's solve_bvp with analytic Jacobians, its tol tightened until its true error is <= 1e-8,
-  over a few uniform initial meshes (the fastest that meets it);
-* ``casbvp solve table4-set1-fdv --json --jit`` end to end (warm cache).
+* scipy's solve_bvp with analytic Jacobians (the suite's DirectScipy), its tol tightened until its
+  true error is <= 1e-8, over uniform initial meshes of 20 to 160 nodes per period (the fastest that
+  meets it, as the suite tunes it at 1e-6).
+
+Then ``casbvp solve table4-set1-fdv --json`` end to end, with and without ``--jit``, warm caches
+(the jit library, and the interpreter's bytecode: written to a temporary PYTHONPYCACHEPREFIX, as an
+installed package has it), and what its imports cost alone.
 
 Every figure comes from one run on one machine; the load average is printed beside them.
 Run from the repository root:  .venv/bin/python benchmarks/bench_accuracy.py
@@ -26,97 +37,110 @@ import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy.linalg  # noqa: E402
-from scipy.integrate import solve_bvp  # noqa: E402
 
 import casbvp  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_suite as suite  # noqa: E402
+
 ACCURACY = 1e-8
 REPEATS = 5
-
-bvp = casbvp.load("table4-set1-fdv")
-free = bvp.replace(solver_options={})  # the file fixes rk4; leave the integrator to the accuracy
-J = np.asarray(bvp.model.jacobian(0.0, np.zeros(4), bvp.param_vector), dtype=float)
-A, B, C = (np.asarray(x, dtype=float) for x in (bvp.bc.A, bvp.bc.B, bvp.bc.C))
-YA = np.linalg.solve(A + B @ scipy.linalg.expm(100.0 * J), C)
-T = np.linspace(0.0, 100.0, 2001)
-EXACT = np.column_stack([scipy.linalg.expm(t * J) @ YA for t in T])
-SCALE = np.abs(EXACT).max(axis=1)
+SCIPY_REPEATS = 3
+SCIPY_DENSITIES = (20, 40, 80, 160)  # initial mesh nodes per period of the fastest mode
+SCIPY_TOLS = (1e-7, 5e-8, 2e-8, 1e-8, 5e-9, 2e-9, 1e-9, 5e-10, 2e-10, 1e-10)
 
 
-def error(values) -> float:
-    values = np.asarray(values, dtype=float)
-    return float(np.max(np.abs(values - EXACT).max(axis=1) / SCALE)) if np.all(np.isfinite(values)) else np.inf
-
-
-def median(call):
+def median(call, repeats=REPEATS):
     times, result = [], None
-    for _ in range(REPEATS):
+    for _ in range(repeats):
         started = time.perf_counter()
         result = call()
         times.append(time.perf_counter() - started)
     return statistics.median(times), result
 
 
-def scipy_at_accuracy():
-    n = bvp.n_states
+def reference_b(p) -> None:
+    """Problem (b)'s reference on its 2001 points: CVODES at 1e-14, checked against rk8 to 1e-11."""
+    segments = max(suite.default_segments(p.bvp), 20)
+    cvodes = casbvp.solve(p.bvp, "newton", integrator="cvodes", rtol=1e-14, atol=1e-14, segments=segments,
+                          throw=False, estimate_error=False)
+    rk8 = casbvp.solve(p.bvp, accuracy=1e-11, jit=True, throw=False)
+    assert cvodes.discretely_solved, cvodes.message
+    p.reference = suite.sample(cvodes, p.t)
+    check = suite.rel_error(suite.sample(rk8, p.t), p.reference)
+    print(f"  reference (b): CVODES 1e-14 on {segments} segments; rk8 at accuracy 1e-11 ({rk8.status.value}, "
+          f"estimate {rk8.error_estimate:.1e}) differs from it by {check:.1e}")
 
-    def fun(t, y):
-        return J @ y
 
-    def fun_jac(t, y):
-        return np.repeat(J[:, :, None], y.shape[1], axis=2)
+def measure(p) -> dict:
+    bvp = p.bvp.replace(solver_options={})  # a file's integrator (rk4) would be kept: leave it to the accuracy
+    casbvp.solve(bvp, accuracy=ACCURACY, jit=True)  # compile and fill the cache
+    seconds, sol = median(lambda: casbvp.solve(bvp, accuracy=ACCURACY, jit=True))
+    step, integrator, M = sol.stats["step"], sol.stats["integrator"], len(sol.t_nodes) - 1
+    error = suite.rel_error(suite.sample(sol, p.t), p.reference)
+    solves = ", ".join(f"h = {entry['step']:.4g} s" for entry in sol.stats["refinements"])
+    print(f"  casbvp accuracy={ACCURACY:g}: {seconds * 1e3:.1f} ms, {integrator}, {M} segments, "
+          f"{len(sol.stats['refinements'])} solve(s) ({solves}), estimate {sol.error_estimate:.2e}, "
+          f"true error {error:.2e} ({sol.status.value})")
+    by_hand = dict(integrator=integrator, step=step, segments=M, accuracy=ACCURACY, jit=True)
+    casbvp.solve(bvp, **by_hand)
+    hand_seconds, hand = median(lambda: casbvp.solve(bvp, **by_hand))
+    print(f"  the same step by hand: {hand_seconds * 1e3:.1f} ms ({hand.status.value}); the accuracy control "
+          f"costs {seconds / hand_seconds:.2f}x a single solve (goal <= 2)")
+    trials = []
+    best = suite.tune_scipy(p, SCIPY_DENSITIES, SCIPY_REPEATS, trials, target=ACCURACY, tols=SCIPY_TOLS,
+                            max_seconds=240.0)
+    out = {"seconds": seconds, "hand_seconds": hand_seconds, "error": error, "scipy": best}
+    if best is None or not best["reached"]:
+        print("  solve_bvp: no mesh and tol reached 1e-8" + (f" (best error {best['error']:.1e})" if best else ""))
+    else:
+        print(f"  solve_bvp: {best['direct_median_s'] * 1e3:.1f} ms (initial mesh {best['initial_nodes']}, tol "
+              f"{best['scipy_tol']:g}, final mesh {best['final_nodes']}, true error {best['error']:.2e}); casbvp is "
+              f"{best['direct_median_s'] / seconds:.1f}x faster (goal >= 50)")
+    return out
 
-    def bc(ya, yb):
-        return A @ ya + B @ yb - C
 
-    def bc_jac(ya, yb):
-        return A, B
-
-    best = None
-    for nodes in (2001, 5001, 10001):
-        x = np.linspace(0.0, 100.0, nodes)
-        for tol in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
-            seconds, res = median(lambda: solve_bvp(fun, bc, x, np.zeros((n, nodes)), fun_jac=fun_jac,
-                                                     bc_jac=bc_jac, tol=tol, max_nodes=2_000_000))
-            if res.success and error(res.sol(T)) <= ACCURACY:
-                if best is None or seconds < best[0]:
-                    best = (seconds, nodes, tol, error(res.sol(T)), res.x.size)
-                break
-    return best
+def end_to_end() -> None:
+    pycache = tempfile.mkdtemp(prefix="casbvp-bench-pyc-")
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = pycache  # bytecode, as an installed package has it
+    for flags in ([], ["--jit"]):
+        command = [sys.executable, "-m", "casbvp.cli", "solve", "table4-set1-fdv", "--json", *flags]
+        subprocess.run(command, capture_output=True, check=False, env=env)  # warm: bytecode, jit library
+        runs = []
+        for _ in range(REPEATS):
+            started = time.perf_counter()
+            out = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
+            runs.append(time.perf_counter() - started)
+        summary = json.loads(out.stdout)
+        solves = summary["stats"]["refinements"]
+        print(f"casbvp solve table4-set1-fdv --json {' '.join(flags)}: {statistics.median(runs):.2f} s end to end "
+              f"(min {min(runs):.2f} s; status {summary['status']}, {len(solves)} solves, final step "
+              f"{solves[-1]['step']:.4g} s, solve {summary['wall_time']:.3f} s; goal < 0.5 s)")
+    for what in ("pass", "import casbvp.cli", "import numpy, casadi", "import scipy.sparse",
+                 "import scipy.sparse.linalg"):
+        runs = []
+        for _ in range(REPEATS):
+            started = time.perf_counter()
+            subprocess.run([sys.executable, "-c", what], check=True, env=env)
+            runs.append(time.perf_counter() - started)
+        print(f"  python -c {what!r}: {statistics.median(runs) * 1e3:.0f} ms")
 
 
 def main():
     print(f"load average at start: {os.getloadavg()}")
-    casbvp.solve(free, accuracy=ACCURACY, jit=True)  # compile and fill the cache
-    seconds, sol = median(lambda: casbvp.solve(free, accuracy=ACCURACY, jit=True))
-    step, integrator, M = sol.stats["step"], sol.stats["integrator"], len(sol.t_nodes) - 1
-    print(f"casbvp accuracy={ACCURACY:g}: {seconds * 1e3:.1f} ms, {integrator} step {step:.4g} s, {M} segments, "
-          f"{len(sol.stats['refinements'])} solves, estimate {sol.error_estimate:.2e}, true error {error(sol(T)):.2e}")
-    casbvp.solve(free, integrator=integrator, step=step, segments=M, accuracy=ACCURACY, jit=True)
-    hand_seconds, hand = median(lambda: casbvp.solve(free, integrator=integrator, step=step, segments=M,
-                                                     accuracy=ACCURACY, jit=True))
-    print(f"the same step by hand: {hand_seconds * 1e3:.1f} ms ({hand.status.value}); accuracy control "
-          f"costs {seconds / hand_seconds:.2f}x a single solve (goal <= 2)")
-    best = scipy_at_accuracy()
-    if best is None:
-        print("solve_bvp: no mesh and tol reached 1e-8")
-    else:
-        scipy_seconds, nodes, tol, scipy_error, final_nodes = best
-        print(f"solve_bvp: {scipy_seconds * 1e3:.1f} ms (initial mesh {nodes}, tol {tol:g}, final mesh {final_nodes}, "
-              f"true error {scipy_error:.2e}); casbvp is {scipy_seconds / seconds:.1f}x faster (goal >= 50)")
-    command = [sys.executable, "-m", "casbvp.cli", "solve", "table4-set1-fdv", "--json", "--jit"]
-    subprocess.run(command, capture_output=True, check=False)
-    runs = []
-    for _ in range(REPEATS):
-        started = time.perf_counter()
-        out = subprocess.run(command, capture_output=True, text=True, check=False)
-        runs.append(time.perf_counter() - started)
-    summary = json.loads(out.stdout)
-    print(f"casbvp solve table4-set1-fdv --json --jit: {statistics.median(runs):.2f} s end to end "
-          f"(status {summary['status']}, goal < 0.5 s)")
+    for factory in (suite.problem_a, suite.problem_b):
+        p = factory()
+        print(p.label)
+        if p.exact is not None:
+            p.reference = p.exact(p.t)
+        else:
+            reference_b(p)
+        measure(p)
+    end_to_end()
     print(f"load average at end: {os.getloadavg()}")
 
 

@@ -41,7 +41,7 @@ import sys
 import tempfile
 
 CHILD = "--child" in sys.argv
-if not CHILD:
+if __name__ == "__main__" and not CHILD:  # imported (bench_accuracy.py), it leaves the caller's cache alone
     CACHE_DIR = tempfile.mkdtemp(prefix="casbvp-suite-cache-")
     os.environ["CASBVP_CACHE"] = CACHE_DIR  # before casbvp is imported; children inherit it
 
