@@ -17,7 +17,6 @@ CVODES and collocation use CasADi's integrators and their own sensitivity machin
 
 from __future__ import annotations
 
-import cmath
 import functools
 import hashlib
 import math
@@ -641,20 +640,32 @@ def choose_step(omega_max: float, H: float, step: float | None, h_omega: float =
 MAX_TOTAL_STEPS = 10_000_000
 
 
-def oscillation_step_error(integrator: str, h_omega: float) -> float:
-    """|exp(iθ) - R(iθ)| at θ = h·ω: the error one step of the fixed-step method (R its stability
-    function) makes on a harmonic oscillation of frequency ω and unit amplitude."""
-    z = 1j * h_omega
+@functools.cache
+def _error_series(integrator: str) -> tuple[tuple[int, float], ...]:
+    """(k, d_k) with exp(z) - R(z) = sum over k > p of d_k z^k, R the stability polynomial of the
+    fixed-step method of order p: d_k = 1/k! - b^T A^(k-1) 1 (no cancellation of the leading terms
+    that agree, as in evaluating exp(z) - R(z) directly)."""
     if integrator == "rk4":
-        R = 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+        A = {1: {0: 0.5}, 2: {1: 0.5}, 3: {2: 1.0}}
+        b, stages, order = {0: 1 / 6, 1: 1 / 3, 2: 1 / 3, 3: 1 / 6}, 4, 4
     elif integrator == "rk8":
-        k = []  # the stages' values on y' = λy, y = 1, as multiples of y
-        for i in range(len(_DOP853_C)):
-            k.append(1 + z * sum(a * k[j] for j, a in _DOP853_A.get(i, {}).items()))
-        R = 1 + z * sum(b * k[i] for i, b in _DOP853_B.items())
+        A, b, stages, order = _DOP853_A, _DOP853_B, len(_DOP853_C), 8
     else:
         raise ValueError(f"no stability function for {integrator!r}")
-    return abs(cmath.exp(z) - R)
+    power = [1.0] * stages  # A^(k-1) 1, stage by stage
+    series = []
+    for k in range(1, 31):
+        if k > 1:
+            power = [sum(a * power[j] for j, a in A.get(i, {}).items()) for i in range(stages)]
+        if k > order:
+            series.append((k, 1.0 / math.factorial(k) - sum(weight * power[i] for i, weight in b.items())))
+    return tuple(series)
+
+
+def rk_step_error(integrator: str, z: complex) -> float:
+    """|exp(z) - R(z)| at z = hλ: the error one step of the fixed-step method (R its stability
+    function) makes on y' = λy from y = 1 -- on a harmonic oscillation of unit amplitude for λ = iω."""
+    return abs(sum(d * z**k for k, d in _error_series(integrator)))
 
 
 def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, atol=None, sens_index=(),

@@ -247,19 +247,29 @@ def test_refinement_is_recorded_and_starts_from_the_last_solution():
     assert sol.stats["iterations"] <= 3
 
 
+def _eigenvalues(bvp):
+    J = bvp.model.jacobian(bvp.a, np.zeros(bvp.n_states), bvp.param_vector, bvp.input_vector)
+    return tuple(complex(value) for value in np.linalg.eigvals(J))
+
+
 def test_the_first_step_is_predicted_where_that_saves_a_solve():
     from casbvp.integrators import DEFAULT_H_OMEGA
     from casbvp.solvers.accuracy import first_h_omega
 
     bvp = casbvp.load("table4-set1-fdv").replace(solver_options={})  # the integrator left to the accuracy: rk8
     omega, _ = bvp.horizon_rates()
-    predicted = first_h_omega("rk8", 1e-8, omega, 100.0)
-    # The default step's error is tens of times the accuracy: shortened, by at most half.
+    predicted = first_h_omega("rk8", 1e-8, _eigenvalues(bvp), 100.0)
+    # Undamped: the default step's error is tens of times the accuracy: shortened, by at most half.
     assert 0.5 * DEFAULT_H_OMEGA["rk8"] <= predicted < DEFAULT_H_OMEGA["rk8"]
     # RK4's default step is far from what 1e-8 needs (its solve is cheap, and its measured error aims
-    # the refinement); at 1e-4 the default step is fine.
-    assert first_h_omega("rk4", 1e-8, omega, 100.0) is None
-    assert first_h_omega("rk8", 1e-4, omega, 100.0) is None
+    # the refinement); at 1e-6 the default step is fine.
+    assert first_h_omega("rk4", 1e-8, _eigenvalues(bvp), 100.0) is None
+    assert first_h_omega("rk8", 1e-6, _eigenvalues(bvp), 100.0) is None
+    # Damped (Table 10 set 1): the fast mode decays within 4 s, and with it its error; the default
+    # step suffices at 1e-8 (estimate 3e-10), and only 1e-10 shortens it.
+    damped = casbvp.load("table10-set1-comb4-d")
+    assert first_h_omega("rk8", 1e-8, _eigenvalues(damped), 100.0) is None
+    assert first_h_omega("rk8", 1e-10, _eigenvalues(damped), 100.0) is not None
     sol = casbvp.solve(bvp, accuracy=1e-8)
     assert sol.stats["integrator"] == "rk8" and len(sol.stats["refinements"]) == 1
     assert sol.stats["step"] * omega == pytest.approx(predicted, rel=0.1)  # whole steps per segment

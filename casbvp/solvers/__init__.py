@@ -363,15 +363,19 @@ def _describe_settings(settings: dict) -> str:
     return ", ".join(f"{key} {value:.3g}" for key, value in settings.items())
 
 
+# Above this many states the linearization's eigenvalues cost more than the solve they would save.
+FIRST_STEP_MAX_STATES = 64
+
+
 def _first_h_omega(bvp, integrator, step, accuracy, estimate_error) -> float | None:
     """The first step's h·ω_max when the error control picks the step (see accuracy.first_h_omega)."""
-    if step is not None or not estimate_error:
+    if step is not None or not estimate_error or bvp.n_states > FIRST_STEP_MAX_STATES:
         return None
-    try:
-        omega, _ = bvp.horizon_rates()
-    except InputError:  # said where the step is chosen
-        return None
-    return first_h_omega(integrator, accuracy, omega, bvp.b - bvp.a)
+    jacobian = bvp.model.jacobian(bvp.a, np.zeros(bvp.n_states), bvp.param_vector, bvp.input_vector)
+    if not np.all(np.isfinite(jacobian)):
+        return None  # said where the step is chosen
+    eigenvalues = tuple(complex(lam) for lam in np.linalg.eigvals(jacobian))
+    return first_h_omega(integrator, accuracy, eigenvalues, bvp.b - bvp.a)
 
 
 def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, accuracy, max_iter, verbose,

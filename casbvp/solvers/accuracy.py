@@ -280,29 +280,34 @@ def refined_settings(flow, error: float, accuracy: float) -> dict | None:
 
 
 @functools.lru_cache(maxsize=256)  # the same problem solved again (sweeps, continuation, benchmarks)
-def first_h_omega(integrator: str, accuracy: float, omega: float, length: float) -> float | None:
+def first_h_omega(integrator: str, accuracy: float, eigenvalues: tuple[complex, ...], length: float) -> float | None:
     """The h·ω_max of the error control's first solve where it is predicted to save a refinement;
     None: the integrator's default (DEFAULT_H_OMEGA).
 
-    The prediction is the linearization's: its fastest mode, an oscillation of frequency ω over
-    the whole interval, drifts by the method's error per step on it times the number of steps,
-    ``length·ω/θ · |exp(iθ) - R(iθ)|`` at θ = h·ω, relative to its amplitude.  That bounds the error
-    of the solutions seen (the fastest mode is rarely the largest: 7x above the estimate on the
-    benchmark's table4-set1-fdv, for RK4 and rk8 alike), so it is trusted only to shorten the
-    default step by at most half: where it asks for more, the default step's solve costs at most
-    half the final one, and its measured error aims the refinement better than the prediction.
-    Where it shortens the step, the first solve is usually the last (rk8 at 1e-8 and the
-    default's error tens of times the accuracy: the default step's solve was thrown away).
+    ``eigenvalues`` are the linearization's (ω_max the largest modulus).  The prediction is that
+    each of its modes drifts, relative to its amplitude, by the method's error per step on it,
+    ``|exp(hλ) - R(hλ)|``, times the steps over the time it lives: the interval, or 1/|Re λ| for a
+    decaying mode (its error dies with it); the largest over the modes.  That bounds the errors
+    seen rather than estimating them (table4-set1-fdv, undamped: 7x above the estimate, for RK4 and
+    rk8 alike), so it is trusted only to shorten the default step, by at most half: where it asks
+    for more, the default step's solve costs at most half the final one, and its measured error
+    aims the refinement better than the prediction.  Where it shortens the step, the first solve
+    is usually the last (rk8 at 1e-8 on table4-set1-fdv: the default step's solve, 1.2e-8, was
+    thrown away).
     """
-    from ..integrators import DEFAULT_H_OMEGA, oscillation_step_error
+    from ..integrators import DEFAULT_H_OMEGA, rk_step_error
 
+    modes = [complex(lam) for lam in eigenvalues if complex(lam).imag >= 0 and lam != 0]  # one of each pair
+    omega = max((abs(lam) for lam in modes), default=0.0)
     if integrator not in ORDERS or not (omega > 0 and math.isfinite(omega) and length > 0):
         return None
     default = DEFAULT_H_OMEGA[integrator]
     target = TARGET * accuracy
 
     def predicted(theta: float) -> float:
-        return length * omega / theta * oscillation_step_error(integrator, theta)
+        h = theta / omega
+        return max(min(length, 1.0 / -lam.real if lam.real < 0 else math.inf) / h * rk_step_error(integrator, h * lam)
+                   for lam in modes)
 
     if predicted(default) <= target or predicted(0.5 * default) > target:
         return None
