@@ -190,6 +190,20 @@ def test_continue_command_curve_over_a_sweep_map_and_labels(tmp_path, capsys):
         assert message in err and len(err.strip().splitlines()) == 1
 
 
+def test_continue_command_forced_response(tmp_path, capsys):
+    # The forced Duffing response keeps the forcing period 2π/ω and passes both folds.
+    out = tmp_path / "response"
+    code = main(["continue", "duffing-forced", "--of", "periodic", "--param", "omega", "--to", "2.5", "--out", str(out),
+                 "--json", "-q"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["stop"] == ["target reached"]
+    folds = [e["omega"] for e in summary["events"][0] if e["kind"] == "fold"]
+    assert folds == [pytest.approx(2.2119353, abs=1e-6), pytest.approx(1.4386701, abs=1e-6)]
+    branch = pd.read_csv(out / "branch.csv")
+    np.testing.assert_allclose(branch["period"], 2 * np.pi / branch["omega"], rtol=1e-13)
+    assert (out / "bifurcation.png").exists()
+
+
 def test_bundled_problem_names_are_unique_by_file_name():
     # `casbvp solve NAME` resolves a bare file name across folders: two files of one name would
     # make both unreachable by it.
