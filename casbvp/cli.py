@@ -491,6 +491,12 @@ def _periodic(args) -> int:
             options[key] = getattr(args, key)
     phase = _phase(args.phase)
     if phase is not None:
+        from .errors import InputError
+        from .periodic import is_autonomous
+
+        if not is_autonomous(system.model):
+            raise InputError("the model depends on t (a forced response): its period and phase are the forcing's, "
+                             "so --phase does not apply")
         options["phase"] = phase
     params = _overrides(args.param, system)
     changed = ", ".join(f"{k} = {v:g}" for k, v in params.items() if v != system.params.get(k))

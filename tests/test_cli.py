@@ -202,6 +202,8 @@ def test_continue_command_forced_response(tmp_path, capsys):
     branch = pd.read_csv(out / "branch.csv")
     np.testing.assert_allclose(branch["period"], 2 * np.pi / branch["omega"], rtol=1e-13)
     assert (out / "bifurcation.png").exists()
+    assert main(["periodic", "duffing-forced", "--phase", "integral"]) == 2
+    assert "--phase does not apply" in capsys.readouterr().err
 
 
 def test_bundled_problem_names_are_unique_by_file_name():
