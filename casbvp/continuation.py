@@ -608,8 +608,21 @@ class Engine:
             out["y"] = Y[: self.family.answer_states, 0].tolist()  # the state at the start (t = a, or τ = 0)
             if hasattr(self.family, "period_of"):
                 out["period"] = self.family.period_of(x)
+            if hasattr(self.family, "_multipliers"):
+                # The multiplier through +1 at a fold or branch point of orbits (the trivial one of an
+                # autonomous orbit aside).
+                values = self.family._multipliers(x)
+                if not self.family.forced and values.size:
+                    values = np.delete(values, int(np.argmin(np.abs(values - 1.0))))
+                if values.size:
+                    crossing = values[int(np.argmin(np.abs(values - 1.0)))]
+                    out["multiplier"] = [float(crossing.real), float(crossing.imag)]
         else:
             out["y"] = x[:-1].tolist()
+            if hasattr(self.family, "eigenvalues"):
+                eig = self.family.eigenvalues(x)
+                crossing = eig[int(np.argmin(np.abs(eig)))]  # the eigenvalue through zero
+                out["eigenvalue"] = [float(crossing.real), float(crossing.imag)]
         return out
 
     def locate_zero(self, old: _Point, new: _Point, value_old, value_new, test, tol=1e-13, max_iter=60):
@@ -1196,8 +1209,8 @@ class PeriodicFamily(_ShootingFamily):
             ratio = abs(math.atan2(crossing.imag, crossing.real)) / (2 * math.pi)
             detail = (f"Neimark-Sacker (torus) point at {where}: multipliers {crossing.real:.6g}±{abs(crossing.imag):.6g}i "
                       f"cross the unit circle; a torus with rotation number {ratio:.6g} branches off")
-        return {"kind": key, self.name: float(x[-1]), "multiplier": [float(crossing.real), float(crossing.imag)],
-                **self.event_state(x), **engine._special_point(x), "detail": detail}
+        return {"kind": key, self.name: float(x[-1]), **self.event_state(x), **engine._special_point(x),
+                "multiplier": [float(crossing.real), float(crossing.imag)], "detail": detail}
 
     def period_of(self, x) -> float:
         return float(self.tr.unpack(x)[1][0])

@@ -409,3 +409,15 @@ def test_switch_at_a_pitchfork_onto_the_other_branch():
     assert (other["stability"] == "stable").all() and (branch.loc[branch["lam"] > 1e-6, "stability"] == "unstable").all()
     with pytest.raises(casbvp.InputError, match="no branch to switch to there"):
         casbvp.continuation(model, "lam", to=1.0, switch={"kind": "fold", "lam": 0.0}, params={"lam": -1.0})
+
+
+def test_special_points_carry_the_eigenvalue_or_multiplier_that_crossed(duffing_response, rossler_branch):
+    fold_model = casbvp.Model(["x"], lambda t, y, p: [p["mu"] - y["x"] ** 2], {"mu": 1.0})
+    branch = casbvp.continuation(fold_model, "mu", to=-1.0, guess=[1.0])
+    fold = [e for e in branch.attrs["events"] if e["kind"] == "fold"][0]
+    assert abs(fold["eigenvalue"][0]) < 1e-4 and fold["eigenvalue"][1] == 0.0  # -2x at x ≈ 0
+    for fold in [e for e in duffing_response.attrs["events"] if e["kind"] == "fold"]:
+        assert fold["multiplier"] == [pytest.approx(1.0, abs=1e-6), 0.0]  # a cyclic fold: a multiplier through +1
+    _, rossler = rossler_branch
+    doubling = [e for e in rossler.attrs["events"] if e["kind"] == "period_doubling"][0]
+    assert doubling["multiplier"][0] == pytest.approx(-1.0, abs=1e-9)
