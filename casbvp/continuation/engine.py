@@ -1,0 +1,608 @@
+"""The continuation engine, one for every family.
+
+The unknowns ``x`` end with the continuation parameter λ; the family supplies ``F(x)`` (one row
+fewer than unknowns) and its sparse Jacobian, and the engine follows ``F(x) = 0`` by
+
+* pseudo-arclength (Keller): tangent predictor, Newton corrector on ``[F(x); τᵀW(x - x_pred)]``,
+  so folds (turning points) are passed: the tangent's λ-component changes sign there;
+* natural parameter: λ fixed at each step, which stops at a fold.
+
+Step-size control halves a failed step and lengthens an easy one; every point of a discretized
+family is brought to the accuracy (``Engine.controlled``).  Events are sign changes between two
+points: folds (dλ/ds), branch points (the augmented Jacobian's determinant without a fold) and the
+family's test functions (Hopf points, period doublings, ...), each located along the branch by the
+Illinois variant of regula falsi; labelled values and the target are landed on exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..solvers.accuracy import MAX_REFINEMENTS, refined_settings, SAFETY, TARGET
+
+
+# -- the engine -------------------------------------------------------------------------------------
+@dataclass
+class _Point:
+    x: np.ndarray
+    tangent: np.ndarray
+    ds: float
+    det_sign: float
+
+
+@dataclass
+class Settings:
+    to: float
+    ds: float
+    ds_min: float
+    ds_max: float
+    max_steps: int
+    arclength: bool
+    tol: float
+    max_corrector: int = 8
+    progress: bool = False
+    deadline: float | None = None
+    window: tuple | None = None
+    max_norm: float = 1e8
+    mirror: float | None = None
+    # The error every accepted point of a discretized family (BVP, orbit) must meet; None: the
+    # discrete equations only (a path to a guess, as the fallback of solve uses it).
+    accuracy: float | None = None
+    # Parameter values the branch lands on exactly on its way (labelled points).
+    at: tuple = ()
+
+
+def _det_sign(lu) -> float:
+    """Sign of det of the matrix factorized by scipy's splu (P_r A P_c = L U, L unit lower)."""
+    diag = lu.U.diagonal()
+    sign = float(np.prod(np.sign(diag)))
+    return sign * _parity(lu.perm_r) * _parity(lu.perm_c)
+
+
+def _parity(perm: np.ndarray) -> float:
+    perm = np.asarray(perm)
+    seen = np.zeros(perm.size, dtype=bool)
+    sign = 1.0
+    for i in range(perm.size):
+        if seen[i]:
+            continue
+        j, length = i, 0
+        while not seen[j]:
+            seen[j] = True
+            j = perm[j]
+            length += 1
+        if length % 2 == 0:
+            sign = -sign
+    return sign
+
+
+def _augmented(J, row):
+    from scipy.sparse import csr_matrix, vstack
+
+    return vstack([J, csr_matrix(row.reshape(1, -1))]).tocsc()
+
+
+class Engine:
+    """Pseudo-arclength / natural continuation of ``family`` (see the module docstring)."""
+
+    def __init__(self, family, settings: Settings):
+        self.family = family
+        self.s = settings
+
+    def weights(self, x) -> np.ndarray:
+        """Squared inverse scales of the inner product: the states count as their RMS, λ as itself."""
+        d = self.family.variable_scale(x)
+        w = 1.0 / d ** 2
+        w[:-1] /= max(1, x.size - 1)
+        return w
+
+    def tangent(self, x, previous=None, direction: float = 1.0):
+        from scipy.sparse.linalg import splu
+
+        _, J = self.family.jacobian(x)
+        if previous is None:
+            row = np.zeros(x.size)
+            row[-1] = 1.0
+            rhs_last = direction
+        else:
+            row = previous * self.weights(x)
+            rhs_last = 1.0
+        try:
+            lu = splu(_augmented(J, row))
+        except RuntimeError:
+            return None, 0.0
+        b = np.zeros(x.size)
+        b[-1] = rhs_last
+        t = lu.solve(b)
+        norm = math.sqrt(float(np.sum(self.weights(x) * t * t)))
+        if not (norm > 0 and math.isfinite(norm)):
+            return None, 0.0
+        t /= norm
+        # The determinant's sign of [J; τᵀ] itself (not of the system used to find τ); its
+        # factors are kept for the error estimate of the point (nonsingular at a fold, unlike J's
+        # square part with λ fixed).
+        try:
+            self.last_lu = splu(_augmented(J, t * self.weights(x)))
+            sign = _det_sign(self.last_lu)
+        except RuntimeError:
+            self.last_lu = None
+            sign = 0.0
+        return t, sign
+
+    def correct(self, x_pred, tangent, natural: bool):
+        """Newton on [F; constraint] from the prediction; the converged x or None."""
+        from scipy.sparse.linalg import splu
+
+        x = x_pred.copy()
+        w = self.weights(x_pred)
+        previous = math.inf
+        for iteration in range(self.s.max_corrector):
+            F, J = self.family.jacobian(x)
+            if not (np.all(np.isfinite(F)) and np.all(np.isfinite(J.data))):
+                return None, iteration
+            size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
+            if natural:
+                row = np.zeros(x.size)
+                row[-1] = 1.0
+                constraint = x[-1] - x_pred[-1]
+            else:
+                row = tangent * w
+                constraint = float(row @ (x - x_pred))
+            if size <= self.s.tol and abs(constraint) <= 1e-12 * (1.0 + abs(x[-1])) and iteration > 0:
+                return x, iteration
+            if iteration > 1 and size > 0.5 * previous:
+                return None, iteration  # not contracting: the step is too long
+            previous = size
+            try:
+                lu = splu(_augmented(J, row))
+            except RuntimeError:
+                return None, iteration
+            dx = -lu.solve(np.append(F, constraint))
+            if not np.all(np.isfinite(dx)):
+                return None, iteration
+            x = x + dx
+            scaled_step = float(np.max(np.abs(dx) / self.family.variable_scale(x)))
+            if scaled_step <= 1e-13:
+                F = self.family.residual(x)
+                size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
+                return (x, iteration + 1) if size <= self.s.tol else (None, iteration + 1)
+        F = self.family.residual(x)
+        size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
+        return (x, self.s.max_corrector) if np.isfinite(size) and size <= self.s.tol else (None, self.s.max_corrector)
+
+    def run(self, x0, tangent0=None, ds0=None, on_point=None, start_index: int = 0, grow: bool = False,
+            keep_direction: bool = False):
+        """Follow the branch from the solved point x0; calls ``on_point(index, x, info)``.
+
+        Returns the list of events (dicts) and the reason the run stopped.
+        """
+        s = self.s
+        self.steps = 0  # attempted steps, accepted or not: the work a run is budgeted in
+        self.limit = None  # "steps" or "time" when max_steps or the deadline ended the run
+        direction = 1.0 if s.to >= x0[-1] else -1.0
+        x0 = self.family.accept(x0)
+        if tangent0 is None:
+            tangent0, sign0 = self.tangent(x0, direction=direction)
+        else:
+            _, sign0 = self.tangent(x0, previous=tangent0)
+        if tangent0 is None:
+            return [], "the Jacobian at the starting point is singular: no tangent"
+        if start_index == 0 and not keep_direction:
+            if grow:
+                # Away from the small orbit (a Hopf start): the direction in which the states spread.
+                flip = float(np.dot(tangent0[:-1], self.family.spread_direction(x0))) < 0
+            else:
+                flip = tangent0[-1] * direction < 0
+            if flip:  # the determinant of [J; τᵀ] changes sign with τ
+                tangent0, sign0 = -tangent0, -sign0
+        x0, tangent0, sign0, error0, reason = self.controlled(x0, tangent0, sign0, natural=True)
+        if reason is not None:
+            self.limit = "accuracy"
+            self.last = _Point(x0, tangent0, ds0 or s.ds, sign0)
+            return [], f"accuracy not reached at the start ({self.family.name} = {x0[-1]:.8g}): {reason}"
+        current = _Point(x0, tangent0, ds0 or s.ds, sign0)
+        events = []
+        index = start_index
+        info = {**self.family.describe(x0), **self._accuracy_columns(error0)}
+        tests = self.family.tests(x0)
+        if on_point:
+            on_point(index, current, {**info, "ds": current.ds, "corrector_iterations": 0})
+        stop = f"{s.max_steps} steps made (max_steps)"
+        if start_index > 0 and abs(x0[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
+            self.last = current  # a resumed branch that had already arrived
+            events.append({"kind": "target", "index": start_index, self.family.name: float(x0[-1]),
+                           "detail": f"{self.family.name} = {s.to:g} reached"})
+            return events, "target reached"
+        for _ in range(s.max_steps):
+            if s.deadline is not None and time.perf_counter() > s.deadline:
+                stop = f"time limit reached at {self.family.name} = {current.x[-1]:.8g}"
+                self.limit = "time"
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
+                break
+            self.steps += 1
+            ds = current.ds
+            if s.arclength:
+                x_pred = current.x + ds * current.tangent
+            elif abs(current.tangent[-1]) > 1e-12:
+                x_pred = current.x + current.tangent * (ds * direction / current.tangent[-1])
+            else:
+                x_pred = None  # at a fold: no step in λ exists
+            target_crossed = False
+            goal = s.to
+            if x_pred is not None and s.mirror is not None and (current.x[-1] - s.mirror) * (x_pred[-1] - s.mirror) < 0:
+                goal = s.mirror  # the mirror image of the target (a symmetric problem): as good
+            if x_pred is not None and ((x_pred[-1] - s.to) * direction > 0 or goal != s.to):
+                # Land on the target exactly: a natural step there.
+                x_pred = current.x + current.tangent * ((goal - current.x[-1]) / current.tangent[-1]) \
+                    if abs(current.tangent[-1]) > 1e-12 else x_pred
+                target_crossed = True
+            label = None
+            if x_pred is not None and s.at and abs(current.tangent[-1]) > 1e-12:
+                # A labelled value on the way (before the target, if this step lands there): land on
+                # it exactly (a natural step), as AUTO's user values.
+                reach = goal if target_crossed else x_pred[-1]
+                crossed = [value for value in s.at if (current.x[-1] - value) * (reach - value) < 0]
+                if crossed:
+                    target_crossed = False
+                    label = min(crossed, key=lambda value: abs(value - current.x[-1]))
+                    x_pred = current.x + current.tangent * ((label - current.x[-1]) / current.tangent[-1])
+                    x_pred[-1] = label  # exactly, not to rounding: the natural corrector keeps it
+            natural = (not s.arclength) or target_crossed or label is not None
+            x_new, iterations = (None, 0) if x_pred is None else self.correct(x_pred, current.tangent, natural=natural)
+            if x_new is not None and not natural:
+                # The corrector may carry λ past a label or the target that the prediction fell
+                # short of: go back to the nearest one crossed, with a natural step.
+                crossed = [value for value in (*s.at, s.to) if (current.x[-1] - value) * (x_new[-1] - value) < 0]
+                if crossed:
+                    value = min(crossed, key=lambda v: abs(v - current.x[-1]))
+                    share = (value - current.x[-1]) / (x_new[-1] - current.x[-1])
+                    x_label = current.x + share * (x_new - current.x)
+                    x_label[-1] = value
+                    landed, extra = self.correct(x_label, current.tangent, natural=True)
+                    if landed is not None:
+                        x_new, natural = landed, True
+                        iterations = max(iterations, extra)
+                        if value == s.to:
+                            target_crossed, goal = True, s.to
+                        else:
+                            label = value
+            where = f"{self.family.name} = {current.x[-1]:.8g}"
+
+            def shrink(reason: str, restore: bool) -> bool:
+                """Halve the step for another try; False (and the stop recorded) at the smallest one."""
+                nonlocal stop
+                if ds * 0.5 < s.ds_min:
+                    stop = reason
+                    events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
+                                   "detail": reason})
+                    return False
+                current.ds = ds * 0.5
+                if restore:
+                    self.family.accept(current.x)  # back to the reference of the last accepted point
+                return True
+
+            if x_new is None:
+                if shrink(f"the corrector failed with the smallest step ({s.ds_min:g}) at {where}"
+                          + ("; natural continuation cannot pass a fold: use arclength" if not s.arclength else ""),
+                          restore=False):
+                    continue
+                break
+            try:
+                x_new = self.family.accept(x_new)
+            except InputError:
+                x_new = None  # e.g. a trial orbit with a negative period: not a point of the branch
+            if x_new is None:
+                if shrink(f"the corrector left the valid region at {where}", restore=True):
+                    continue
+                break
+            size = float(np.max(np.abs(x_new[:-1]))) if x_new.size > 1 else 0.0
+            if size > s.max_norm:
+                stop = (f"the branch runs off to |state| = {size:.3g} at {self.family.name} = {x_new[-1]:.8g} "
+                        f"(beyond {s.max_norm:g}): it is unbounded here")
+                events.append({"kind": "stopped", "index": index, self.family.name: float(x_new[-1]), "detail": stop})
+                break
+            t_new, sign_new = self.tangent(x_new, previous=current.tangent)
+            if t_new is None:
+                stop = f"singular Jacobian at {self.family.name} = {x_new[-1]:.8g}"
+                events.append({"kind": "stopped", "index": index + 1, self.family.name: float(x_new[-1]), "detail": stop})
+                break
+            if s.arclength and not target_crossed and not self._close_enough(current, x_new, x_pred, t_new, ds):
+                # The corrector landed far from the prediction or on a turned branch: a step this
+                # long risks jumping to another part of the curve.
+                if shrink(f"the branch turns too sharply to follow at {where}", restore=True):
+                    continue
+                break
+            if s.window is not None and not (s.window[0] <= x_new[-1] <= s.window[1]):
+                stop = (f"{self.family.name} = {x_new[-1]:.8g} left the window [{s.window[0]:g}, {s.window[1]:g}]: "
+                        "the branch does not reach the target there")
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
+                break
+            x_new, t_new, sign_new, error, reason = self.controlled(x_new, t_new, sign_new, natural=natural)
+            if reason is not None:
+                stop = f"accuracy not reached at {self.family.name} = {x_new[-1]:.8g}: {reason}"
+                self.limit = "accuracy"
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
+                break
+            tests_new = self.family.tests(x_new)
+            index += 1
+            grow = 1.5 if iterations <= 3 else (1.0 if iterations <= 5 else 0.7)
+            new = _Point(x_new, t_new, min(s.ds_max, ds * grow), sign_new)
+            found = self._events(current, new, tests, tests_new, index)
+            events.extend(found)
+            info = {**self.family.describe(x_new), **self._accuracy_columns(error)}
+            info.update(ds=ds, corrector_iterations=iterations,
+                        event=",".join(e["kind"] for e in found if e["index"] == index) or "")
+            if label is not None:
+                info["label"] = float(label)
+            if on_point:
+                on_point(index, new, info)
+            if s.progress:
+                print(f"continuation ({self.family.kind}) {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
+                      f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
+            current, tests = new, tests_new
+            if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
+                events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
+                               "detail": f"{self.family.name} = {goal:g} reached"})
+                stop = "target reached" if goal == s.to else "mirror target reached"
+                break
+        else:
+            self.limit = "steps"
+        self.last = current
+        return events, stop
+
+    def _accuracy_columns(self, error) -> dict:
+        """The estimate a point met and the discretization it was met with, for its row."""
+        if error is None:
+            return {}
+        flow = self.family.tr.flow
+        row = {"error_estimate": float(error["max"]), "integrator": flow.name}
+        steps = getattr(flow, "steps_per_segment", None)
+        if steps is not None:
+            row["steps_per_segment"] = int(steps)
+        elif getattr(flow, "rtol", None) is not None:
+            row["rtol"] = float(flow.rtol)
+        return row
+
+    def controlled(self, x, tangent, sign, natural: bool = False, coarsen: bool = True):
+        """The point x brought to the accuracy: its error estimated with the factors of [J; τᵀW]
+        (so a fold is no obstacle), the family's step refined (from x, on the same arclength plane)
+        until the trusted estimate meets it, or lengthened when it is far below.
+
+        Returns (x, tangent, sign, error, reason): ``error`` the estimate met, or None with
+        ``reason`` saying what stopped it.
+        """
+
+        accuracy = self.s.accuracy
+        family = self.family
+        if accuracy is None or not hasattr(family, "error"):
+            return x, tangent, sign, None, None
+        before = None
+        polished = False
+        for _ in range(MAX_REFINEMENTS + 2):
+            lu = getattr(self, "last_lu", None)
+            if lu is None:
+                return x, tangent, sign, None, "the augmented Jacobian is singular: no error estimate"
+            error = family.error(x, lu, accuracy)
+            if not polished and not (error["trusted"] and SAFETY * error["max"] <= accuracy):
+                # The corrector stops at `tol`; what that residual leaves, times the conditioning, is
+                # part of the estimate.  One more Newton step removes it before the step is blamed.
+                polished = True
+                x, tangent, sign, ok = self._polish(x, tangent, natural)
+                if not ok:
+                    return x, tangent, sign, None, "the corrector failed to polish the point"
+                continue
+            if error["trusted"] and SAFETY * error["max"] <= accuracy:
+                steps = getattr(family.tr.flow, "steps_per_segment", 0)
+                # What twice the step changes the point by: the estimate's own coarse correction.
+                coarse_change = error["max"] * error["ratio"] if error.get("ratio") is not None else math.inf
+                if coarsen and steps >= 4 and not family.fixed and coarse_change <= 0.25 * TARGET * accuracy:
+                    # Twice the step still meets the accuracy with room to spare: the next point uses it
+                    # (and its own check refines it again if the branch needs it).
+                    family.refine({"step": 2.0 * family.tr.flow.h}, x)
+                return x, tangent, sign, error, None
+            if family.fixed:
+                what = " and ".join(f"`{name}`" for name in sorted(family.fixed))
+                return x, tangent, sign, None, (f"estimated error {error['max']:.1e} with {what} fixed by the caller "
+                                                f"(leave {what} free to let casbvp refine it)")
+            shown = error["max"] if error["trusted"] else math.inf
+            if before is not None and not error["max"] < 0.5 * before:
+                return x, tangent, sign, None, (f"the estimate ({error['max']:.1e}) does not decrease as the step is "
+                                                f"refined{'' if error['trusted'] else ': ' + str(error['reason'])}")
+            settings = refined_settings(family.tr.flow, shown if math.isfinite(shown) else error["max"], accuracy)
+            if settings is None:
+                return x, tangent, sign, None, "the step limit: a finer step would exceed the total number of steps allowed"
+            before = error["max"] if math.isfinite(error["max"]) else None
+            try:
+                x = family.refine(settings, x)
+            except InputError as err:
+                return x, tangent, sign, None, f"the step limit: {err}"
+            x, tangent, sign, ok = self._polish(x, tangent, natural)
+            if not ok:
+                return x, tangent, sign, None, "the corrector failed at the finer discretization"
+        return x, tangent, sign, None, f"{MAX_REFINEMENTS} refinements did not reach the accuracy {accuracy:g}"
+
+    def _polish(self, x, tangent, natural: bool):
+        """Newton steps from x on the plane through it (λ fixed when ``natural``): the point of the
+        family's current discretization; returns (x, tangent, sign, ok)."""
+        corrected, _ = self.correct(x, tangent, natural=natural)
+        if corrected is None:
+            return x, tangent, 0.0, False
+        x = self.family.accept(corrected)
+        new_tangent, sign = self.tangent(x, previous=tangent)
+        if new_tangent is None:
+            return x, tangent, sign, False
+        return x, new_tangent, sign, True
+
+    # Largest turn of the tangent in one step (60°) and largest corrector move (in units of ds): a
+    # guard against jumping across to another part of the curve, loose enough not to crawl
+    # through the sharp turns of long-horizon BVP branches.
+    MIN_TANGENT_COSINE = 0.5
+    MAX_CORRECTION = 1.5
+
+    def _close_enough(self, current: _Point, x_new, x_pred, t_new, ds) -> bool:
+        w = self.weights(current.x)
+        cosine = float(np.sum(w * current.tangent * t_new))
+        moved = math.sqrt(float(np.sum(w * (x_new - x_pred) ** 2)))
+        return cosine >= self.MIN_TANGENT_COSINE and moved <= self.MAX_CORRECTION * ds
+
+    def _events(self, old: _Point, new: _Point, tests_old, tests_new, index):
+        events = []
+        name = self.family.name
+        fold = old.tangent[-1] * new.tangent[-1] < 0
+        if fold:
+            # Turning point: dλ/ds changes sign; located where the tangent's λ-part vanishes.
+            x, located, accuracy = self._located(old, new, lambda: (old.tangent[-1], new.tangent[-1],
+                                                                     self._fold_test(old)))
+            events.append({"kind": "fold", "index": index, name: float(x[-1]), "located": located, **accuracy,
+                           "detail": f"fold (turning point) at {name} = {x[-1]:.10g}"
+                                     f"{'' if located else ' (not refined: between the two points)'}: "
+                                     "the branch turns back"})
+        if old.det_sign * new.det_sign < 0 and not fold:
+            # The determinant of [J; τᵀW] through zero, scaled by its size at the old point.
+            def bracket():
+                test = self._determinant_test(old, self._log_abs_det(old.x, old.tangent))
+                return test(old.x), test(new.x), test
+
+            x, located, accuracy = self._located(old, new, bracket)
+            events.append({"kind": "branch_point", "index": index, name: float(x[-1]), "located": located, **accuracy,
+                           "tangent": old.tangent.tolist(), **self.family.event_state(x),
+                           "detail": f"branch point at {name} = {x[-1]:.10g}"
+                                     f"{'' if located else ' (not refined: between the two points)'}: "
+                                     "the augmented Jacobian's determinant changes sign without a fold "
+                                     "(another branch crosses this one)"})
+        for key, value_old in tests_old.items():
+            value_new = tests_new.get(key)
+            if value_new is None or not (np.isfinite(value_old) and np.isfinite(value_new)):
+                continue
+            if value_old * value_new < 0:
+                located = self.family.locate(self, key, old, new, value_old, value_new)
+                located["index"] = index
+                events.append(located)
+        return events
+
+    def locate(self, key, old: _Point, new: _Point, value_old, value_new, tol=1e-13, max_iter=60):
+        """Zero of the family's test function ``key`` between two points (see locate_zero)."""
+        return self.locate_zero(old, new, value_old, value_new, lambda x: self.family.tests(x).get(key, math.nan), tol,
+                                max_iter)[0]
+
+
+    def _fold_test(self, old: _Point):
+        def test(x):
+            tangent, _ = self.tangent(x, previous=old.tangent)
+            return math.nan if tangent is None else float(tangent[-1])
+        return test
+
+    def _log_abs_det(self, x, previous) -> float:
+        self.tangent(x, previous=previous)
+        lu = getattr(self, "last_lu", None)
+        return math.nan if lu is None else float(np.sum(np.log(np.abs(lu.U.diagonal()))))
+
+    def _determinant_test(self, old: _Point, reference: float):
+        def test(x):
+            _, sign = self.tangent(x, previous=old.tangent)
+            lu = getattr(self, "last_lu", None)
+            if lu is None or sign == 0.0:
+                return 0.0
+            return sign * math.exp(min(float(np.sum(np.log(np.abs(lu.U.diagonal())))) - reference, 700.0))
+        return test
+
+    def _located(self, old: _Point, new: _Point, bracket):
+        """A special point: the zero of the test that ``bracket()`` gives (with its values at the two
+        points), refined until its own error estimate meets the accuracy (the step refined there, then
+        the zero located again).  Returns (x, converged, error columns)."""
+
+        for _ in range(3):
+            value_old, value_new, test = bracket()
+            if not (math.isfinite(value_old) and math.isfinite(value_new)) or value_old * value_new >= 0:
+                return new.x, False, self._special_point(new.x)
+            x, located = self.locate_zero(old, new, value_old, value_new, test)
+            accuracy = self._special_point(x)
+            error = accuracy.get("error_estimate")
+            if error is None or (accuracy["error_trusted"] and SAFETY * error <= self.s.accuracy) or self.family.fixed:
+                return x, located, accuracy
+            tangent, sign = self.tangent(x, previous=old.tangent)
+            if tangent is None:
+                return x, located, accuracy
+            _, _, _, met, _ = self.controlled(x, tangent, sign, coarsen=False)  # refines the family's step
+            if met is None:
+                return x, located, accuracy
+        return x, located, accuracy
+
+    def _special_point(self, x) -> dict:
+        """The state of a located special point and, for a discretized family, its error estimate
+        (the λ error at the point included)."""
+        out = {}
+        if self.s.accuracy is not None and hasattr(self.family, "error"):
+            lu = getattr(self, "last_lu", None)  # locate_zero's last factorization, at x
+            if lu is not None:
+                error = self.family.error(x, lu, self.s.accuracy)
+                out["error_estimate"] = float(error["max"])
+                out["error_trusted"] = bool(error["trusted"])
+        if hasattr(self.family, "tr"):
+            Y, _ = self.family.tr.unpack(x)
+            out["y"] = Y[: self.family.answer_states, 0].tolist()  # the state at the start (t = a, or τ = 0)
+            if hasattr(self.family, "period_of"):
+                out["period"] = self.family.period_of(x)
+            if hasattr(self.family, "_multipliers"):
+                # The multiplier through +1 at a fold or branch point of orbits (the trivial one of an
+                # autonomous orbit aside).
+                values = self.family._multipliers(x)
+                if not self.family.forced and values.size:
+                    values = np.delete(values, int(np.argmin(np.abs(values - 1.0))))
+                if values.size:
+                    crossing = values[int(np.argmin(np.abs(values - 1.0)))]
+                    out["multiplier"] = [float(crossing.real), float(crossing.imag)]
+        else:
+            out["y"] = x[:-1].tolist()
+            if hasattr(self.family, "eigenvalues"):
+                eig = self.family.eigenvalues(x)
+                crossing = eig[int(np.argmin(np.abs(eig)))]  # the eigenvalue through zero
+                out["eigenvalue"] = [float(crossing.real), float(crossing.imag)]
+        return out
+
+    def locate_zero(self, old: _Point, new: _Point, value_old, value_new, test, tol=1e-13, max_iter=60):
+        """Zero of ``test(x)`` between two points: the Illinois variant of regula falsi in the
+        arclength c from ``old`` along its tangent, each trial corrected back onto the branch (on
+        the plane ``τᵀW(x - x_old - c·τ) = 0``).  Returns (x, converged)."""
+        a, b = 0.0, float(np.sqrt(np.sum(self.weights(old.x) * (new.x - old.x) ** 2)))
+        fa, fb = value_old, value_new
+        best = new.x
+        side = 0
+        converged = False
+        for _ in range(max_iter):
+            c = (a * fb - b * fa) / (fb - fa)
+            x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
+            if x_c is None:
+                break
+            fc = test(x_c)
+            if not math.isfinite(fc):
+                break
+            best = x_c
+            if abs(fc) <= tol or abs(b - a) <= 1e-15 * max(1.0, abs(b)):
+                converged = True
+                break
+            if fc * fb > 0:
+                b, fb = c, fc
+                if side == -1:
+                    fa *= 0.5
+                side = -1
+            else:
+                a, fa = c, fc
+                if side == 1:
+                    fb *= 0.5
+                side = 1
+        tangent, _ = self.tangent(best, previous=old.tangent)
+        if tangent is not None:
+            # The trials stop at the corrector's `tol`; one more Newton step on the plane through the
+            # point leaves it at the discretization's own zero (a fold's conditioning would amplify it).
+            polished, _ = self.correct(best, tangent, natural=False)
+            if polished is not None:
+                best = polished
+        self.tangent(best, previous=old.tangent)  # last_lu back to a factorization at the point
+        return best, converged
