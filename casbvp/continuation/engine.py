@@ -559,7 +559,7 @@ class Engine:
                     crossing = values[int(np.argmin(np.abs(values - 1.0)))]
                     out["multiplier"] = [float(crossing.real), float(crossing.imag)]
         else:
-            out["y"] = x[:-1].tolist()
+            out["y"] = x[: self.family.model.n_states].tolist()  # a curve's unknowns go on past the state
             if hasattr(self.family, "eigenvalues"):
                 eig = self.family.eigenvalues(x)
                 crossing = eig[int(np.argmin(np.abs(eig)))]  # the eigenvalue through zero
