@@ -30,6 +30,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ._time_limit import check_time_limit, deadline_after, earliest
 from .bc import LinearBC, NonlinearBC
 from .errors import InputError
 from .models.ode import Model
@@ -803,7 +804,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  segments=None, integrator: str | None = None, step=None, rtol=None, atol=None, tol: float = 1e-9,
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
-                 phase: str | None = None, mirror: float | None = None):
+                 phase: str | None = None, mirror: float | None = None, time_limit: float | None = None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -834,6 +835,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     deadline : float, optional
         ``time.perf_counter()`` value after which no new step is started: a wall-clock limit the
         caller sets (``max_steps`` is the budget that does not depend on the machine's speed).
+    time_limit : float, optional
+        The same in seconds from the call (the earlier of the two applies); the branch computed
+        until then is kept (and saved in ``out``, so ``resume`` continues it).
     grow : bool
         Start in the direction in which the solution grows rather than towards ``to`` (for the
         small orbit born at a Hopf point, which exists on one side only).
@@ -856,6 +860,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     import pandas as pd
 
     started = time.perf_counter()
+    deadline = earliest(deadline, deadline_after(check_time_limit(time_limit), started))
     if not isinstance(param, str):
         raise InputError(f"`param` must be a parameter name, got {param!r}")
     if isinstance(to, bool) or not isinstance(to, (int, float, np.floating)) or not math.isfinite(to):

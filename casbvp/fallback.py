@@ -19,7 +19,8 @@ BVP, so the result is verified exactly like any other solve.  For an odd model (
 every chain of springs, dampers and self-excited forces) with linear conditions, s = -1 is as good:
 its negated nodes solve s = 1.  Every step is recorded, and ``stats["fallback_limit"]`` says which
 limit, if any, stopped the fallback before it had tried every step: ``"steps"`` (the continuation
-step budget) or ``"time"`` (the caller's wall-clock limit).
+step budget), ``"time"`` (the fallback's own wall-clock budget) or ``"time_limit"`` (the solve's
+time limit, ``attempt["deadline"]``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from ._time_limit import earliest, expired
 from .errors import InputError
 from .solvers.shooting import MAX_SEGMENTS, default_segments
 
@@ -79,9 +81,11 @@ MAX_STEPS = 20_000
 
 def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_steps: int, started: float,
                  solve_once):
-    """The fallback steps in turn, until one solves; ``budget`` seconds (None: no wall-clock limit)
-    and ``max_steps`` continuation steps bound them together."""
-    deadline = None if budget is None else time.perf_counter() + budget
+    """The fallback steps in turn, until one solves; ``budget`` seconds (None: no wall-clock limit),
+    the solve's own deadline (``attempt["deadline"]``) and ``max_steps`` continuation steps bound
+    them together."""
+    own = None if budget is None else time.perf_counter() + budget
+    deadline = earliest(own, attempt.get("deadline"))
     M = len(first.t_nodes) - 1
     log = [{"step": "direct", "segments": M, "status": first.status.value,
             "seconds": round(time.perf_counter() - started, 3)}]
@@ -146,9 +150,10 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_
                   lambda: follow("homotopy:nonlinear", _applicable_nonlinear_homotopy(bvp), steady,
                                  "continuation in the nonlinear terms")))
     for step, action in steps:
-        if deadline is not None and time.perf_counter() > deadline:
-            spent["limit"] = "time"
-            log.append({"step": step, "status": "skipped", "detail": f"time limit of {budget:g} s used up"})
+        if expired(deadline):
+            spent["limit"] = _time_limit_kind(attempt)
+            detail = f"time limit of {budget:g} s used up" if spent["limit"] == "time" else "the time limit was reached"
+            log.append({"step": step, "status": "skipped", "detail": detail})
             continue
         if step.startswith("continuation") and spent["steps"] >= max_steps:
             spent["limit"] = "steps"
@@ -162,6 +167,12 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_
     tried = "; ".join(f"{e['step']}: {e['status']}" + (f" ({e['detail']})" if e.get("detail") else "") for e in log[1:])
     first.message += f" [fallback tried -- {tried}; the last iterate of the direct solve is kept]"
     return first
+
+
+def _time_limit_kind(attempt) -> str:
+    """Which wall-clock limit has passed: the solve's time limit ("time_limit") or else the
+    fallback's own budget ("time")."""
+    return "time_limit" if expired(attempt.get("deadline")) else "time"
 
 
 def _settings_changed(first, solution, attempt) -> dict:
@@ -196,7 +207,7 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent
     spent["steps"] += branch.attrs["steps"]
     limit = branch.attrs.get("limit")
     if limit is not None:
-        spent["limit"] = limit
+        spent["limit"] = _time_limit_kind(attempt) if limit == "time" else limit
     folds = sum(1 for e in branch.attrs["events"] if e["kind"] == "fold")
     if branch.attrs["stop"] not in ("target reached", "mirror target reached"):
         record(step, "failed", t0, detail=f"{branch.attrs['stop']} after {len(branch)} points, {folds} fold(s)",

@@ -15,6 +15,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from ._time_limit import check_time_limit, deadline_after, expired
 from .bc import LinearBC
 from .errors import InputError, NotFoundError, SolveError
 from .models.ode import Model
@@ -200,7 +201,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
              segments: int | None = None, integrator: str | None = None, step: float | None = None, rtol=None,
              atol=None, method: str = "newton", tol: float = 1e-9, accuracy: float | None = None, max_iter: int = 50,
              jit: bool = False, throw: bool = True, verbose: int = 0, transient: float | None = None,
-             estimate_error: bool = True, title: str | None = None) -> PeriodicSolution:
+             estimate_error: bool = True, title: str | None = None,
+             time_limit: float | None = None) -> PeriodicSolution:
     """A periodic orbit of ``model``, its period, amplitude and Floquet multipliers.
 
     Parameters
@@ -232,6 +234,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         oscillation settles.
     title : str, optional
         For output and figures (default: the model's name and its parameters).
+    time_limit : float, optional
+        A wall-clock limit in seconds on the simulation of the guess and the solve together, as in
+        :func:`casbvp.solve`; a guess still being simulated at the limit raises
+        :class:`casbvp.NotFoundError` (no orbit to keep yet).
 
     Returns
     -------
@@ -249,13 +255,15 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
                                    and math.isfinite(period) and period > 0):
         raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
     _check_grid(segments, step)
+    time_limit = check_time_limit(time_limit)
+    deadline = deadline_after(time_limit, started)
     if accuracy is not None:
         from .solvers import check_accuracy
 
         accuracy = check_accuracy(accuracy)  # before the simulation of the guess, not after it
     p = model.param_values(params)
     u = model.input_values(inputs)
-    shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient)
+    shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient, deadline)
     if not autonomous:
         T0 = float(period)
     scaled = time_scaled(model)
@@ -298,7 +306,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     Y0 = shape(tau)
     inner = solve(bvp, method, segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
                   accuracy=accuracy, max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose,
-                  estimate_error=estimate_error, fallback=None)
+                  estimate_error=estimate_error, fallback=None, time_limit=time_limit, deadline=deadline)
     solution = _finish(model, inner, name, autonomous, phase_note, started)
     if throw and not solution.success:
         raise SolveError(solution)
@@ -537,7 +545,7 @@ def refined_amplitudes(evaluate, T: float, states, samples: int) -> dict:
 
 
 # -- guesses -------------------------------------------------------------------------------------
-def _orbit_guess(model, guess, p, u, period, phase, transient):
+def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
     """(shape(τ) -> (n, len(τ)) node states on τ ∈ [0, 1], period guess)."""
     n = model.n_states
     if isinstance(guess, PeriodicSolution):
@@ -567,7 +575,7 @@ def _orbit_guess(model, guess, p, u, period, phase, transient):
             raise InputError(f"a start state for the simulated guess must have {n} finite entries, got {np.size(y0)}")
     if period is not None and not is_autonomous(model):
         return _forced_guess(model, y0, p, u, float(period), transient)
-    dense, t_start, T = simulated_orbit(model, y0, p, u, transient=transient, phase=phase)
+    dense, t_start, T = simulated_orbit(model, y0, p, u, transient=transient, phase=phase, deadline=deadline)
     return (lambda tau: dense(t_start + np.asarray(tau) * T)), float(period or T)
 
 
@@ -612,8 +620,10 @@ def _state_text(y) -> str:
     return "(" + ", ".join(f"{float(v):.6g}" for v in np.asarray(y).reshape(-1)) + ")"
 
 
-def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_multiple: float = 5000.0):
-    """Simulate from y0 until the motion repeats; (dense(t), start time, period).
+def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_multiple: float = 5000.0,
+                    deadline: float | None = None):
+    """Simulate from y0 until the motion repeats; (dense(t), start time, period).  No longer
+    stretch of simulation starts past ``deadline`` (a ``time.perf_counter()`` value).
 
     The state with the largest range over the last stretch defines the crossings (upward through
     the middle of its range, or through the phase condition's value); the period is the spacing
@@ -644,6 +654,10 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
             what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
             raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
                              f"{_state_text(y0)} {what}; give a start state near the orbit or a guess")
+        if expired(deadline):
+            raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the time limit "
+                                f"was reached before the motion from {_state_text(y0)} settled; allow more time or give "
+                                "a start state near the orbit")
         t0, y = result.t[-1], end
         length *= 2.0
 

@@ -28,6 +28,7 @@ class Status(Enum):
     SIMULATED = "simulated"
     INFEASIBLE = "infeasible"
     RESIMULATION_MISMATCH = "resimulation_mismatch"
+    TIME_LIMIT = "time_limit"
 
     @property
     def advice(self) -> str:
@@ -56,6 +57,8 @@ _ADVICE = {
     Status.RESIMULATION_MISMATCH: "the optimizer's solution holds on its grid, but an independent re-simulation "
                                   "of the model under the computed input misses the conditions: use more "
                                   "intervals or substeps",
+    Status.TIME_LIMIT: "the time limit was reached first: what is kept is the last iterate, not a solution; allow "
+                       "more time (time_limit, --time-limit) or start from it (guess=)",
     Status.RESIDUAL_ABOVE_TOL: "the method stopped, but casbvp's recomputed residual exceeds tol: tighten the "
                                "backend's tolerance or use more segments",
 }

@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from .._time_limit import (TIME_LIMIT_REACHED, check_time_limit, deadline_after, describe, earliest, expired,
+                           report_solve)
 from ..errors import InputError, SolveError
 from ..problem import BVP
 from ..solution import Solution, Status
@@ -20,7 +22,8 @@ from .scipy_bvp import scipy_bvp
 from ..stability import finite_time_growth
 from .accuracy import (DEFAULT_ACCURACY, MAX_REFINEMENTS, MIN_ACCURACY, RK8_BELOW, SAFETY, conditioning_converges,
                        estimate, refined_settings, residual_error, rounding_floor, state_scales)
-from .shooting import Transcription, conditioning, default_segments, factorize, segment_blocks, simulate_nodes, verify
+from .shooting import (Transcription, conditioning, default_segments, factorize, segment_blocks, simulate_nodes_until,
+                       verify)
 
 # Scaled residuals are relative quantities: below a few ulps no method can reach them.
 MIN_TOL = 1e-15
@@ -39,7 +42,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
           step: float | None = None, rtol: float | None = None, atol: float | None = None, tol: float | None = None,
           accuracy: float | None = None, max_iter: int | None = None, guess=None, jit: bool | None = None,
           throw: bool = True, verbose: int = 0, estimate_error: bool = True, fallback: str | None = "auto",
-          fallback_budget: float | None = None, fallback_max_steps: int | None = None, **method_options) -> Solution:
+          fallback_budget: float | None = None, fallback_max_steps: int | None = None, time_limit: float | None = None,
+          deadline: float | None = None, **method_options) -> Solution:
     """Solve a BVP by multiple shooting.
 
     Keywords left at ``None`` take the BVP's ``solver_options`` (a problem file's ``[solver]``
@@ -105,8 +109,18 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     fallback_max_steps : int, optional
         Continuation steps (attempted, accepted or not) the fallback's continuations may take
         together (default 20000; each direct solve is bounded by ``max_iter``).
-        ``stats["fallback_limit"]`` says which limit, if any, stopped the fallback: ``"steps"``
-        or ``"time"``; ``stats["fallback_steps"]`` the continuation steps taken.
+        ``stats["fallback_limit"]`` says which limit, if any, stopped the fallback: ``"steps"``,
+        ``"time"`` (``fallback_budget``) or ``"time_limit"``; ``stats["fallback_steps"]`` the
+        continuation steps taken.
+    time_limit : float, optional
+        A wall-clock limit in seconds on the whole solve (default: none).  It is checked between
+        iterations, refinements and fallback steps; where it stops the solve before a solution is
+        found the status is ``TIME_LIMIT`` (the last iterate kept), and where it stops the error
+        control, ``ACCURACY_NOT_REACHED`` limited by the time limit.  ``stats["time_limit_reached"]``
+        says whether it stopped anything.
+    deadline : float, optional
+        The same limit as a ``time.perf_counter()`` value, as :func:`casbvp.continuation` takes it:
+        for a caller whose own time limit covers this solve.  The earlier of the two applies.
     **method_options
         Method-specific options, e.g. ``objective``, ``bounds``, ``ipopt_options`` for IPOPT.
 
@@ -143,11 +157,9 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if tol < MIN_TOL:
         raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
     accuracy = check_accuracy(settings["accuracy"])
-    max_iter = settings["max_iter"]
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-        raise InputError(f"`max_iter` must be a positive integer, got {max_iter!r}")
-    if max_iter > MAX_ITER:
-        raise InputError(f"`max_iter` must be at most {MAX_ITER}, got {max_iter}")
+    max_iter = check_max_iter(settings["max_iter"])
+    time_limit = check_time_limit(time_limit)
+    deadline = earliest(deadline, deadline_after(time_limit, started))
 
     for key in ("step", "rtol", "atol"):
         value = settings[key]
@@ -172,9 +184,10 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         integrator = "rk4" if rk4 else "rk8"
     attempt = dict(segments=settings["segments"], integrator=integrator, step=settings["step"],
                    rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, accuracy=accuracy,
-                   max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options)
+                   max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options,
+                   deadline=deadline)
     solution = _solve_once(bvp, name, settings["guess"], started=started, **attempt)
-    if not solution.discretely_solved and fallback == "auto" and name == "newton":
+    if not solution.discretely_solved and fallback == "auto" and name == "newton" and not expired(deadline):
         from ..fallback import MAX_STEPS, run_fallback
 
         def rescue(first, tried):
@@ -184,7 +197,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                                 started=started, solve_once=_solve_once)
 
         solution = rescue(solution, attempt)
-        if not solution.discretely_solved and settings["integrator"] is None and integrator == "rk8":
+        if (not solution.discretely_solved and settings["integrator"] is None and integrator == "rk8"
+                and not expired(deadline)):
             # The eighth-order step chosen for the accuracy is long: on large-amplitude nonlinear
             # solutions (the thesis's 3-DOF chains at 1e4 m/s) Newton and the continuation lose their
             # way where RK4's shorter default step keeps them; the error control then refines it.
@@ -210,6 +224,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                                     max_steps=MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps),
                                     started=started, solve_once=_solve_once)
         solution = _refine_to_accuracy(bvp, name, solution, attempt, fixed, started, afresh)
+    if deadline is not None:
+        report_solve(solution, time_limit)
     if verbose:
         import sys
 
@@ -221,6 +237,15 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if throw and not solution.success:
         raise SolveError(solution)
     return solution
+
+
+def check_max_iter(max_iter, name: str = "max_iter") -> int:
+    """``max_iter`` validated: a positive integer, at most :data:`MAX_ITER`."""
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise InputError(f"`{name}` must be a positive integer, got {max_iter!r}")
+    if max_iter > MAX_ITER:
+        raise InputError(f"`{name}` must be at most {MAX_ITER}, got {max_iter}")
+    return int(max_iter)
 
 
 def check_accuracy(accuracy) -> float:
@@ -251,6 +276,9 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
     history = [_refinement_record(solution, started)]
     limit = before = None
     while solution.status is Status.ACCURACY_NOT_REACHED:
+        if expired(attempt["deadline"]):
+            limit = TIME_LIMIT_REACHED
+            break
         stats = solution.stats
         error, floor = stats.get("error_estimate"), stats.get("rounding_floor")
         integrator = stats.get("integrator")
@@ -299,6 +327,9 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
             candidate.stats["solved_afresh"] = candidate.discretely_solved
         history.append(_refinement_record(candidate, started))
         if not candidate.discretely_solved:
+            if expired(attempt["deadline"]):  # the finer solve was stopped, not refuted
+                limit = TIME_LIMIT_REACHED
+                break
             limit = (f"the finer discretization ({_describe_settings(settings)}) did not solve: "
                      f"{candidate.status.value}")
             if error is None or not error < LARGE_ERROR:
@@ -354,14 +385,14 @@ def _describe_settings(settings: dict) -> str:
 
 
 def _solve_once(bvp, name, guess, *, segments, integrator, step, rtol, atol, jit, tol, accuracy, max_iter, verbose,
-                estimate_error, method_options, started=None) -> Solution:
+                estimate_error, method_options, started=None, deadline=None) -> Solution:
     """One solve with fixed settings (no fallback)."""
     started = time.perf_counter() if started is None else started
     tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
     z0 = tr.initial(guess)
     build_done = time.perf_counter()
     lazy_before = tr.flow.build_seconds
-    result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, **method_options)
+    result = METHODS[name](tr, z0, tol=tol, max_iter=max_iter, verbose=verbose, deadline=deadline, **method_options)
     solve_done = time.perf_counter()
     # The flow's CasADi graphs are built on first use, inside the method: count that as building.
     lazy = tr.flow.build_seconds - lazy_before
@@ -373,7 +404,7 @@ def _is_number(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
-_SHARED = {"tr", "z0", "tol", "max_iter", "verbose"}
+_SHARED = {"tr", "z0", "tol", "max_iter", "verbose", "deadline"}
 
 
 @functools.lru_cache(maxsize=None)  # a method's signature does not change; inspect is slow per solve
@@ -489,16 +520,19 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
 
 def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "rk4", step: float | None = None,
              rtol: float | None = None, atol: float | None = None, segments: int | None = None,
-             jit: bool = False, title: str | None = None, source: str | None = None) -> Solution:
+             jit: bool = False, title: str | None = None, source: str | None = None,
+             time_limit: float | None = None) -> Solution:
     """Integrate the initial value problem ``y(t_span[0]) = y0`` with the same models and integrators.
 
     Returns a Solution whose nodes are the segment ends; ``sol(t)`` re-integrates from them.
     ``success`` means the trajectory stayed finite.  ``source``, the problem file the model came
-    from, is named in error messages.
+    from, is named in error messages.  ``time_limit`` (seconds) is checked between segments: the
+    status is then ``TIME_LIMIT``, the nodes computed are kept and the others are NaN.
     """
     from ..bc import LinearBC
 
     started = time.perf_counter()
+    time_limit = check_time_limit(time_limit)
     y0 = np.asarray(y0, dtype=float).reshape(-1)
     if y0.shape != (model.n_states,):
         raise InputError(f"`y0` must have {model.n_states} entries (one per state), got {y0.size}")
@@ -511,16 +545,20 @@ def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "
         segments = default_segments(bvp)
     tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
     build_done = time.perf_counter()
-    Y = simulate_nodes(tr.flow, y0, tr.q_base)
+    Y, stopped = simulate_nodes_until(tr.flow, y0, tr.q_base, deadline_after(time_limit, started))
     done = time.perf_counter()
     finite = bool(np.all(np.isfinite(Y)))
-    status = Status.SIMULATED if finite else Status.NON_FINITE
+    status = Status.SIMULATED if finite else Status.NON_FINITE if stopped is None else Status.TIME_LIMIT
     message = f"{status.value}: {status.advice}"
-    if not finite:
+    if stopped is not None:
+        message = (f"{status.value}: integrated up to t = {tr.t_nodes[stopped - 1]:g}, where {describe(time_limit)} "
+                   "stopped it; the nodes up to there are kept, the later ones are NaN")
+    elif not finite:
         bad = int(np.argmax(~np.all(np.isfinite(Y), axis=0)))
         message += f" (first non-finite node at t = {tr.t_nodes[bad]:g})"
     stats = {"iterations": 0, "build_seconds": build_done - started, "solve_seconds": done - build_done,
-             "wall_time": done - started, **tr.flow.describe()}
+             "wall_time": done - started, **tr.flow.describe(), "time_limit": time_limit,
+             "time_limit_reached": stopped is not None}
     residuals = verify(tr, tr.pack(Y, np.zeros(0)))
     return Solution(model=model, flow=tr.flow, q=tr.q_base, t_nodes=tr.t_nodes, y_nodes=Y, params=dict(bvp.params),
                     unknowns={}, status=status, message=message, method="simulate", residuals=residuals, tol=0.0,

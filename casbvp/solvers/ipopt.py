@@ -13,6 +13,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from .._time_limit import left
 from ..errors import InputError
 from ..solution import Status
 from .newton import NewtonResult
@@ -21,7 +22,7 @@ _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Feasible_Point_Fou
 
 
 def ipopt(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose: int = 0,
-          objective: str = "feasibility", bounds=None, ipopt_options=None) -> NewtonResult:
+          objective: str = "feasibility", bounds=None, ipopt_options=None, deadline: float | None = None) -> NewtonResult:
     """Solve the transcription with ``nlpsol('ipopt')``.
 
     Parameters
@@ -31,6 +32,9 @@ def ipopt(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose:
         Bounds on that state at every node (``None`` for an open side).
     ipopt_options : mapping, optional
         Passed to IPOPT as ``ipopt.<key>`` (e.g. ``{"tol": 1e-12}``); reported with the result.
+    deadline : float, optional
+        ``time.perf_counter()`` value: what is left of it becomes IPOPT's ``max_wall_time``, which
+        IPOPT checks between its iterations (status ``TIME_LIMIT`` when it stops there).
     """
     if objective not in ("feasibility", "least-squares"):
         raise InputError(f"`objective` must be 'feasibility' or 'least-squares', got {objective!r}")
@@ -52,6 +56,8 @@ def ipopt(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose:
     backend.update(dict(ipopt_options or {}))
     for key, value in backend.items():
         options[f"ipopt.{key}"] = value
+    if deadline is not None:
+        options["ipopt.max_wall_time"] = left(deadline)
     lbg = ubg = np.zeros(tr.size)
     x0 = np.asarray(z0, dtype=float)
     if objective == "feasibility":
@@ -83,6 +89,8 @@ def ipopt(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose:
         status = Status.SOLVED
     elif backend_status == "Maximum_Iterations_Exceeded":
         status = Status.MAX_ITERATIONS
+    elif backend_status == "Maximum_WallTime_Exceeded":
+        status = Status.TIME_LIMIT
     else:
         status = Status.BACKEND_FAILED
     result = NewtonResult(z_out, status, iterations, detail, [])

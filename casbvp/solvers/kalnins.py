@@ -104,6 +104,7 @@ import sys
 import casadi as ca
 import numpy as np
 
+from .._time_limit import expired
 from ..bc import LinearBC
 from ..errors import InputError
 from ..solution import Status
@@ -119,7 +120,7 @@ class _Singular(Exception):
 
 
 def kalnins_lestingi(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose: int = 0,
-                     elimination: str = "auto", **options) -> NewtonResult:
+                     elimination: str = "auto", deadline: float | None = None, **options) -> NewtonResult:
     """Solve the BVP of the transcription ``tr`` by the multi-segment method of integration.
 
     Parameters
@@ -137,6 +138,8 @@ def kalnins_lestingi(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 5
     elimination : {"auto", "separated", "condensed"}
         How the linear system of an iteration is solved (see the module docstring); ``"auto"``
         uses the separated elimination when every condition row involves one end only.
+    deadline : float, optional
+        ``time.perf_counter()`` value after which no further sweep starts (status ``TIME_LIMIT``).
 
     Returns
     -------
@@ -170,6 +173,9 @@ def kalnins_lestingi(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 5
     W = np.vstack([Y, np.repeat(pu[:, None], M + 1, axis=1)]) if nu else Y.copy()  # (m, M+1)
     log: list[dict] = []
     for iteration in range(max_iter):
+        if expired(deadline):
+            detail = f"stopped after {iteration} iterations"
+            return NewtonResult(_pack(tr, W, n), Status.TIME_LIMIT, iteration, detail, log)
         q = tr.q_of(W[n:, 0]) if nu else tr.q_base
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             end, S = sweep(W[:n, :-1], q)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._time_limit import expired
 from ..solution import Status
 
 
@@ -44,7 +45,7 @@ QUASI_NEWTON_MAX_CONTRACTION = 0.5  # Deuflhard's bound for the quasi-Newton ite
 
 
 def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_tol: float = 1e-10,
-           lambda_min: float = 1e-8, verbose: int = 0) -> NewtonResult:
+           lambda_min: float = 1e-8, verbose: int = 0, deadline: float | None = None) -> NewtonResult:
     """Solve ``r(z) = 0`` for the transcription ``tr`` from ``z0``.
 
     Converged when every scaled residual is ≤ ``tol`` and the next correction is small (scaled
@@ -52,7 +53,10 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     at an accepted iterate is the simplified Newton step that the monotonicity test has already
     computed, so a converged iterate costs no new Jacobian.  Where Jacobians are expensive (many
     states) and the iteration already contracts fast, further steps reuse the last factors with
-    Broyden updates (`_quasi_newton_steps`), each kept only while it contracts.
+    Broyden updates (`_quasi_newton_steps`), each kept only while it contracts.  Past
+    ``deadline`` (a ``time.perf_counter()`` value) no further iteration starts: the status is
+    ``TIME_LIMIT`` and the last iterate is kept (``SOLVED`` when it is already within ``tol``, as at
+    the iteration limit).
     """
     from scipy.sparse.linalg import splu
 
@@ -74,6 +78,12 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
             return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the iteration limit", log, None, J)
         if iteration >= max_iter:
             return NewtonResult(z, Status.MAX_ITERATIONS, iteration, f"max scaled residual {res:.3e} after {iteration} iterations", log, lu, J)
+        if expired(deadline):
+            if res <= tol:
+                return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the time limit", log, None, J)
+            return NewtonResult(z, Status.TIME_LIMIT, iteration,
+                                f"stopped after {iteration} iterations",
+                                log, lu, J)
         try:
             lu = splu(J.tocsc())
         except RuntimeError as err:

@@ -17,6 +17,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from .._time_limit import expired
 from ..errors import InputError
 from ..solution import Status
 from .newton import NewtonResult
@@ -69,7 +70,7 @@ class _Vectorized:
 
 def scipy_bvp(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose: int = 0,
               scipy_tol: float | None = None, bc_tol: float | None = None, max_nodes: int = 100_000,
-              mesh=None) -> NewtonResult:
+              mesh=None, deadline: float | None = None) -> NewtonResult:
     """Solve the BVP of the transcription with ``scipy.integrate.solve_bvp``.
 
     Parameters
@@ -88,6 +89,10 @@ def scipy_bvp(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verb
         refined to about 10 points per period of the fastest linearized mode.
     max_iter : int
         Not used: solve_bvp has no iteration limit of its own (``max_nodes`` bounds its work).
+    deadline : float, optional
+        ``time.perf_counter()`` value: solve_bvp has no stopping hook, so the right-hand side
+        checks it at every evaluation and ends the solve there (status ``TIME_LIMIT``, the guess
+        kept: solve_bvp's own iterate does not leave it).
     """
     from scipy.integrate import solve_bvp
 
@@ -122,7 +127,21 @@ def scipy_bvp(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verb
         kwargs["bc_tol"] = float(bc_tol)
     if unknown:
         kwargs["p"] = p0
-    result = solve_bvp(rhs.fun, bc, x, y_guess, fun_jac=rhs.fun_jac, bc_jac=bc_jac, **kwargs)
+    def timed(function):
+        def checked(*args):
+            if expired(deadline):
+                raise _TimeUp
+            return function(*args)
+        return checked
+
+    try:
+        result = solve_bvp(timed(rhs.fun), bc, x, y_guess, fun_jac=timed(rhs.fun_jac), bc_jac=bc_jac, **kwargs)
+    except _TimeUp:
+        out = NewtonResult(np.asarray(z0, dtype=float), Status.TIME_LIMIT, 0,
+                           "scipy solve_bvp: stopped before it finished", [])
+        out.backend = {"return_status": None, "message": "stopped at the time limit", "tol": scipy_tol,
+                       "initial_nodes": int(x.size), "final_nodes": None, "max_nodes": int(max_nodes)}
+        return out
 
     p_out = np.asarray(result.p, dtype=float) if unknown and result.p is not None else p0
     nodes = result.sol(tr.t_nodes)
@@ -139,6 +158,10 @@ def scipy_bvp(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verb
                    "initial_nodes": int(x.size), "final_nodes": int(result.x.size), "max_nodes": int(max_nodes)}
     out.interpolant = result.sol
     return out
+
+
+class _TimeUp(Exception):
+    """Raised inside solve_bvp's right-hand side to end it at the deadline."""
 
 
 def _initial_mesh(tr, mesh) -> np.ndarray:

@@ -15,6 +15,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from .._time_limit import expired
 from ..errors import InputError
 from ..integrators import make_flow
 
@@ -281,15 +282,25 @@ def _simulated(guess) -> bool:
 
 def simulate_nodes(flow, y0: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Node states of the IVP from ``y0`` with the flow map, segment after segment."""
+    return simulate_nodes_until(flow, y0, q, None)[0]
+
+
+def simulate_nodes_until(flow, y0: np.ndarray, q: np.ndarray, deadline: float | None) -> tuple[np.ndarray, int | None]:
+    """:func:`simulate_nodes` that starts no segment past ``deadline`` (a ``time.perf_counter()``
+    value): the node states (NaN from where it stopped) and the index of the first node not
+    computed for the deadline (None when it was not reached)."""
     M, n = flow.n_segments, flow.n
     Y = np.empty((n, M + 1))
     Y[:, 0] = y0
     for i in range(M):
+        if expired(deadline):
+            Y[:, i + 1:] = np.nan
+            return Y, i + 1
         Y[:, i + 1] = flow.propagate_one(Y[:, i], i, q)
         if not np.all(np.isfinite(Y[:, i + 1])):
             Y[:, i + 1:] = np.nan
             break
-    return Y
+    return Y, None
 
 
 def _vector(value, n: int, what: str) -> np.ndarray:
