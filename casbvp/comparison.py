@@ -17,6 +17,7 @@ comparison grid).  CasADi objects never leave the process that built them.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pickle
@@ -39,6 +40,7 @@ N_POINTS = 2001
 DEFAULT_ACCURACY = 1e-6
 # The reference must be this much more accurate than the accuracy it judges.
 REFERENCE_MARGIN = 10.0
+COMPARISON_FILES = ("comparison.csv", "comparison.md", "comparison.png")
 COLUMNS = ("method", "success", "status", "message", "segments", "max_residual", "error", "meets_accuracy", "reason",
            "error_estimate", "conditioning", "iterations", "build_seconds", "compile_seconds", "solve_seconds",
            "wall_seconds", "peak_rss_mb", "isolated")
@@ -787,24 +789,29 @@ def all_meet_accuracy(frame) -> bool:
 def write_comparison(frame, directory) -> dict:
     """Write ``comparison.csv``, ``comparison.md`` and ``comparison.png`` into ``directory``.
 
-    The CSV has the frame's columns and one ``abs_error_<state>`` column per state.  Every file is
-    written under a temporary name and renamed into place.  Returns name -> path.
+    The CSV has the frame's columns and one ``abs_error_<state>`` column per state.  The files are
+    written in a hidden work folder, as :meth:`Solution.save` writes (locked while in use; the
+    folders killed runs left are removed first), and renamed into place once all are written; an
+    earlier comparison's files are removed just before, so a run killed between the renames leaves
+    some of its own files, never a mixture of two comparisons.  Returns name -> path.
     """
     from .plotting import plot_comparison
+    from .solution import work_folder, written
 
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     table = frame.copy()
     abs_errors = frame.attrs.get("abs_errors", {})
     for state in frame.attrs.get("states", []):
         table[f"abs_error_{state}"] = [abs_errors.get(name, {}).get(state, math.nan) for name in frame["method"]]
     paths = {}
-    with tempfile.TemporaryDirectory(dir=directory, prefix=".casbvp-") as work:
-        work = Path(work)
+    with work_folder(directory) as work:
         table.to_csv(work / "comparison.csv", index=False)
         (work / "comparison.md").write_text(to_markdown(frame), encoding="utf-8")
         plot_comparison(frame, work / "comparison.png")
-        for item in sorted(work.iterdir()):
+        for name in COMPARISON_FILES:
+            with contextlib.suppress(FileNotFoundError):
+                (directory / name).unlink()
+        for item in written(work):
             os.replace(item, directory / item.name)
             paths[item.name] = str(directory / item.name)
     return paths

@@ -307,11 +307,8 @@ class Solution:
         the hidden folder.  Hidden folders that killed saves left behind are removed by the next.
         """
         directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        remove_stale_work(directory)
         paths = {}
-        with tempfile.TemporaryDirectory(dir=directory, prefix=WORK_PREFIX) as work, _claimed(Path(work)):
-            work = Path(work)
+        with work_folder(directory) as work:
             _write_csv(self.to_dataframe(), work / "trajectory.csv")
             self.plot(work / "xt.png")
             if self.model.pairs or self.model.n_states >= 2:
@@ -320,10 +317,9 @@ class Solution:
             summary = json.dumps(self.summary(), indent=2) + "\n"
             with contextlib.suppress(FileNotFoundError):
                 (directory / "summary.json").unlink()
-            for item in sorted(work.iterdir()):
-                if item.name != _LOCK:
-                    os.replace(item, directory / item.name)
-                    paths[item.stem] = str(directory / item.name)
+            for item in written(work):
+                os.replace(item, directory / item.name)
+                paths[item.stem] = str(directory / item.name)
             (work / "summary.json").write_text(summary)
             os.replace(work / "summary.json", directory / "summary.json")
             paths["summary"] = str(directory / "summary.json")
@@ -353,6 +349,24 @@ _RUN_STARTED = time.time()
 # A folder without a lock file (from an older casbvp, or a writer that holds none) is removed only
 # once it is also this old: no save takes that long between two files.
 _UNLOCKED_STALE_SECONDS = 600.0
+
+
+@contextlib.contextmanager
+def work_folder(directory: Path):
+    """A hidden ``.casbvp-*`` folder in ``directory`` (created if need be) to write results in
+    before they are renamed into place, held locked while in use and removed afterwards; the
+    folders that killed runs left in ``directory`` are removed first (:func:`remove_stale_work`).
+    Every writer of results into an output folder goes through it."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    remove_stale_work(directory)
+    with tempfile.TemporaryDirectory(dir=directory, prefix=WORK_PREFIX) as work, _claimed(Path(work)):
+        yield Path(work)
+
+
+def written(work: Path) -> list[Path]:
+    """The files written in a :func:`work_folder`, by name (its lock left out)."""
+    return sorted(item for item in work.iterdir() if item.name != _LOCK)
 
 
 @contextlib.contextmanager

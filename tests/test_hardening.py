@@ -363,6 +363,72 @@ def test_a_killed_save_leaves_no_verdict(tmp_path, small_solution, monkeypatch):
     assert not list(out.glob(".casbvp-*")) and json.loads((out / "summary.json").read_text())["success"] is True
 
 
+# --- killed comparisons ----------------------------------------------------------------------------
+
+COMPARISON_FILES = ["comparison.csv", "comparison.md", "comparison.png"]
+
+
+@pytest.fixture(scope="module")
+def small_comparison(small_solution):
+    path, _ = small_solution
+    return casbvp.compare(casbvp.load(path), ["newton"], segments=4, step=0.01, accuracy=1e-4, isolate=False)
+
+
+def test_a_comparison_removes_what_killed_runs_left(tmp_path, small_comparison):
+    from casbvp.comparison import write_comparison
+
+    stale = _hidden_folder(tmp_path / "out", ".casbvp-killed")
+    recent = _hidden_folder(tmp_path / "out", ".casbvp-recent", locked_file=False, age=5.0)
+    write_comparison(small_comparison, tmp_path / "out")
+    assert not stale.exists() and recent.exists()  # as Solution.save: a folder without a lock only when old
+    assert sorted(p.name for p in (tmp_path / "out").iterdir() if p != recent) == COMPARISON_FILES
+
+
+KILLED_COMPARISON = """
+import os, pickle, signal, sys
+from casbvp.comparison import write_comparison
+with open(sys.argv[1], "rb") as handle:
+    frame = pickle.load(handle)
+moves = []
+real = os.replace
+def replace(*args):  # killed between the renames: the first file is in place, the others not
+    moves.append(args)
+    if len(moves) == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(*args)
+os.replace = replace
+write_comparison(frame, sys.argv[2])
+"""
+
+
+def test_a_killed_comparison_leaves_no_mixture_and_is_cleaned_up(tmp_path, small_comparison, monkeypatch):
+    import pickle
+
+    from casbvp.comparison import write_comparison
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in COMPARISON_FILES:  # an earlier comparison's results
+        (out / name).write_text("EARLIER")
+    frame_path = tmp_path / "frame.pickle"
+    frame_path.write_bytes(pickle.dumps(small_comparison))
+    env = dict(os.environ, MPLBACKEND="Agg")
+    result = subprocess.run([sys.executable, "-c", KILLED_COMPARISON, str(frame_path), str(out)], env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    # What is in place is this run's own (one file), nothing of the earlier comparison beside it.
+    left = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert left == ["comparison.csv"]
+    assert "EARLIER" not in (out / "comparison.csv").read_text()
+    (hidden,) = out.glob(".casbvp-*")
+    # The next run removes the killed run's folder (its lock died with it) and writes complete results.
+    import casbvp.solution
+
+    monkeypatch.setattr(casbvp.solution, "_RUN_STARTED", time.time() + 1.0)
+    write_comparison(small_comparison, out)
+    assert not hidden.exists() and sorted(p.name for p in out.iterdir()) == COMPARISON_FILES
+
+
 # --- sizes bounded before any work ------------------------------------------------------------------
 
 @pytest.mark.parametrize("extra, fragment", [
