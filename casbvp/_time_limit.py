@@ -35,6 +35,13 @@ def check_time_limit(value, name: str = "time_limit") -> float | None:
     return float(value)
 
 
+def deadline_of(time_limit, deadline: float | None = None, start: float | None = None) -> float | None:
+    """The deadline of a call given ``time_limit`` (seconds from ``start``, default now; validated)
+    and its caller's own ``deadline``, if any: the earlier of the two.  Messages name
+    ``time_limit``, the limit the user gave, even where the caller's deadline is the one that applies."""
+    return earliest(deadline, deadline_after(check_time_limit(time_limit), start))
+
+
 def deadline_after(seconds: float | None, start: float | None = None) -> float | None:
     """The deadline ``seconds`` after ``start`` (default now); None without a limit."""
     if seconds is None:

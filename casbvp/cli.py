@@ -24,6 +24,23 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _seconds(text: str) -> float:
+    """``--time-limit``'s value, refused by argparse (one line, exit 2) unless positive and finite."""
+    from ._time_limit import check_time_limit
+    from .errors import InputError
+
+    try:
+        return check_time_limit(float(text))
+    except (ValueError, InputError):  # not a number; or zero, negative, NaN, infinite
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}") from None
+
+
+def _add_time_limit(command, what: str) -> None:
+    command.add_argument("--time-limit", type=_seconds, dest="time_limit", metavar="SECONDS",
+                         help=f"wall-clock limit on the whole run (default: none): {what}; the run then exits 1 and "
+                              "says so")
+
+
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -62,6 +79,8 @@ def _parser() -> argparse.ArgumentParser:
                             "by --fallback-steps, so a slow machine gives the same answer, only later)")
     solve.add_argument("--fallback-steps", type=int, dest="fallback_steps", metavar="N",
                        help="continuation steps the fallback may take together (default 20000)")
+    _add_time_limit(solve, "it stops between iterations, refinements and fallback steps, keeping the last iterate "
+                           "(status time_limit)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     solve.add_argument("-v", "--verbose", action="count", default=0,
@@ -74,6 +93,7 @@ def _parser() -> argparse.ArgumentParser:
     simulate.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="default rk4")
     simulate.add_argument("--step", type=float, help="fixed step in s")
     simulate.add_argument("--segments", type=int, help="output nodes are the segment ends")
+    _add_time_limit(simulate, "it stops between segments, keeping the nodes computed")
     simulate.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     simulate.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
 
@@ -95,6 +115,8 @@ def _parser() -> argparse.ArgumentParser:
                               f"method may have to meet the accuracy (default {DEFAULT_ACCURACY:g})")
     compare.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                          help="direct newton only (by default a failed newton run falls back as in `solve`)")
+    _add_time_limit(compare, "each run gets what is left of it, and the runs (and the reference) not started by then "
+                             "are not made")
     compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
     compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -115,6 +137,7 @@ def _parser() -> argparse.ArgumentParser:
                                                           "is refined until it is met")
     periodic.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                           help="override a parameter, e.g. --param mu=3 (repeatable)")
+    _add_time_limit(periodic, "it stops as solve does, or while the guess is simulated")
     periodic.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png, multipliers.png")
     periodic.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     periodic.add_argument("-v", "--verbose", action="count", default=0,
@@ -147,6 +170,7 @@ def _parser() -> argparse.ArgumentParser:
     cont.add_argument("--max-steps", type=int, default=200, dest="max_steps", help="default 200")
     cont.add_argument("--segments", type=int, help="shooting segments (BVPs, orbits)")
     cont.add_argument("--step", type=float, help="fixed RK4 step in s (BVPs, orbits)")
+    _add_time_limit(cont, "no continuation step starts after it, and the branch so far is kept (--resume continues it)")
     cont.add_argument("--out", help="directory for branch.csv, events.json, bifurcation.png (and the resume state)")
     cont.add_argument("--resume", action="store_true", help="continue the branch saved in --out from its last point")
     cont.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
@@ -166,6 +190,8 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default="sweep.parquet", help="Parquet dataset (a directory, one file per chunk) "
                                                            "(default sweep.parquet); the map and summary go beside it")
     sw.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping the chunks done")
+    _add_time_limit(sw, "no chunk starts after it (those running finish), and the chunks done are kept "
+                        "(--resume continues)")
     sw.add_argument("--workers", type=int, help="local worker processes (default: the machine's cores)")
     sw.add_argument("--scheduler", help="local:N for a Dask LocalCluster of N workers, or a scheduler address "
                                         "(tcp://host:8786)")
@@ -198,6 +224,8 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--bisect", action="store_true", help="also find the smallest working bound to 1e-3 by bisection, "
                                                            "on the grid and on twice the intervals")
     ctl.add_argument("--design", action="store_true", help="run the file's [design] (the default when it has no [control])")
+    _add_time_limit(ctl, "IPOPT stops between its iterations, the bisection and the design between their "
+                         "evaluations, keeping what they have")
     ctl.add_argument("--out", help="directory for trajectory.csv, summary.json and the figures")
     ctl.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     ctl.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
@@ -216,6 +244,8 @@ def _parser() -> argparse.ArgumentParser:
                           "continuation steps decides, so the verdicts do not depend on the machine's speed)")
     rep.add_argument("--accuracy", type=float, help="target for each case's estimated global error (default 1e-8, "
                                                      "as solve)")
+    _add_time_limit(rep, "no case starts after it, and a case it stops is not kept as done (--resume solves it "
+                         "again)")
     rep.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     rep.add_argument("--resume", action="store_true", help="keep the cases an earlier run into --out finished (same "
                                                            "problem file and casbvp source); solve the rest")
@@ -336,7 +366,8 @@ def _solve(args) -> int:
                      rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy, max_iter=args.max_iter,
                      guess=_guess(args.guess, bvp.model),
                      jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
-                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps)
+                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps,
+                     time_limit=args.time_limit)
     changed = solution.stats.get("settings_changed")
     if changed:
         print(f"casbvp: note: {_changed_settings(changed)} (solved by the fallback; see stats.fallback)",
@@ -378,7 +409,7 @@ def _simulate(args) -> int:
                     if v is not None})
     solution = simulate(bvp.model, y0, bvp.interval, params={k: v for k, v in bvp.params.items()},
                         inputs=dict(bvp.inputs), title=f"{bvp.title} (initial value problem)", source=bvp.source,
-                        **options)
+                        time_limit=args.time_limit, **options)
     return _report(solution, args, started)
 
 
@@ -391,7 +422,7 @@ def _compare(args) -> int:
     bvp = load(args.file)
     methods = [name.strip() for name in args.methods.split(",")]
     frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step,
-                    accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
+                    accuracy=args.accuracy, fallback=None if args.no_fallback else "auto", time_limit=args.time_limit)
     files = {}
     if args.out:
         try:
@@ -480,7 +511,7 @@ def _periodic(args) -> int:
     changed = ", ".join(f"{k} = {v:g}" for k, v in params.items() if v != system.params.get(k))
     title = f"{system.title}: periodic orbit" + (f" ({changed})" if changed else "")
     solution = periodic(system.model, guess=guess, params=params, inputs=system.inputs, throw=False,
-                        verbose=args.verbose, title=title, **options)
+                        verbose=args.verbose, title=title, time_limit=args.time_limit, **options)
     code = _report(solution, args, started)
     if not args.json and solution.discretely_solved:
         error = "" if solution.period_error is None else f" (estimated error {solution.period_error:.1e} of 1 + T)"
@@ -520,7 +551,7 @@ def _stability(args) -> int:
 
 def _continue(args) -> int:
     from . import continuation
-    from .errors import InputError
+    from .errors import InputError, NotFoundError
     from .io import load_system
     from .periodic import hopf_orbit, periodic
 
@@ -550,8 +581,12 @@ def _continue(args) -> int:
             raise InputError("--from sets a model parameter's starting value; a homotopy starts at 0 and a boundary "
                              "value at the file's value")
         params[args.param] = args.start
+    from ._time_limit import deadline_after
+
+    # One limit for the whole command: the orbit to start from, the branch, and a Hopf branch after it.
     options = dict(to=args.to, arclength=not args.natural, ds=args.ds, max_steps=args.max_steps,
-                   progress=not args.quiet, out=args.out, resume=args.resume)
+                   progress=not args.quiet, out=args.out, resume=args.resume,
+                   deadline=deadline_after(args.time_limit, started))
     branches = []
     if what == "bvp":
         bvp = system.bvp if args.start is None else system.bvp.replace(params={args.param: args.start})
@@ -562,7 +597,9 @@ def _continue(args) -> int:
         settings = {k: v for k, v in system.periodic.items() if k != "guess"}
         settings.update({k: v for k, v in (("segments", args.segments), ("step", args.step)) if v is not None})
         orbit = periodic(system.model, guess=system.periodic.get("guess"), params=params, inputs=system.inputs,
-                         **settings)
+                         time_limit=args.time_limit, deadline=options["deadline"], throw=False, **settings)
+        if not orbit.success:  # an outcome (the time limit among them), not bad input
+            raise NotFoundError(f"the periodic orbit to start the branch from was not solved: {orbit.message}")
         branch = continuation(orbit, args.param, segments=args.segments, step=args.step, **options)
     branches.append(branch)
     hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
@@ -630,7 +667,13 @@ def _sweep(args) -> int:
                              f"{', '.join(columns)}")
     frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
                   workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
-                  fallback=None if args.no_fallback else "auto")
+                  fallback=None if args.no_fallback else "auto", time_limit=args.time_limit)
+    stopped = frame.attrs["time_limit_reached"]
+    if stopped:
+        print(f"casbvp: stopped by the time limit of {args.time_limit:g} s: {len(frame)} points evaluated, "
+              f"{frame.attrs['points_left']} not; `--resume` evaluates the rest", file=sys.stderr)
+        if not len(frame):
+            return 1  # nothing to summarize or map
     stem = out.with_suffix("") if out.suffix == ".parquet" else out
     summary = sweep_summary(frame)
     files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
@@ -642,13 +685,14 @@ def _sweep(args) -> int:
     failed = int((frame["stability"] == "failed").sum())
     if args.json:
         print(json.dumps({"points": int(len(frame)), "classes": {r["class"]: r["points"] for r in summary.to_dict("records")},
-                          "failed": failed, "files": files, "wall_time": time.perf_counter() - started,
+                          "failed": failed, "points_left": frame.attrs["points_left"],
+                          "time_limit_reached": stopped, "files": files, "wall_time": time.perf_counter() - started,
                           "points_per_second": frame.attrs["points_per_second"]}))
     else:
         print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.0f} points/s")
         print(summary.to_string(index=False))
         print(f"wrote {', '.join(files.values())}")
-    return 0 if failed == 0 else 1
+    return 0 if failed == 0 and not stopped else 1
 
 
 def _reproduce(args) -> int:
@@ -667,17 +711,24 @@ def _reproduce(args) -> int:
 
         check_accuracy(args.accuracy)
     frame = reproduce(args.out, only=args.only, workers=args.workers, budget=args.budget, progress=not args.quiet,
-                      resume=args.resume, stored_guesses=args.stored_guesses, accuracy=args.accuracy)
+                      resume=args.resume, stored_guesses=args.stored_guesses, accuracy=args.accuracy,
+                      time_limit=args.time_limit)
     solved = int(frame["solved"].sum())
+    # Cases the time limit stopped or never started (rows a resumed run kept have no such column).
+    stopped = frame["time_limit_reached"].eq(True) if "time_limit_reached" in frame else frame["solved"] & False
     if args.json:
         print(json.dumps({"cases": int(len(frame)), "solved": solved,
                           "unsolved": [r for r in frame.loc[~frame["solved"], "case"]],
+                          "stopped_by_time_limit": [r for r in frame.loc[stopped, "case"]],
                           "files": {"summary": f"{args.out}/summary.md", "summary_csv": f"{args.out}/summary.csv"},
                           "wall_time": time.perf_counter() - started}))
     else:
         print(f"{solved} of {len(frame)} cases solved and verified in {time.perf_counter() - started:.0f} s")
-        for record in frame.loc[~frame["solved"]].to_dict("records"):
+        for record in frame.loc[~frame["solved"] & ~stopped].to_dict("records"):
             print(f"  not solved: {record['case']}: {record.get('status')}")
+        if stopped.any():
+            print(f"  stopped by the time limit of {args.time_limit:g} s: {int(stopped.sum())} case(s) not finished or "
+                  "not started (`--resume` solves them)")
         print(f"wrote {args.out}/summary.md, {args.out}/summary.csv and one folder per solved case")
     return 0 if solved == len(frame) else 1
 
@@ -691,6 +742,11 @@ def _control(args) -> int:
     for flag, value in (("--umax", args.umax), ("--horizon", args.horizon)):
         if value is not None and not (value >= 0 if flag == "--umax" else value > 0):
             raise InputError(f"{flag} must be {'non-negative' if flag == '--umax' else 'positive'}, got {value:g}")
+    from ._time_limit import deadline_after
+
+    # One limit for everything the command does: the optimal control, the LQR comparison, the
+    # bisection and the design.
+    args.deadline = deadline_after(args.time_limit, started)
     system = load_system(args.file)
     if system.control is None and system.design is None:
         raise InputError(f"{args.file}: the file has neither [control] nor [design]")
@@ -770,7 +826,7 @@ def _control_problem(args, system, report) -> dict:
     report(f"optimal control over [{problem.a:g}, {problem.b:g}] s, {problem.objective} objective, "
            + ", ".join(f"{name} in [{lo:g}, {hi:g}]" for name, lo, hi in zip(problem.model.inputs, problem.lower, problem.upper)))
     # IPOPT's log goes to stdout, which --json reserves for the summary.
-    solution = optimal_control(problem, verbose=bool(args.verbose) and not args.json, **options)
+    solution = optimal_control(problem, verbose=bool(args.verbose) and not args.json, **_limits(args), **options)
     summary = solution.summary()
     files = {}
     if args.out:
@@ -783,9 +839,11 @@ def _control_problem(args, system, report) -> dict:
               f"{solution.peak:.6g}, horizon {solution.horizon:g} s, {solution.grid.N} intervals x "
               f"{solution.grid.substeps} RK4 steps, {solution.stats['iterations']} IPOPT iterations")
         print("  re-simulated y(b): " + ", ".join(f"{k} {v:.3e}" for k, v in solution.y_end.items()))
-    if args.lqr:
+    if args.lqr and _out_of_time(args, "--lqr", summary):
+        ok = False
+    elif args.lqr:
         report("LQR comparison: saturated LQR, then the optimal control warm-started from it")
-        comparison = lqr_comparison(problem, **options)
+        comparison = lqr_comparison(problem, **_limits(args), **options)
         optimal = comparison["optimal"]
         summary["lqr"] = {**comparison["lqr"].summary(), "optimal_cost": _json_number(optimal.cost),
                           "optimal_success": optimal.success, "optimal_message": optimal.message,
@@ -799,11 +857,14 @@ def _control_problem(args, system, report) -> dict:
         if not args.json:
             print(f"  LQR comparison (terminal cost, no terminal condition): saturated LQR cost "
                   f"{comparison['lqr_cost']:.10g}, optimal control {optimal.cost:.10g} ({optimal.status.value})")
-    if args.bisect:
+    if args.bisect and _out_of_time(args, "--bisect", summary):
+        ok = False
+    elif args.bisect:
         report(f"bisection for the smallest working bound in [{bisect_low:g}, {high:g}]")
         search = smallest_bound(problem, low=bisect_low, high=high, intervals=options.get("intervals", 200),
                                 substeps=options.get("substeps", 4), control=options.get("control", "constant"),
-                                progress=report)
+                                progress=report, **_limits(args))
+        ok = ok and not search.get("time_limit_reached")
         summary["bisection"] = {k: _json_number(v) if isinstance(v, float) else v
                                 for k, v in search.items() if k != "probes"}
         summary["bisection"]["probes"] = search["probes"].to_dict(orient="records")
@@ -826,8 +887,12 @@ def _design_study(args, system, report) -> dict:
     from .control import passive_design
     from .plotting import plot_decay, plot_design
 
+    summary = {}
+    if _out_of_time(args, "--design", summary):
+        message = f"not run: the time limit of {args.time_limit:g} s was reached first"
+        return {"summary": {"success": False, "message": message, **summary}, "files": {}, "ok": False}
     report("passive design: smoothed spectral abscissa, then the exact one")
-    result = passive_design(system.model, progress=report, **system.design)
+    result = passive_design(system.model, progress=report, **_limits(args), **system.design)
     files = {}
     if args.out:
         def figures():
@@ -840,6 +905,24 @@ def _design_study(args, system, report) -> dict:
     if not args.json:
         print(f"  design: {result.message}")
     return {"summary": result.summary(), "files": files, "ok": result.success}
+
+
+def _limits(args) -> dict:
+    """The command's time limit for a piece of its work: named as given, counted from the start."""
+    return {"time_limit": args.time_limit, "deadline": args.deadline}
+
+
+def _out_of_time(args, what: str, summary: dict) -> bool:
+    """Whether the command's time limit has passed before ``what`` could start; if so it is said
+    (stderr, and ``summary["not_run"]``)."""
+    from ._time_limit import expired
+
+    if not expired(args.deadline):
+        return False
+    summary.setdefault("not_run", []).append(what)
+    if not args.json:
+        print(f"  {what}: not run: the time limit of {args.time_limit:g} s was reached first")
+    return True
 
 
 def _written(write, out) -> dict:

@@ -24,11 +24,13 @@ import pickle
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from ._time_limit import deadline_of, describe, expired, local, wall
 from .errors import InputError
 from .solution import DISCRETELY_SOLVED
 from .solvers import check_accuracy
@@ -90,7 +92,8 @@ def _frozen(array) -> np.ndarray:
 
 
 def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", step=None, tol=1e-9,
-            accuracy=DEFAULT_ACCURACY, fallback="auto", isolate=True, reference=None, method_options=None):
+            accuracy=DEFAULT_ACCURACY, fallback="auto", isolate=True, reference=None, method_options=None,
+            time_limit=None, deadline=None):
     """Solve one BVP with several methods and measure each against a common reference.
 
     Parameters
@@ -131,6 +134,14 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         (its backend options, e.g. ``{"scipy": {"scipy_tol": 1e-8}}``, or ``rtol``, ``guess``,
         even ``segments``, which replace the common ones).  Options must be picklable to run
         isolated; a method whose options are not runs in this process.
+    time_limit : float, optional
+        A wall-clock limit in seconds on the whole comparison.  Each run gets what is left of it
+        (as :func:`casbvp.solve`'s ``time_limit``); a run it stops has status ``time_limit`` and does
+        not meet the accuracy, the runs (and the reference) not started by then are not made, and
+        the comparison fails (:func:`all_meet_accuracy`); ``frame.attrs["time_limit_reached"]``.
+    deadline : float, optional
+        The same limit as a ``time.perf_counter()`` value (for a caller whose own limit covers the
+        comparison); the earlier of the two applies.
 
     Returns
     -------
@@ -183,6 +194,7 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
     from .problem import BVP
     from .solvers import METHODS
 
+    started = time.perf_counter()
     if not isinstance(bvp, BVP):
         raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
     methods = _check_methods(methods, METHODS)
@@ -196,6 +208,9 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
     per_method = _check_method_options(method_options, methods)
     if not isinstance(isolate, bool):
         raise InputError(f"`isolate` must be True or False, got {isolate!r}")
+    deadline = deadline_of(time_limit, deadline, started)
+    if time_limit is not None:
+        common["time_limit"] = time_limit  # each run's message names the comparison's limit
     times = np.linspace(bvp.a, bvp.b, N_POINTS)
     given_reference = _given_reference(reference, bvp, times) if reference is not None else None
 
@@ -206,18 +221,27 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
 
     results = {}
     for name in methods:
+        if expired(deadline):
+            results[name] = _not_started(name, time_limit)
+            continue
         options = {**common, **per_method.get(name, {})}
         if name == "scipy":
             options.setdefault("scipy_tol", accuracy / 10)
-        result = _run(bvp, source, name, options, times, notes)
+        result = _run(bvp, source, name, options, times, notes, deadline=deadline)
         if result.get("input_error"):
             raise InputError(f"method {name!r}: {result['input_error']}")
         results[name] = result
 
     if given_reference is not None:
         ref_samples, ref_info = given_reference
+    elif expired(deadline):
+        ref_samples, ref_info = None, {"source": "computed", "method": "newton", "integrator": "cvodes", "rtol": None,
+                                       "atol": None, "segments": None, "success": False, "status": "time_limit",
+                                       "message": f"not computed: {describe(time_limit)} was reached first; errors "
+                                                  "are NaN", "max_residual": None}
     else:
-        ref_samples, ref_info = _reference(bvp, source, results, segments, times, notes, accuracy)
+        ref_samples, ref_info = _reference(bvp, source, results, segments, times, notes, accuracy, deadline,
+                                          time_limit)
 
     rows, abs_errors, rel_errors = [], {}, {}
     for name in methods:
@@ -249,8 +273,10 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
         "rel_errors": rel_errors,
         "settings": {"methods": list(methods), "segments": segments, "integrator": integrator, "step": step,
                      "tol": tol, "accuracy": accuracy, "fallback": fallback, "isolate": isolate,
-                     "points": N_POINTS},
+                     "points": N_POINTS, "time_limit": time_limit},
         "notes": notes,
+        "time_limit": time_limit,
+        "time_limit_reached": any(r.get("status") == "time_limit" for r in [*results.values(), ref_info]),
         "trajectories": Trajectories(t=times, reference=ref_samples,
                                      samples={name: results[name].get("samples") for name in methods},
                                      states=model.states, pairs=model.pairs,
@@ -304,6 +330,8 @@ def _check_settings(*, segments, integrator, step, tol) -> dict:
 
 def _verdict(error, result, ref_info, accuracy) -> tuple[bool, str]:
     """Whether a row meets the accuracy against the reference, and if not, why not."""
+    if result.get("status") == "time_limit":
+        return False, "the time limit was reached before it finished"
     if not ref_info.get("success"):
         return False, "no reference to measure against (see the reference line)"
     ref_error = ref_info.get("error_estimate")
@@ -409,18 +437,21 @@ def _same_model_and_conditions(bvp, fresh) -> bool:
 
 
 # -- runs -----------------------------------------------------------------------------------------------
-def _run(bvp, source, method, options, times, notes, task="solve") -> dict:
+def _run(bvp, source, method, options, times, notes, task="solve", deadline=None) -> dict:
     """One solve (``task="reference"``: the reference's, :func:`run_reference`): in a child process
-    when ``source`` is given (and the options can be sent), else here."""
+    when ``source`` is given (and the options can be sent), else here.  ``deadline`` (this
+    process's perf_counter) reaches a child as a wall-clock time."""
     if source is not None:
         request = {"source": source, "values": _values(bvp), "method": method, "options": options, "times": times,
-                   "task": task}
+                   "task": task, "deadline": wall(deadline)}
         try:
             payload = pickle.dumps(request)
         except (pickle.PicklingError, TypeError, AttributeError) as err:
             notes.append(f"{method}: runs in this process (its options cannot be sent to another: {err})")
         else:
             return _run_isolated(payload, method)
+    if deadline is not None:
+        options = {**options, "deadline": deadline}
     result = run_reference(bvp, options, times) if task == "reference" else run_solve(bvp, method, options, times)
     result["isolated"] = False
     result["peak_rss_mb"] = math.nan
@@ -467,6 +498,11 @@ def _run_isolated(payload: bytes, method: str) -> dict:
     return _failed_result(method, "crashed", message, isolated=True)
 
 
+def _not_started(method, time_limit) -> dict:
+    return _failed_result(method, "time_limit", f"not run: {describe(time_limit)} was reached before it started",
+                          isolated=False)
+
+
 def _failed_result(method, status, message, *, isolated) -> dict:
     return {"method": method, "success": False, "status": status, "message": message, "segments": None,
             "max_residual": math.nan, "error_estimate": math.nan, "conditioning": math.nan, "iterations": None,
@@ -506,7 +542,9 @@ def run_reference(bvp, options, times) -> dict:
 
     def reference():
         own = {key: value for key, value in file_options.items() if key != "method"}
-        rough = solve(bvp.replace(solver_options=own), "newton", throw=False, fallback="auto", estimate_error=False)
+        limits = {key: options[key] for key in ("time_limit", "deadline") if key in options}
+        rough = solve(bvp.replace(solver_options=own), "newton", throw=False, fallback="auto", estimate_error=False,
+                      **limits)
         if rough.success:
             steps = rough.stats.get("fallback") or []
             by = next((e["step"] for e in reversed(steps) if e.get("status") in DISCRETELY_SOLVED), "direct newton")
@@ -569,16 +607,19 @@ def run_request(request: dict) -> dict:
     except CasbvpError as err:
         return _failed_result(request["method"], "error", f"cannot rebuild the BVP from {request['source']}: {err}",
                               isolated=True)
+    options = dict(request["options"])
+    if request.get("deadline") is not None:
+        options["deadline"] = local(request["deadline"])
     if request.get("task") == "reference":
-        return run_reference(bvp, request["options"], request["times"])
-    return run_solve(bvp, request["method"], request["options"], request["times"])
+        return run_reference(bvp, options, request["times"])
+    return run_solve(bvp, request["method"], options, request["times"])
 
 
 def _float(value) -> float:
     return math.nan if value is None else float(value)
 
 
-def _reference(bvp, source, results, segments, times, notes, accuracy=None):
+def _reference(bvp, source, results, segments, times, notes, accuracy=None, deadline=None, time_limit=None):
     """The CVODES reference: newton, at a tenth of the runs' accuracy, at least as many segments as any run."""
     accuracy = DEFAULT_ACCURACY if accuracy is None else accuracy
     from .solvers.shooting import default_segments
@@ -597,7 +638,9 @@ def _reference(bvp, source, results, segments, times, notes, accuracy=None):
     # the reference is REFERENCE_MARGIN times more accurate than the runs are asked to be.
     accuracy = max(MIN_ACCURACY, accuracy / REFERENCE_MARGIN)
     options = {"segments": count, "integrator": "cvodes", "tol": 1e-9, "step": None, "accuracy": accuracy}
-    result = _run(bvp, source, "newton", options, times, notes, task="reference")
+    if time_limit is not None:
+        options["time_limit"] = time_limit
+    result = _run(bvp, source, "newton", options, times, notes, task="reference", deadline=deadline)
     info = {"source": "computed", "method": "newton", "integrator": "cvodes", "rtol": result.get("rtol"),
             "atol": result.get("atol"), "accuracy": accuracy, "segments": result.get("segments") or count,
             "success": bool(result["success"]),
@@ -678,8 +721,11 @@ def _reference_line(frame) -> str:
     if ref.get("source") == "given":
         head = "reference: given by the caller"
     else:
-        head = (f"reference: {ref.get('method')}, {ref.get('integrator')} rtol = atol = {ref.get('rtol'):g}, "
-                f"{ref.get('segments')} segments")
+        # A reference that was never computed (or whose process died) has no tolerances to show.
+        rtol, segments = ref.get("rtol"), ref.get("segments")
+        head = (f"reference: {ref.get('method')}, {ref.get('integrator')}"
+                + ("" if rtol is None else f" rtol = atol = {rtol:g}")
+                + ("" if segments is None else f", {segments} segments"))
     if ref.get("success"):
         residual, estimate = ref.get("max_residual"), ref.get("error_estimate")
         facts = [f"max residual {residual:.1e}" if residual is not None and math.isfinite(residual) else "",
@@ -781,9 +827,10 @@ def to_json(frame) -> dict:
 
 
 def all_meet_accuracy(frame) -> bool:
-    """The comparison's verdict (``casbvp compare`` exits 0 on it): the reference is available and
-    every method's row meets the accuracy."""
-    return bool(frame.attrs.get("reference", {}).get("success") and frame["meets_accuracy"].all())
+    """The comparison's verdict (``casbvp compare`` exits 0 on it): the reference is available,
+    every method's row meets the accuracy, and the time limit (if any) stopped nothing."""
+    return bool(frame.attrs.get("reference", {}).get("success") and frame["meets_accuracy"].all()
+                and not frame.attrs.get("time_limit_reached"))
 
 
 def write_comparison(frame, directory) -> dict:

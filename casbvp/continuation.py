@@ -30,7 +30,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ._time_limit import check_time_limit, deadline_after, earliest
+from ._time_limit import deadline_of
 from .bc import LinearBC, NonlinearBC
 from .errors import InputError
 from .models.ode import Model
@@ -860,7 +860,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     import pandas as pd
 
     started = time.perf_counter()
-    deadline = earliest(deadline, deadline_after(check_time_limit(time_limit), started))
+    deadline = deadline_of(time_limit, deadline, started)
     if not isinstance(param, str):
         raise InputError(f"`param` must be a parameter name, got {param!r}")
     if isinstance(to, bool) or not isinstance(to, (int, float, np.floating)) or not math.isfinite(to):

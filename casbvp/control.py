@@ -28,6 +28,7 @@ from collections.abc import Mapping
 import casadi as ca
 import numpy as np
 
+from ._time_limit import deadline_of, describe, expired, left
 from .bc import LinearBC
 from .errors import InputError, SolveError
 from .models import Model
@@ -38,6 +39,7 @@ INPUT_SHAPES = ("constant", "linear")
 RESIMULATION_RTOL = 1e-11
 RESIMULATION_ATOL = 1e-13
 _IPOPT_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+_IPOPT_TIME_LIMIT = "Maximum_WallTime_Exceeded"
 
 
 # -- the problem ------------------------------------------------------------------------------------
@@ -398,7 +400,8 @@ class _Grid:
 # -- solving ------------------------------------------------------------------------------------------------
 def optimal_control(problem: ControlProblem, *, intervals: int = 200, substeps: int = 4, control: str = "constant",
                     guess=None, tol: float = 1e-9, terminal_tol: float = 1e-6, max_iter: int = 1000,
-                    ipopt_options=None, verbose: bool = False, throw: bool = False) -> "ControlSolution":
+                    ipopt_options=None, verbose: bool = False, throw: bool = False,
+                    time_limit: float | None = None, deadline: float | None = None) -> "ControlSolution":
     """Solve an optimal-control problem by multiple shooting and IPOPT.
 
     Parameters
@@ -421,6 +424,11 @@ def optimal_control(problem: ControlProblem, *, intervals: int = 200, substeps: 
         y(b) from DOP853 under the computed input).
     ipopt_options : mapping, optional
         Passed to IPOPT as ``ipopt.<key>``; reported with the result.
+    time_limit : float, optional
+        A wall-clock limit in seconds, IPOPT's ``max_wall_time`` (checked between its
+        iterations): the status is then ``TIME_LIMIT`` and IPOPT's last point is kept.
+        ``deadline``: the same as a ``time.perf_counter()`` value (the earlier applies), for a
+        caller whose own limit covers this solve.
 
     Returns
     -------
@@ -434,17 +442,20 @@ def optimal_control(problem: ControlProblem, *, intervals: int = 200, substeps: 
     for name, value in (("tol", tol), ("terminal_tol", terminal_tol)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise InputError(f"`{name}` must be a positive number, got {value!r}")
+    deadline = deadline_of(time_limit, deadline, started)
     grid = _Grid(problem, intervals, substeps, control)
-    raw = _solve_nlp(grid, guess, tol, max_iter, ipopt_options, verbose)
-    solution = _finish(grid, raw, tol, terminal_tol, started)
+    raw = _solve_nlp(grid, guess, tol, max_iter, ipopt_options, verbose, deadline)
+    solution = _finish(grid, raw, tol, terminal_tol, started, time_limit)
     if throw and not solution.success:
         raise SolveError(solution)
     return solution
 
 
-def _solve_nlp(grid: _Grid, guess, tol, max_iter, ipopt_options, verbose):
+def _solve_nlp(grid: _Grid, guess, tol, max_iter, ipopt_options, verbose, deadline=None):
     nlp, lbg, ubg = grid.nlp()
     backend = {"tol": tol * 1e-1, "constr_viol_tol": tol * 1e-2, "max_iter": int(max_iter)}
+    if deadline is not None:
+        backend["max_wall_time"] = left(deadline)
     backend.update(dict(ipopt_options or {}))
     options = {"ipopt.print_level": 5 if verbose else 0, "print_time": False, "ipopt.sb": "yes",
                "error_on_fail": False, "show_eval_warnings": False}
@@ -518,7 +529,8 @@ def _initial_point(grid: _Grid, guess) -> np.ndarray:
     return grid.pack(Y, U, T)
 
 
-def _finish(grid: _Grid, raw: dict, tol: float, terminal_tol: float, started: float) -> "ControlSolution":
+def _finish(grid: _Grid, raw: dict, tol: float, terminal_tol: float, started: float,
+            time_limit: float | None = None) -> "ControlSolution":
     problem = grid.problem
     z = raw["z"]
     Y, U, T = grid.split(z)
@@ -539,6 +551,10 @@ def _finish(grid: _Grid, raw: dict, tol: float, terminal_tol: float, started: fl
         status = Status.INFEASIBLE
         detail = (f"IPOPT: locally infeasible (constraint violation {residuals['max']:.2e} at its last point) with "
                   f"{_bounds_text(problem)} on {grid.N} intervals")
+    elif backend_status == _IPOPT_TIME_LIMIT:
+        status = Status.TIME_LIMIT
+        detail = (f"IPOPT was stopped by {describe(time_limit)} after {raw['iterations']} iterations (scaled residual "
+                  f"{residuals['max']:.2e})")
     elif backend_status not in _IPOPT_SUCCESS:
         status = Status.MAX_ITERATIONS if backend_status == "Maximum_Iterations_Exceeded" else Status.BACKEND_FAILED
         detail = f"IPOPT: {backend_status} (scaled residual {residuals['max']:.2e})"
@@ -564,6 +580,7 @@ def _finish(grid: _Grid, raw: dict, tol: float, terminal_tol: float, started: fl
     advice = _CONTROL_ADVICE.get(status, status.advice)
     message = f"{status.value}: {detail}. {advice}" if status is not Status.SOLVED else f"solved: {detail}"
     stats = {"iterations": raw["iterations"], "ipopt_status": backend_status, "ipopt_options": raw["options"],
+             "time_limit": time_limit, "time_limit_reached": status is Status.TIME_LIMIT,
              "solve_seconds": raw["seconds"], "wall_time": time.perf_counter() - started, "intervals": grid.N,
              "substeps": grid.substeps, "control": grid.control, "step": T / grid.N / grid.substeps,
              "objective_value": raw["f"], "multipliers": multipliers}
@@ -585,6 +602,8 @@ _CONTROL_ADVICE = {
     Status.RESIDUAL_ABOVE_TOL: "IPOPT stopped, but casbvp's recomputed residual exceeds tol: tighten IPOPT's "
                                "constr_viol_tol (ipopt_options) or use more intervals",
     Status.NON_FINITE: "NaN or Inf appeared in IPOPT's iterates: bound the states (state_bounds) or give a guess",
+    Status.TIME_LIMIT: "What is kept is IPOPT's last point, not a solution: allow more time (time_limit, "
+                       "--time-limit) or warm-start from it (guess=)",
 }
 
 
@@ -941,14 +960,20 @@ def _rows_without_b(problem: ControlProblem):
 # -- the smallest working bound --------------------------------------------------------------------------------
 def smallest_bound(problem: ControlProblem, *, low: float = 0.0, high: float | None = None, resolution: float = 1e-3,
                    intervals: int = 200, substeps: int = 4, control: str = "constant", double_grid: bool = True,
-                   tol: float = 1e-9, max_iter: int = 1000, progress=None) -> dict:
+                   tol: float = 1e-9, max_iter: int = 1000, progress=None,
+                   time_limit: float | None = None, deadline: float | None = None) -> dict:
     """Bisection on a common bound ``|u_i| <= U`` for the smallest U whose NLP is feasible on the grid.
 
     Feasible means: IPOPT converged and casbvp's recomputed residuals are within ``tol``.  ``high``
     (default: the problem's largest bound) must be feasible and ``low`` not; both are checked.  With
     ``double_grid`` the search is repeated on twice the intervals (same substeps), to show how the
-    bound depends on the discretization.  Every probe is kept in ``probes``.
+    bound depends on the discretization.  Every probe is kept in ``probes``.  ``time_limit``
+    (seconds): no probe starts after it, and a
+    probe it stops counts neither way; the search then reports the bracket it has
+    (``time_limit_reached``), no bound.  ``deadline``: the same as a ``time.perf_counter()`` value.
     """
+    started = time.perf_counter()
+    deadline = deadline_of(time_limit, deadline, started)
     if not resolution > 0:
         raise InputError(f"`resolution` must be positive, got {resolution!r}")
     if high is None:
@@ -962,20 +987,25 @@ def smallest_bound(problem: ControlProblem, *, low: float = 0.0, high: float | N
     probes = []
     results = {}
     for N in ([intervals, 2 * intervals] if double_grid else [intervals]):
+        if any(result.get("time_limit_reached") for result in results.values()):
+            break
         grid_low, grid_high = low, high
         if N != intervals and "bound" in results.get(intervals, {}):
             first = results[intervals]
             grid_low = max(low, first["bound"] - 16 * resolution)
             grid_high = first["bound"] + 16 * resolution
-        results[N] = _bisect(problem, grid_low, grid_high, resolution, N, substeps, control, tol, max_iter,
-                             probes, progress, fallback=(low, high))
+        try:
+            results[N] = _bisect(problem, grid_low, grid_high, resolution, N, substeps, control, tol, max_iter,
+                                 probes, progress, fallback=(low, high), deadline=deadline)
+        except _TimeUp:
+            results[N] = _stopped_search(probes, N, time_limit)
     import pandas as pd
 
     out = {"intervals": intervals, "substeps": substeps, "resolution": resolution,
            "probes": pd.DataFrame(probes, columns=["intervals", "umax", "feasible", "status", "iterations", "seconds"])}
     first = results[intervals]
     out.update(first)
-    if double_grid:
+    if double_grid and 2 * intervals in results:
         second = results[2 * intervals]
         out["doubled"] = second
         if "bound" in first and "bound" in second:
@@ -983,20 +1013,50 @@ def smallest_bound(problem: ControlProblem, *, low: float = 0.0, high: float | N
     return out
 
 
-def _bisect(problem, low, high, resolution, N, substeps, control, tol, max_iter, probes, progress, fallback):
+class _TimeUp(Exception):
+    """The search's time limit stopped it before a probe, or stopped a probe's IPOPT."""
+
+
+def _stopped_search(probes, N, time_limit) -> dict:
+    """What a search stopped by its time limit knows: the bracket its probes on ``N`` intervals give."""
+    mine = [p for p in probes if p["intervals"] == N and p["status"] != _IPOPT_TIME_LIMIT]
+    feasible = [p["umax"] for p in mine if p["feasible"]]
+    below = [p["umax"] for p in mine if not p["feasible"] and (not feasible or p["umax"] < min(feasible))]
+    known = []
+    if feasible:
+        known.append(f"feasible at umax = {min(feasible):.4f}")
+    if below:
+        known.append(f"infeasible at {max(below):.4f}")
+    message = (f"stopped by {describe(time_limit)} after {len(mine)} finished probe(s) on {N} intervals, before the "
+               "smallest working bound was found" + (f" ({', '.join(known)})" if known else ""))
+    out = {"message": message, "time_limit_reached": True}
+    if feasible:
+        out["feasible_at"] = min(feasible)
+    if below:
+        out["infeasible_at"] = max(below)
+    return out
+
+
+def _bisect(problem, low, high, resolution, N, substeps, control, tol, max_iter, probes, progress, fallback,
+            deadline=None):
     grid_cache = {}
     best = {}
 
     def feasible(bound):
+        if expired(deadline):
+            raise _TimeUp
         trial = problem.replace(umax=bound)
         grid = _Grid(trial, N, substeps, control)
         grid_cache["last"] = grid
-        raw = _solve_nlp(grid, best.get("guess"), tol, max_iter, None, False)
+        raw = _solve_nlp(grid, best.get("guess"), tol, max_iter, None, False, deadline)
         Y, U, T = grid.split(raw["z"])
         U = np.clip(U, trial.lower[:, None], trial.upper[:, None])
         ok = raw["return_status"] in _IPOPT_SUCCESS and _grid_residuals(grid, Y, U, float(T))["max"] <= tol
-        probes.append({"intervals": N, "umax": bound, "feasible": ok, "status": raw["return_status"],
+        cut = raw["return_status"] == _IPOPT_TIME_LIMIT  # neither feasible nor not: unfinished
+        probes.append({"intervals": N, "umax": bound, "feasible": None if cut else ok, "status": raw["return_status"],
                        "iterations": raw["iterations"], "seconds": raw["seconds"]})
+        if cut:
+            raise _TimeUp
         if progress:
             progress(f"intervals {N}: umax {bound:.6g} {'feasible' if ok else 'not feasible'} ({raw['return_status']})")
         if ok:
@@ -1101,7 +1161,8 @@ class DesignResult:
                "margin": None if self.margin is None else float(self.margin), "meets_margin": self.meets_margin,
                "eigenvalues": [[float(v.real), float(v.imag)] for v in self.eigenvalues],
                "baseline": {"values": self.baseline_values, "abscissa": _json_float(self.baseline_abscissa)},
-               "smoothing": self.smoothing, "evaluations": self.evaluations}
+               "smoothing": self.smoothing, "evaluations": self.evaluations,
+               "time_limit_reached": getattr(self, "time_limit_reached", False)}
         if self.objective == "amplitude":
             out.update({"amplitude": self.amplitude, "baseline_amplitude": self.baseline_amplitude,
                         "quenched": self.quenched})
@@ -1113,7 +1174,8 @@ class DesignResult:
 def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, objective: str = "abscissa",
                    margin: float | None = None, equilibrium_state=None, starts: int = 4, grid_points: int = 0,
                    verify: Mapping | None = None, orbit_start=None, amplitude_state: str | None = None,
-                   max_evaluations: int = 80, progress=None) -> DesignResult:
+                   max_evaluations: int = 80, progress=None, time_limit: float | None = None,
+                   deadline: float | None = None) -> DesignResult:
     """Choose design parameters within bounds that minimize the spectral abscissa (the largest real part
     of the eigenvalues) of the equilibrium's linearization (``objective="abscissa"``), or the
     amplitude of the limit cycle (``objective="amplitude"``, see below).
@@ -1149,14 +1211,21 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
         Searched derivative-free (bounded Nelder-Mead from the best of a Sobol sample) within
         ``max_evaluations`` orbit solves.  Success means the cycle was removed and the verification
         run from the original cycle decays.
+
+    time_limit : float, optional
+        A wall-clock limit in seconds: no start, stage or evaluation begins after it.  The best point
+        found by then is reported, unverified, and the design fails (``time_limit_reached``).
+        ``deadline``: the same as a ``time.perf_counter()`` value (the earlier applies).
     """
     from scipy.optimize import minimize
 
     from .errors import NotFoundError
     from .stability import equilibrium
 
+    started = time.perf_counter()
     if objective not in DESIGN_OBJECTIVES:
         raise InputError(f"`objective` must be one of {', '.join(DESIGN_OBJECTIVES)}, got {objective!r}")
+    deadline = deadline_of(time_limit, deadline, started)
     names, lower, upper = _design_box(model, design)
     base = dict(zip(model.param_names, model.param_values(params).tolist()))
     y_guess = None if equilibrium_state is None else np.asarray(equilibrium_state, dtype=float)
@@ -1207,7 +1276,8 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
     if objective == "amplitude":
         return _amplitude_design(model, names, lower, upper, base, start_values, baseline, abscissa, values_of,
                                  equilibrium_at, orbit_start=orbit_start, amplitude_state=amplitude_state, margin=margin,
-                                 starts=starts, max_evaluations=max_evaluations, verify=verify, progress=progress)
+                                 starts=starts, max_evaluations=max_evaluations, verify=verify, progress=progress,
+                                 deadline=deadline, time_limit=time_limit)
     count = max(16, grid_points) if grid_points else 32
     sample = np.vstack([np.clip(start_values, lower, upper), _box_sample(lower, upper, count)])
     scored = sorted(((abscissa(x), tuple(x)) for x in sample), key=lambda item: item[0])
@@ -1225,10 +1295,14 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
             return math.inf, np.zeros(len(names))
         return value, np.array([float(np.sum(gradient * D)) for D in dA])
 
-    best_x, best_value = None, math.inf
+    best_x, best_value = np.array(scored[0][1], dtype=float), scored[0][0]
+    stopped = False
     for rank, (_, x0) in enumerate(scored[: max(1, int(starts))]):
         x = np.array(x0, dtype=float)
         for epsilon in epsilons:
+            stopped = stopped or expired(deadline)
+            if stopped:
+                break
             result = minimize(smoothed, x, args=(epsilon,), jac=True, method="L-BFGS-B",
                               bounds=list(zip(lower, upper)), options={"maxiter": 200, "ftol": 1e-15, "gtol": 1e-12})
             x = result.x
@@ -1237,9 +1311,14 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
             progress(f"start {rank + 1}: abscissa {value:.6g} at " + ", ".join(f"{n}={v:.6g}" for n, v in zip(names, x)))
         if value < best_value:
             best_x, best_value = x, value
-    polish = minimize(abscissa, best_x, method="Nelder-Mead", bounds=list(zip(lower, upper)),
-                      options={"xatol": 1e-10, "fatol": 1e-14, "maxiter": 2000})
-    polished = polish.fun < best_value
+        if stopped:
+            break
+    stopped = stopped or expired(deadline)
+    polished = False
+    if not stopped:
+        polish = minimize(abscissa, best_x, method="Nelder-Mead", bounds=list(zip(lower, upper)),
+                          options={"xatol": 1e-10, "fatol": 1e-14, "maxiter": 2000})
+        polished = polish.fun < best_value
     if polished:
         best_x, best_value = np.clip(polish.x, lower, upper), float(polish.fun)
     A, _ = linearization(best_x)
@@ -1248,13 +1327,16 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
     values = dict(zip(names, map(float, best_x)))
     meets = None if margin is None else bool(best_value <= margin)
     verification = None
-    if verify:
+    if verify and not stopped:
         verification = _verify_decay(model, values_of(best_x), verify, equilibrium_at(best_x))
     success = bool(best_value < 0) if margin is None else bool(meets)
     if verification is not None:
         success = success and verification["decays"]
     parts = [f"largest real part {best_value:.6g} 1/s at " + ", ".join(f"{k} = {v:.6g}" for k, v in values.items()),
              f"(from {baseline:.6g} at the given values)"]
+    if stopped:
+        success = False
+        parts.insert(0, f"stopped by {describe(time_limit)} before the search ended (best so far, not verified)")
     if margin is not None:
         parts.append(f"{'meets' if meets else 'misses'} the margin {margin:g}")
     if verification is not None:
@@ -1266,7 +1348,7 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
                         smoothing={"method": "smoothed spectral abscissa (Vanbiervliet et al. 2009), L-BFGS-B",
                                    "epsilons": epsilons, "polished_by_nelder_mead": bool(polished)},
                         evaluations=evaluations["count"], verification=verification, model=model,
-                        abscissa_function=abscissa, base=base)
+                        abscissa_function=abscissa, base=base, time_limit_reached=stopped)
 
 
 def _box_sample(lower, upper, count):
@@ -1299,7 +1381,8 @@ def _check_verify(model, verify, *, required_initial: bool) -> None:
 
 
 def _amplitude_design(model, names, lower, upper, base, start_values, baseline, abscissa, values_of, equilibrium_at, *,
-                      orbit_start, amplitude_state, margin, starts, max_evaluations, verify, progress):
+                      orbit_start, amplitude_state, margin, starts, max_evaluations, verify, progress, deadline=None,
+                      time_limit=None):
     from scipy.optimize import minimize
 
     from .errors import NotFoundError
@@ -1337,6 +1420,9 @@ def _amplitude_design(model, names, lower, upper, base, start_values, baseline, 
                 return known_value
         if len(history) >= max_evaluations:
             return math.inf  # the budget is spent: the search keeps what it has
+        if history and expired(deadline):  # the given values are always evaluated, as a baseline
+            last["stopped"] = True
+            return math.inf  # as the budget: the search keeps what it has
         params = values_of(x)
         # From the last orbit first (cheap, continuation-like); then by simulation from a point of
         # the original cycle, whose outcome also says whether the motion decays (quenched).
@@ -1364,7 +1450,7 @@ def _amplitude_design(model, names, lower, upper, base, start_values, baseline, 
     scored = sorted([(given, tuple(x0))] + [(value(x), tuple(x)) for x in sample], key=lambda item: item[0])
     for _, point in scored[: max(1, int(starts))]:
         remaining = max_evaluations - len(history)
-        if remaining <= 0:
+        if remaining <= 0 or last.get("stopped"):
             break
         minimize(value, np.array(point), method="Nelder-Mead", bounds=list(zip(lower, upper)),
                  options={"maxfev": remaining, "xatol": 1e-6, "fatol": 1e-9})
@@ -1375,11 +1461,15 @@ def _amplitude_design(model, names, lower, upper, base, start_values, baseline, 
     check.setdefault("initial", dict(zip(model.states, cycle_state.tolist())))
     check.setdefault("duration", 1000.0)
     y_eq = equilibrium_at(best_x)
-    verification = _verify_decay(model, values_of(best_x), check, y_eq)
+    stopped = bool(last.get("stopped"))
+    verification = None if stopped else _verify_decay(model, values_of(best_x), check, y_eq)
     A = abscissa(best_x)
     meets = None if margin is None else bool(A <= margin)
-    success = quenched and verification["decays"] and (meets is not False)
-    if quenched and verification["decays"]:
+    success = not stopped and quenched and verification["decays"] and (meets is not False)
+    if stopped:
+        outcome = (f"stopped by {describe(time_limit)} after {len(history)} evaluations, before the search ended: best "
+                   f"so far {best_kind} {best_value:.6g}, not verified")
+    elif quenched and verification["decays"]:
         outcome = f"limit cycle removed (largest real part {A:.6g} 1/s)"
     elif quenched:
         outcome = "no limit cycle found from the original cycle's state, but the verification run does not decay"
@@ -1387,7 +1477,9 @@ def _amplitude_design(model, names, lower, upper, base, start_values, baseline, 
         outcome = f"smallest limit-cycle amplitude {best_value:.6g} (from {given:.6g})"
     else:
         outcome = "no design point gave a solved limit cycle or a decaying motion"
-    parts = [outcome + " at " + ", ".join(f"{k} = {v:.6g}" for k, v in values.items()), verification["message"]]
+    parts = [outcome + " at " + ", ".join(f"{k} = {v:.6g}" for k, v in values.items())]
+    if verification is not None:
+        parts.append(verification["message"])
     if margin is not None:
         parts.append(f"{'meets' if meets else 'misses'} the margin {margin:g}")
     p = model.param_values(values_of(best_x))
@@ -1402,7 +1494,7 @@ def _amplitude_design(model, names, lower, upper, base, start_values, baseline, 
                         smoothing={"method": "derivative-free (Nelder-Mead) on the orbit amplitude; spectral abscissa "
                                              "where quenched", "evaluations": len(history)},
                         evaluations=len(history), verification=verification, model=model,
-                        abscissa_function=abscissa, base=base,
+                        abscissa_function=abscissa, base=base, time_limit_reached=stopped,
                         history=[(dict(zip(names, map(float, x))), v, k) for x, v, k in history])
 
 

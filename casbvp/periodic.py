@@ -15,7 +15,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from ._time_limit import check_time_limit, deadline_after, expired
+from ._time_limit import deadline_of, expired
 from .bc import LinearBC
 from .errors import InputError, NotFoundError, SolveError
 from .models.ode import Model
@@ -202,7 +202,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
              atol=None, method: str = "newton", tol: float = 1e-9, accuracy: float | None = None, max_iter: int = 50,
              jit: bool = False, throw: bool = True, verbose: int = 0, transient: float | None = None,
              estimate_error: bool = True, title: str | None = None,
-             time_limit: float | None = None) -> PeriodicSolution:
+             time_limit: float | None = None, deadline: float | None = None) -> PeriodicSolution:
     """A periodic orbit of ``model``, its period, amplitude and Floquet multipliers.
 
     Parameters
@@ -237,7 +237,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     time_limit : float, optional
         A wall-clock limit in seconds on the simulation of the guess and the solve together, as in
         :func:`casbvp.solve`; a guess still being simulated at the limit raises
-        :class:`casbvp.NotFoundError` (no orbit to keep yet).
+        :class:`casbvp.NotFoundError` (no orbit to keep yet).  ``deadline``: the same as a
+        ``time.perf_counter()`` value, as in :func:`casbvp.solve`.
 
     Returns
     -------
@@ -255,8 +256,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
                                    and math.isfinite(period) and period > 0):
         raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
     _check_grid(segments, step)
-    time_limit = check_time_limit(time_limit)
-    deadline = deadline_after(time_limit, started)
+    deadline = deadline_of(time_limit, deadline, started)
     if accuracy is not None:
         from .solvers import check_accuracy
 

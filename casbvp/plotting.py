@@ -225,8 +225,10 @@ def plot_comparison(frame, path=None):
     fig, axes = plt.subplots(len(panels), 2, figsize=(12, 2.2 + 1.8 * len(panels)), sharex=True, squeeze=False,
                              gridspec_kw={"width_ratios": [3, 2]})
     reference = frame.attrs.get("reference", {})
+    rtol = reference.get("rtol")  # None for a reference never computed (a time limit) or whose process died
     ref_label = ("reference (given)" if reference.get("source") == "given" else
-                 f"reference ({reference.get('method')}, {reference.get('integrator')} {reference.get('rtol'):g})")
+                 f"reference ({reference.get('method')}, {reference.get('integrator')}"
+                 + ("" if rtol is None else f" {rtol:g}") + ")")
     hidden = []
     largest = np.zeros(len(panels))  # per panel, the largest deviation drawn
     for k, record in enumerate(frame.to_dict("records")):

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._time_limit import deadline_of, expired, local, wall
 from .errors import CasbvpError, InputError
 
 WHATS = ("stability", "simulate", "periodic", "bvp")
@@ -281,7 +282,10 @@ def check_params(system, names, what):
 # -- evaluating a chunk (runs on the workers) ---------------------------------------------------------
 def run_chunk(spec: dict, what: str, names: list, points: list, options: dict) -> list[dict]:
     """Rows for ``points`` = [(point id, [values in the order of names]), ...], every row with every
-    column of ``what`` (NaN where a point has no value), so that all chunks share one schema."""
+    column of ``what`` (NaN where a point has no value), so that all chunks share one schema; None,
+    and nothing evaluated, when the sweep's time limit (``options["deadline"]``, wall clock) has passed."""
+    if expired(local(options.get("deadline"))):
+        return None
     system = _system(spec)
     evaluate = {"stability": _stability_rows, "simulate": _simulate_rows, "periodic": _periodic_rows,
                 "bvp": _bvp_rows}[what]
@@ -476,7 +480,7 @@ def _bvp_rows(system, names, points, options):
 def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, seed: int = 0, out=None,
           resume: bool = False, workers: int | None = None, scheduler: str | None = None,
           chunk_size: int | None = None, progress: bool = True, fallback: str | None = "auto",
-          fallback_budget: float = 60.0):
+          fallback_budget: float = 60.0, time_limit: float | None = None):
     """Evaluate a problem over a parameter grid; one row per point.
 
     Parameters
@@ -497,6 +501,10 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         a Dask scheduler (``tcp://host:8786``).
     chunk_size : int, optional
         Points per task (default by ``what``); fixed by the grid, never by the scheduling.
+    time_limit : float, optional
+        A wall-clock limit in seconds: no chunk starts after it (the chunks running finish), and
+        the sweep returns the points evaluated (``attrs["time_limit_reached"]``, ``attrs["points_left"]``);
+        with ``out``, ``resume`` evaluates the rest.
 
     Returns
     -------
@@ -508,6 +516,7 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     import pandas as pd
 
     started = time.perf_counter()
+    deadline = deadline_of(time_limit, None, started)
     if what not in WHATS:
         raise InputError(f"unknown --what {what!r}; expected one of: {', '.join(WHATS)}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
@@ -536,8 +545,14 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     todo = [(c, [(int(i), [float(v) for v in row]) for i, row in zip(frame["point"], frame[names].to_numpy(float))])
             for c, frame in chunks if c not in done]
     results = {}
+    # The limit is no part of what the sweep is (a resumed sweep may have another).
+    tasks = options if deadline is None else {**options, "deadline": wall(deadline)}
+    not_run = []
 
     def finished(chunk_id, rows):
+        if rows is None:
+            not_run.append(chunk_id)
+            return
         frame = pd.DataFrame(rows)
         if out is not None:
             _write_part(out, chunk_id, frame)
@@ -547,20 +562,25 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     bar = _bar(progress, total=len(points), initial=sum(len(f) for c, f in chunks if c in done), what=what)
     try:
         if scheduler is not None:
-            _run_dask(scheduler, spec, what, names, todo, options, finished, bar)
+            _run_dask(scheduler, spec, what, names, todo, tasks, finished, bar)
         else:
-            _run_local(workers, spec, what, names, todo, options, finished, bar)
+            _run_local(workers, spec, what, names, todo, tasks, finished, bar)
     finally:
         if bar is not None:
             bar.close()
-    if out is not None:
+    if out is not None and any(out.glob("part-*.parquet")):
         frame = pd.read_parquet(out)
-    else:
-        frame = pd.concat([results[c] for c in sorted(results)], ignore_index=True) if results else pd.DataFrame()
+    elif results:
+        frame = pd.concat([results[c] for c in sorted(results)], ignore_index=True)
+    else:  # nothing evaluated (the time limit passed before the first chunk)
+        frame = pd.DataFrame(columns=result_columns(system, names, what))
     frame = frame.sort_values("point", kind="stable").reset_index(drop=True)
     seconds = time.perf_counter() - started
-    frame.attrs.update(what=what, params=names, seconds=seconds, units=_units(system),
-                       points_per_second=(len(points) - sum(len(f) for c, f in chunks if c in done)) / max(seconds, 1e-9))
+    left = sum(len(f) for c, f in chunks if c in not_run)
+    frame.attrs.update(what=what, params=names, seconds=seconds, units=_units(system), time_limit=time_limit,
+                       time_limit_reached=bool(not_run), points_left=left,
+                       points_per_second=(len(points) - left - sum(len(f) for c, f in chunks if c in done))
+                       / max(seconds, 1e-9))
     return frame
 
 

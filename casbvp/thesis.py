@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._time_limit import deadline_of, describe, expired, local, wall
+
 from .errors import CasbvpError, InputError
 from .solution import DISCRETELY_SOLVED
 
@@ -311,12 +313,14 @@ def select(only: str | None) -> list[str]:
 
 
 def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_guesses: bool = False,
-                   accuracy: float | None = None) -> dict:
+                   accuracy: float | None = None, time_limit: float | None = None,
+                   deadline: float | None = None) -> dict:
     """Solve one case to ``accuracy`` (solve's default when None), write its trajectory and figures;
     the summary row.  ``budget``: an optional
     wall-clock limit in seconds on each fallback (by default its work budget alone decides).  A problem file's stored
     guess (``[solver] guess_file``) is used only with ``stored_guesses``: the report's counts come
-    from runs without them."""
+    from runs without them.  ``time_limit`` and ``deadline`` bound the solve as in :func:`casbvp.solve`;
+    the row's ``time_limit_reached`` says whether they stopped it."""
     from .io import load, problems_dir
     from .solvers import solve
     from .stability import eigen_verdict
@@ -334,7 +338,8 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
     row.update(max_real_eig=float(np.max(eig.real)), linear_stability=verdict.verdict)
     try:
         # Compiled flow maps: the hard cases spend their time in thousands of continuation steps.
-        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget, jit=True, accuracy=accuracy)
+        sol = solve(bvp, throw=False, fallback="auto", fallback_budget=budget, jit=True, accuracy=accuracy,
+                    time_limit=time_limit, deadline=deadline)
     except CasbvpError as err:
         row.update(solved=False, status="error", message=str(err), seconds=time.perf_counter() - started)
         return row
@@ -344,7 +349,8 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
     solved_by = next((e["step"] for e in reversed(steps) if e.get("status") in DISCRETELY_SOLVED),
                      "direct" if sol.success else "")
     # Which limit, if any, stopped the fallback: "steps" (its work budget) or "time" (--budget).
-    row.update(fallback_steps=int(sol.stats.get("fallback_steps", 0)), fallback_limit=sol.stats.get("fallback_limit"))
+    row.update(fallback_steps=int(sol.stats.get("fallback_steps", 0)), fallback_limit=sol.stats.get("fallback_limit"),
+               time_limit_reached=bool(sol.stats.get("time_limit_reached")))
     # solve refines the step to the accuracy (and solves afresh at a finer step where the coarse
     # solution was a spurious one of the discrete equations: table12-comb3-a).
     row["step_refinements"] = max(0, len(sol.stats.get("refinements") or [None]) - 1)
@@ -365,6 +371,11 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
         row["branch"] = "; ".join(f"{e['step']}: {e['status']}" + (f" ({e.get('detail')})" if e.get("detail") else "")
                                   for e in folds)
         row["seconds"] = time.perf_counter() - started
+        return row
+    if expired(deadline):  # what follows (files, a long-time IVP over ten horizons) is part of the case
+        row.update(solved=False, status="time_limit", time_limit_reached=True, seconds=time.perf_counter() - started,
+                   message=f"solved and verified ({sol.status.value}), but {describe(time_limit)} was reached before "
+                           "its files and long-time behaviour were written")
         return row
     directory = Path(out) / case_id
     sol.save(directory)
@@ -462,7 +473,8 @@ def _long_time(model, bvp, y0, positions, horizon) -> str:
 
 
 def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float | None = None,
-              progress: bool = True, resume: bool = False, stored_guesses: bool = False, accuracy: float | None = None):
+              progress: bool = True, resume: bool = False, stored_guesses: bool = False, accuracy: float | None = None,
+              time_limit: float | None = None):
     """Solve the selected cases; returns the summary DataFrame (also written as CSV and Markdown).
 
     Every finished case leaves its summary row in ``out/.rows/<case>.json``, keyed by the problem
@@ -471,9 +483,14 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
     (continuation steps, Newton iterations), so the verdicts do not depend on the machine's speed;
     ``budget`` adds a wall-clock limit in seconds per fallback (None: none).  Every case is solved
     to ``accuracy`` (solve's default 1e-8 when None); the summary says what each reached.
+    ``time_limit`` (seconds) bounds the whole run: no case starts after it, a case it stops is
+    reported with the limit and not kept as done (``resume`` solves it again), and the cases not
+    started are rows with status ``time_limit``.
     """
     import pandas as pd
 
+    started = time.perf_counter()
+    until = wall(deadline_of(time_limit, None, started))  # workers are other processes
     ids = select(only)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -493,15 +510,15 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
     workers = workers or os.cpu_count() or 1
     if workers == 1 or len(todo) <= 1:
         for case_id in todo:
-            rows.append(_store_row(out, reproduce_case(case_id, str(out), budget, stored_guesses, accuracy),
-                                   stored_guesses, accuracy))
+            rows.append(_store_row(out, _case_until(case_id, str(out), budget, stored_guesses, accuracy, time_limit,
+                                                    until), stored_guesses, accuracy))
             if bar is not None:
                 bar.update(1)
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(reproduce_case, case_id, str(out), budget, stored_guesses, accuracy)
+            futures = [pool.submit(_case_until, case_id, str(out), budget, stored_guesses, accuracy, time_limit, until)
                        for case_id in todo]
             for future in as_completed(futures):
                 rows.append(_store_row(out, future.result(), stored_guesses, accuracy))
@@ -514,6 +531,16 @@ def reproduce(out="results/thesis", only: str | None = None, workers: int | None
     frame.to_csv(out / "summary.csv", index=False)
     (out / "summary.md").write_text(summary_markdown(frame))
     return frame
+
+
+def _case_until(case_id, out, budget, stored_guesses, accuracy, time_limit, until) -> dict:
+    """:func:`reproduce_case` within the run's time limit (``until``, a wall-clock time): a row
+    saying so, without solving, when it has passed."""
+    deadline = local(until)
+    if expired(deadline):
+        return {"case": case_id, "solved": False, "status": "time_limit", "time_limit_reached": True,
+                "message": f"not started: {describe(time_limit)} was reached first"}
+    return reproduce_case(case_id, out, budget, stored_guesses, accuracy, time_limit=time_limit, deadline=deadline)
 
 
 def _row_key(case_id: str, stored_guesses: bool, accuracy: float | None = None) -> str:
@@ -547,7 +574,11 @@ def _cases_by_id() -> dict:
 
 
 def _store_row(out: Path, row: dict, stored_guesses: bool, accuracy: float | None = None) -> dict:
+    """Keep a finished case's row for ``resume``; a case the time limit stopped is not finished."""
     import json
+
+    if row.get("time_limit_reached"):
+        return row
 
     directory = out / ".rows"
     directory.mkdir(exist_ok=True)
@@ -583,8 +614,8 @@ def summary_markdown(frame) -> str:
         lines += [f"Each case solved to an estimated global error within the accuracy "
                   f"{float(frame['accuracy'].dropna().iloc[0]):g} (relative to each state's largest value); "
                   "a case that is not says what limits it.", ""]
-    if "stored_guess" in frame and frame["stored_guess"].astype(bool).any():
-        lines += [f"{int(frame['stored_guess'].astype(bool).sum())} case(s) started from a guess stored with the "
+    if "stored_guess" in frame and frame["stored_guess"].eq(True).any():  # NaN in rows of cases not started
+        lines += [f"{int(frame['stored_guess'].eq(True).sum())} case(s) started from a guess stored with the "
                   "problem file (column stored_guess); the counts of a run without them can differ.", ""]
     if "thesis_agrees" in frame:
         counts = frame["thesis_agrees"].value_counts()
@@ -596,12 +627,15 @@ def summary_markdown(frame) -> str:
     unsolved = frame[~frame["solved"]]
     if len(unsolved):
         lines += ["", "## Not solved", ""]
-        lines += [f"- **{r['case']}**: {r.get('message', '')} {r.get('branch', '')}" + _stopped_by(r)
+        lines += [f"- **{r['case']}**: {_cell(r.get('message'))} {_cell(r.get('branch'))}" + _stopped_by(r)
                   for r in unsolved.to_dict("records")]
     return "\n".join(lines) + "\n"
 
 
 def _stopped_by(record) -> str:
+    reached = record.get("time_limit_reached")
+    if isinstance(reached, (bool, np.bool_)) and reached:  # NaN in rows stored before the column existed
+        return " (stopped by the time limit --time-limit)"
     limit = record.get("fallback_limit")
     if limit == "time":
         return " (stopped by the wall-clock limit --budget)"

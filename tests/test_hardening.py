@@ -3,6 +3,7 @@
 import contextlib
 import datetime
 import hashlib
+import importlib
 import json
 import math
 import os
@@ -14,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -137,7 +139,10 @@ SECRET = "root:$6$Zq9x2SECRETHASHvalue0123:19000:0:99999:7:::\ndaemon:*:19000:0:
 def _refused(argv, tmp_path, capsys):
     """The single stderr line of a command that must exit 2 and write nothing."""
     out = tmp_path / "out"
-    code = main(argv + ["--out", str(out)])
+    try:
+        code = main(argv + ["--out", str(out)])
+    except SystemExit as refused:  # argparse's own refusals end the same way
+        code = refused.code
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
     assert not out.exists()
@@ -467,6 +472,262 @@ def test_max_iter_is_bounded(tmp_path, capsys):
     assert f"`max_iter` must be at most {MAX_ITER}, got 1000000000" in line
     with pytest.raises(ValueError, match=f"at most {MAX_ITER}"):
         casbvp.solve(casbvp.load("table4-set1-fdv"), max_iter=MAX_ITER + 1)
+
+
+# --- wall-time limits ---------------------------------------------------------------------------------
+# A deadline passes when the test says so, not when a machine happens to be slow: the clock jumps a
+# million seconds ahead at a chosen point of the work (or the limit is far shorter than any build).
+
+class _Clock:
+    """time.perf_counter and time.time, moved a million seconds ahead by `jump`."""
+
+    def __init__(self, monkeypatch):
+        self.offset = 0.0
+        perf, wall = time.perf_counter, time.time
+        monkeypatch.setattr(time, "perf_counter", lambda: perf() + self.offset)
+        monkeypatch.setattr(time, "time", lambda: wall() + self.offset)
+        self._monkeypatch = monkeypatch
+
+    def jump(self):
+        self.offset += 1e6
+
+    def jump_after(self, owner, name, calls=1):
+        """Jump once `owner.name` has returned `calls` times."""
+        original, count = getattr(owner, name), [0]
+
+        def wrapped(*args, **kwargs):
+            result = original(*args, **kwargs)
+            count[0] += 1
+            if count[0] == calls:
+                self.jump()
+            return result
+        self._monkeypatch.setattr(owner, name, wrapped)
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    return _Clock(monkeypatch)
+
+
+AT_ONCE = 1e-6  # shorter than building any transcription: the first safe point finds it passed
+TIME_LIMIT_COMMANDS = [
+    ["solve", "table4-set1-fdv"], ["simulate", "table4-set1-fdv"], ["periodic", "van-der-pol"],
+    ["continue", "hopf-2dof", "--param", "beta[1]", "--to", "0.3"], ["compare", "table4-set1-fdv"],
+    ["sweep", "van-der-pol", "--param", "mu=0:1:3"], ["control", "van-der-pol-actuated"], ["reproduce", "thesis"],
+]
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf", "abc"])
+@pytest.mark.parametrize("command", TIME_LIMIT_COMMANDS, ids=lambda c: c[0])
+def test_every_command_refuses_a_bad_time_limit(tmp_path, capsys, command, value):
+    line = _refused([*command, f"--time-limit={value}"], tmp_path, capsys)
+    assert f"argument --time-limit: must be a positive number of seconds, got '{value}'" in line
+
+
+@pytest.mark.parametrize("value", [0, -1.0, math.nan, math.inf, "5", True])
+def test_the_api_refuses_a_bad_time_limit(value):
+    bvp = casbvp.load("table4-set1-fdv")
+    for call in (lambda: casbvp.solve(bvp, time_limit=value), lambda: casbvp.periodic(casbvp.van_der_pol(), time_limit=value),
+                 lambda: casbvp.compare(bvp, ["newton"], time_limit=value)):
+        with pytest.raises(ValueError, match="`time_limit` must be a positive number of seconds"):
+            call()
+
+
+def test_newton_stops_at_the_time_limit_and_keeps_its_last_iterate(clock):
+    newton_module = importlib.import_module("casbvp.solvers.newton")
+
+    bvp = casbvp.load("divergence-2dof")  # four Newton iterations from zeros when not stopped
+    clock.jump_after(newton_module, "_record")  # the time runs out during the first iteration
+    sol = casbvp.solve(bvp, throw=False, time_limit=30)
+    assert sol.status is casbvp.Status.TIME_LIMIT and not sol.success
+    assert sol.stats["iterations"] == 1 and sol.stats["time_limit_reached"] and "fallback" not in sol.stats
+    assert "stopped by the time limit of 30 s" in sol.message
+    # The iterate kept is the first Newton step's, as a solve limited to one iteration leaves it.
+    clock.offset = 0.0
+    once = casbvp.solve(bvp, throw=False, max_iter=1, fallback=None)
+    assert once.status is casbvp.Status.MAX_ITERATIONS
+    assert np.allclose(sol.y_nodes, once.y_nodes, rtol=1e-12, atol=1e-300)
+    with pytest.raises(casbvp.SolveError) as raised:  # throw=True raises with the iterate, as any failure
+        casbvp.solve(bvp, time_limit=AT_ONCE)
+    assert raised.value.solution.status is casbvp.Status.TIME_LIMIT
+
+
+@pytest.mark.parametrize("method", ["newton", "ipopt", "kalnins-lestingi", "scipy"])
+def test_every_method_stops_at_the_time_limit(method):
+    bvp = casbvp.load("table4-set1-fdv")
+    sol = casbvp.solve(bvp, method, segments=20, throw=False, time_limit=AT_ONCE)
+    assert sol.status is casbvp.Status.TIME_LIMIT and not sol.success and sol.stats["time_limit_reached"]
+    assert sol.message.startswith("time_limit:") and "stopped by the time limit of 1e-06 s" in sol.message
+    assert np.all(sol.y_nodes == 0.0)  # nothing was iterated: the guess (zeros) is what is kept
+
+
+def test_a_time_limit_stops_the_fallback(clock, monkeypatch):
+    fallback = importlib.import_module("casbvp.fallback")
+
+    original = fallback.run_fallback
+
+    def late(*args, **kwargs):  # the direct solve has failed on its own; the time runs out now
+        clock.jump()
+        return original(*args, **kwargs)
+    monkeypatch.setattr(fallback, "run_fallback", late)
+    sol = casbvp.solve(casbvp.load("divergence-2dof"), segments=1, throw=False, time_limit=60)
+    monkeypatch.setattr(fallback, "run_fallback", original)
+    assert sol.status is casbvp.Status.TIME_LIMIT and sol.stats["fallback_limit"] == "time_limit"
+    assert all(step["status"] == "skipped" for step in sol.stats["fallback"][1:])
+    assert "The direct solve: non_finite" in sol.message and "time limit of 60 s" in sol.message
+    # Without the limit the fallback solves it (more segments).
+    assert casbvp.solve(casbvp.load("divergence-2dof"), segments=1, throw=False).success
+
+
+def test_a_time_limit_stops_the_error_control_and_keeps_the_discrete_solution(clock, small_solution):
+    solvers = importlib.import_module("casbvp.solvers")
+
+    path, _ = small_solution
+    free = casbvp.solve(casbvp.load(path), throw=False)  # the first solve is refined to reach 1e-8
+    assert free.success and len(free.stats["refinements"]) >= 2
+    clock.jump_after(solvers, "_solve_once")  # the first solve is done when the time runs out
+    sol = casbvp.solve(casbvp.load(path), throw=False, time_limit=60)
+    assert sol.status is casbvp.Status.ACCURACY_NOT_REACHED and sol.discretely_solved and not sol.success
+    assert sol.stats["accuracy_limit"] == "the time limit" and sol.stats["time_limit_reached"]
+    assert sol.message.endswith("limited by the time limit of 60 s")
+    assert len(sol.stats["refinements"]) == 1 and sol.max_residual <= sol.tol
+
+
+def test_simulate_stops_between_segments(clock, monkeypatch):
+    shooting = importlib.import_module("casbvp.solvers.shooting")
+
+    bvp = casbvp.load("table4-set1-fdv")
+    y0 = [0.01, 0.7, 0.02, 0.8]
+    whole = casbvp.simulate(bvp.model, y0, bvp.interval, params=bvp.params, segments=10)
+    calls = []
+    original = shooting.expired
+
+    def after_three(deadline):
+        calls.append(deadline)
+        if len(calls) == 4:  # three segments done when the time runs out
+            clock.jump()
+        return original(deadline)
+    monkeypatch.setattr(shooting, "expired", after_three)
+    part = casbvp.simulate(bvp.model, y0, bvp.interval, params=bvp.params, segments=10, time_limit=60)
+    assert part.status is casbvp.Status.TIME_LIMIT and not part.success
+    assert np.allclose(part.y_nodes[:, :4], whole.y_nodes[:, :4], rtol=1e-13, atol=0.0)
+    assert np.all(np.isnan(part.y_nodes[:, 4:]))
+    assert f"integrated up to t = {whole.t_nodes[3]:g}" in part.message and "time limit of 60 s" in part.message
+
+
+def test_periodic_stops_at_the_time_limit(clock, monkeypatch):
+    periodic_module = importlib.import_module("casbvp.periodic")
+
+    orbit = casbvp.periodic(casbvp.van_der_pol(), throw=False, time_limit=AT_ONCE)
+    assert orbit.status is casbvp.Status.TIME_LIMIT and orbit.stability == "inconclusive"
+    assert "time limit of 1e-06 s" in orbit.message and orbit.stats["time_limit"] == AT_ONCE
+    # A guess still being simulated: no orbit to keep, said as such.
+    monkeypatch.setattr(periodic_module, "_crossings", lambda *args: clock.jump())  # never settles
+    with pytest.raises(casbvp.NotFoundError, match="the time limit was reached before the motion"):
+        casbvp.periodic(casbvp.van_der_pol(), time_limit=60)
+
+
+def test_continuation_stops_at_the_time_limit_and_resumes(clock, tmp_path, capsys):
+    continuation_module = importlib.import_module("casbvp.continuation")
+
+    out = tmp_path / "branch"
+    argv = ["continue", "hopf-2dof", "--of", "equilibrium", "--param", "beta[1]", "--from", "0", "--to", "0.3",
+            "--out", str(out), "-q"]
+    clock.jump_after(continuation_module, "_save_state", calls=3)  # three points, then the time is up
+    assert main([*argv, "--time-limit", "60"]) == 1
+    printed = capsys.readouterr().out
+    assert "3 points: time limit reached at beta[1] =" in printed
+    assert len(pd_read(out / "branch.csv")) == 3
+    assert main([*argv, "--resume"]) == 0  # no limit now: the branch goes on from its third point
+    branch = pd_read(out / "branch.csv")
+    assert branch["point"].tolist() == list(range(len(branch))) and branch["beta[1]"].iloc[-1] == pytest.approx(0.3)
+    api = casbvp.continuation(casbvp.load_system("hopf-2dof").model, "beta[1]", to=0.3, time_limit=AT_ONCE)
+    assert len(api) == 1 and api.attrs["limit"] == "time"
+
+
+def pd_read(path):
+    import pandas as pd
+
+    return pd.read_csv(path)
+
+
+def test_compare_stops_at_the_time_limit(clock, tmp_path, capsys, small_solution):
+    comparison = importlib.import_module("casbvp.comparison")
+
+    path, _ = small_solution
+    clock.jump_after(comparison, "run_solve")  # the first method's run is done, then the time is up
+    frame = casbvp.compare(casbvp.load(path), ["newton", "scipy"], segments=4, step=0.01, accuracy=1e-4,
+                           isolate=False, time_limit=60)
+    rows = frame.set_index("method")
+    assert rows.loc["newton", "status"] == "solved"
+    assert rows.loc["scipy", "status"] == "time_limit" and "time limit of 60 s" in rows.loc["scipy", "message"]
+    assert frame.attrs["reference"]["status"] == "time_limit" and frame.attrs["time_limit_reached"]
+    assert not comparison.all_meet_accuracy(frame)
+    clock.offset = 0.0
+    out = tmp_path / "out"
+    assert main(["compare", str(path), "--methods", "newton", "--time-limit", "1e-6", "--out", str(out)]) == 1
+    assert "not computed: the time limit of 1e-06 s was reached first" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == COMPARISON_FILES
+
+
+def test_control_stops_at_the_time_limit(clock, tmp_path, capsys):
+    control = importlib.import_module("casbvp.control")
+
+    system = casbvp.load_system("van-der-pol-actuated")
+    problem = system.control["problem"]
+    cut = casbvp.optimal_control(problem, time_limit=AT_ONCE)
+    assert cut.status is casbvp.Status.TIME_LIMIT and not cut.success and "time limit of 1e-06 s" in cut.message
+    # A bisection stopped after two finished probes reports its bracket, never a bound.
+    clock.jump_after(control, "_solve_nlp", calls=2)
+    search = casbvp.smallest_bound(problem, time_limit=60)
+    assert search["time_limit_reached"] and "bound" not in search and "doubled" not in search
+    assert "stopped by the time limit of 60 s after 2 finished probe(s)" in search["message"]
+    assert search["probes"]["feasible"].tolist() == [True, False]  # umax itself, then the lower end 0
+    clock.offset = 0.0
+    assert main(["control", "van-der-pol-actuated", "--time-limit", "1e-6", "--bisect", "--out", str(tmp_path / "o"),
+                 "-q"]) == 1
+    printed = capsys.readouterr().out
+    assert "--bisect: not run: the time limit of 1e-06 s was reached first" in printed
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["status"] == "time_limit"
+
+
+def test_passive_design_stops_at_the_time_limit(clock):
+    control = importlib.import_module("casbvp.control")
+
+    system = casbvp.load_system("table16-set3-2dof")
+    clock.jump_after(control, "smoothed_abscissa")  # during the first start's first stage
+    result = casbvp.passive_design(system.model, time_limit=60, **system.design)
+    assert not result.success and result.time_limit_reached and result.verification is None
+    assert result.message.startswith("stopped by the time limit of 60 s before the search ended")
+    assert result.summary()["time_limit_reached"] is True
+
+
+def test_a_sweep_stops_between_chunks_and_resumes(clock, tmp_path, capsys):
+    sweep_module = importlib.import_module("casbvp.sweep")
+
+    out = tmp_path / "s.parquet"
+    argv = ["sweep", "van-der-pol", "--param", "mu=0:1:6", "--chunk-size", "2", "--workers", "1", "--out", str(out),
+            "-q"]
+    clock.jump_after(sweep_module, "_write_part")  # one chunk of three done, then the time is up
+    assert main([*argv, "--time-limit", "60"]) == 1
+    assert "stopped by the time limit of 60 s: 2 points evaluated, 4 not; `--resume`" in capsys.readouterr().err
+    assert sorted(p.name for p in out.glob("part-*")) == ["part-000000.parquet"]
+    assert main([*argv, "--resume"]) == 0
+    assert len(list(out.glob("part-*"))) == 3
+
+
+def test_reproduce_keeps_no_case_the_time_limit_stopped(tmp_path, capsys):
+    out = tmp_path / "thesis"
+    assert main(["reproduce", "thesis", "--only", "table4-set1-fd,table4-set1-fv", "--time-limit", "1e-6",
+                 "--out", str(out), "--workers", "1", "-q"]) == 1
+    printed = capsys.readouterr().out
+    assert "0 of 2 cases solved" in printed and "stopped by the time limit of 1e-06 s: 2 case(s)" in printed
+    assert not (out / ".rows").exists()  # nothing for --resume to skip
+    assert "not started: the time limit of 1e-06 s was reached first" in (out / "summary.md").read_text()
+    from casbvp.thesis import _store_row
+
+    _store_row(out, {"case": "table4-set1-fd", "time_limit_reached": True}, False)
+    assert not (out / ".rows").exists()
 
 
 # --- fuzzing problem files and expressions ------------------------------------------------------------

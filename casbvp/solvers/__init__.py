@@ -10,8 +10,7 @@ import time
 
 import numpy as np
 
-from .._time_limit import (TIME_LIMIT_REACHED, check_time_limit, deadline_after, describe, earliest, expired,
-                           report_solve)
+from .._time_limit import TIME_LIMIT_REACHED, deadline_of, describe, expired, report_solve
 from ..errors import InputError, SolveError
 from ..problem import BVP
 from ..solution import Solution, Status
@@ -158,8 +157,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         raise InputError(f"`tol` {tol:g} cannot be met in double precision; expected at least {MIN_TOL:g}")
     accuracy = check_accuracy(settings["accuracy"])
     max_iter = check_max_iter(settings["max_iter"])
-    time_limit = check_time_limit(time_limit)
-    deadline = earliest(deadline, deadline_after(time_limit, started))
+    deadline = deadline_of(time_limit, deadline, started)
 
     for key in ("step", "rtol", "atol"):
         value = settings[key]
@@ -532,7 +530,7 @@ def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "
     from ..bc import LinearBC
 
     started = time.perf_counter()
-    time_limit = check_time_limit(time_limit)
+    deadline = deadline_of(time_limit, None, started)
     y0 = np.asarray(y0, dtype=float).reshape(-1)
     if y0.shape != (model.n_states,):
         raise InputError(f"`y0` must have {model.n_states} entries (one per state), got {y0.size}")
@@ -545,7 +543,7 @@ def simulate(model, y0, t_span, *, params=None, inputs=None, integrator: str = "
         segments = default_segments(bvp)
     tr = Transcription(bvp, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, jit=jit)
     build_done = time.perf_counter()
-    Y, stopped = simulate_nodes_until(tr.flow, y0, tr.q_base, deadline_after(time_limit, started))
+    Y, stopped = simulate_nodes_until(tr.flow, y0, tr.q_base, deadline)
     done = time.perf_counter()
     finite = bool(np.all(np.isfinite(Y)))
     status = Status.SIMULATED if finite else Status.NON_FINITE if stopped is None else Status.TIME_LIMIT

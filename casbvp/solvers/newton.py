@@ -55,8 +55,7 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     states) and the iteration already contracts fast, further steps reuse the last factors with
     Broyden updates (`_quasi_newton_steps`), each kept only while it contracts.  Past
     ``deadline`` (a ``time.perf_counter()`` value) no further iteration starts: the status is
-    ``TIME_LIMIT`` and the last iterate is kept (``SOLVED`` when it is already within ``tol``, as at
-    the iteration limit).
+    ``TIME_LIMIT`` and the last iterate is kept.
     """
     from scipy.sparse.linalg import splu
 
@@ -78,9 +77,7 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
             return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the iteration limit", log, None, J)
         if iteration >= max_iter:
             return NewtonResult(z, Status.MAX_ITERATIONS, iteration, f"max scaled residual {res:.3e} after {iteration} iterations", log, lu, J)
-        if expired(deadline):
-            if res <= tol:
-                return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the time limit", log, None, J)
+        if expired(deadline):  # even within tol: a run its limit stopped is not one that finished
             return NewtonResult(z, Status.TIME_LIMIT, iteration,
                                 f"stopped after {iteration} iterations",
                                 log, lu, J)
