@@ -52,7 +52,8 @@ def _parser() -> argparse.ArgumentParser:
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
-    from .solvers import METHODS
+    from .control import CONTROL_MAX_ITER
+    from .solvers import MAX_ITER, METHODS
 
     solve.add_argument("--method", choices=list(METHODS), help="solver (default: the file's, else newton)")
     solve.add_argument("--segments", type=int, help="number of shooting segments (default: from the linearization)")
@@ -224,6 +225,9 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--bisect", action="store_true", help="also find the smallest working bound to 1e-3 by bisection, "
                                                            "on the grid and on twice the intervals")
     ctl.add_argument("--design", action="store_true", help="run the file's [design] (the default when it has no [control])")
+    ctl.add_argument("--max-iter", type=int, dest="max_iter",
+                     help=f"IPOPT iterations of each optimal-control solve (default {CONTROL_MAX_ITER}, at most "
+                          f"{MAX_ITER})")
     _add_time_limit(ctl, "IPOPT stops between its iterations, the bisection and the design between their "
                          "evaluations, keeping what they have")
     ctl.add_argument("--out", help="directory for trajectory.csv, summary.json and the figures")
@@ -742,6 +746,10 @@ def _control(args) -> int:
     for flag, value in (("--umax", args.umax), ("--horizon", args.horizon)):
         if value is not None and not (value >= 0 if flag == "--umax" else value > 0):
             raise InputError(f"{flag} must be {'non-negative' if flag == '--umax' else 'positive'}, got {value:g}")
+    if args.max_iter is not None:
+        from .solvers import check_max_iter
+
+        check_max_iter(args.max_iter)
     from ._time_limit import deadline_after
 
     # One limit for everything the command does: the optimal control, the LQR comparison, the
@@ -755,7 +763,7 @@ def _control(args) -> int:
         raise InputError(f"{args.file}: --design needs a [design] section")
     control_flags = {"--umax": args.umax, "--horizon": args.horizon, "--lqr": args.lqr or None,
                      "--bisect": args.bisect or None, "--intervals": args.intervals, "--substeps": args.substeps,
-                     "--control": args.shape, "--objective": args.objective}
+                     "--control": args.shape, "--objective": args.objective, "--max-iter": args.max_iter}
     given = [flag for flag, value in control_flags.items() if value is not None]
     if system.control is None and given:
         raise InputError(f"{args.file}: {', '.join(given)} need(s) a [control] section")
@@ -794,7 +802,7 @@ def _control(args) -> int:
 
 
 def _control_problem(args, system, report) -> dict:
-    from .control import check_grid, lqr_comparison, optimal_control, smallest_bound
+    from .control import CONTROL_MAX_ITER, check_grid, lqr_comparison, optimal_control, smallest_bound
     from .errors import InputError
     from .plotting import plot_lqr_comparison
 
@@ -810,7 +818,8 @@ def _control_problem(args, system, report) -> dict:
         changes["objective"] = args.objective
     if changes:
         problem = problem.replace(**changes)
-    for key, value in (("intervals", args.intervals), ("substeps", args.substeps), ("control", args.shape)):
+    for key, value in (("intervals", args.intervals), ("substeps", args.substeps), ("control", args.shape),
+                       ("max_iter", args.max_iter)):
         if value is not None:
             options[key] = value
     # Everything that can be refused is refused before the first solve.
@@ -863,7 +872,8 @@ def _control_problem(args, system, report) -> dict:
         report(f"bisection for the smallest working bound in [{bisect_low:g}, {high:g}]")
         search = smallest_bound(problem, low=bisect_low, high=high, intervals=options.get("intervals", 200),
                                 substeps=options.get("substeps", 4), control=options.get("control", "constant"),
-                                progress=report, **_limits(args))
+                                max_iter=options.get("max_iter", CONTROL_MAX_ITER), progress=report,
+                                **_limits(args))
         ok = ok and not search.get("time_limit_reached")
         summary["bisection"] = {k: _json_number(v) if isinstance(v, float) else v
                                 for k, v in search.items() if k != "probes"}

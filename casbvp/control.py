@@ -40,6 +40,9 @@ RESIMULATION_RTOL = 1e-11
 RESIMULATION_ATOL = 1e-13
 _IPOPT_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _IPOPT_TIME_LIMIT = "Maximum_WallTime_Exceeded"
+# IPOPT iterations of an optimal-control solve by default: the bundled problems converge in tens to a
+# few hundred; the cap (at most MAX_ITER, as every casbvp solve) comes from casbvp.solvers.
+CONTROL_MAX_ITER = 1000
 
 
 # -- the problem ------------------------------------------------------------------------------------
@@ -399,7 +402,7 @@ class _Grid:
 
 # -- solving ------------------------------------------------------------------------------------------------
 def optimal_control(problem: ControlProblem, *, intervals: int = 200, substeps: int = 4, control: str = "constant",
-                    guess=None, tol: float = 1e-9, terminal_tol: float = 1e-6, max_iter: int = 1000,
+                    guess=None, tol: float = 1e-9, terminal_tol: float = 1e-6, max_iter: int = CONTROL_MAX_ITER,
                     ipopt_options=None, verbose: bool = False, throw: bool = False,
                     time_limit: float | None = None, deadline: float | None = None) -> "ControlSolution":
     """Solve an optimal-control problem by multiple shooting and IPOPT.
@@ -422,6 +425,8 @@ def optimal_control(problem: ControlProblem, *, intervals: int = 200, substeps: 
     terminal_tol : float
         Largest scaled condition row allowed for the re-simulated trajectory (y(a) from the solution,
         y(b) from DOP853 under the computed input).
+    max_iter : int
+        IPOPT's iteration limit (default 1000, at most 10 000).
     ipopt_options : mapping, optional
         Passed to IPOPT as ``ipopt.<key>``; reported with the result.
     time_limit : float, optional
@@ -442,6 +447,9 @@ def optimal_control(problem: ControlProblem, *, intervals: int = 200, substeps: 
     for name, value in (("tol", tol), ("terminal_tol", terminal_tol)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise InputError(f"`{name}` must be a positive number, got {value!r}")
+    from .solvers import check_max_iter
+
+    max_iter = check_max_iter(max_iter)
     deadline = deadline_of(time_limit, deadline, started)
     grid = _Grid(problem, intervals, substeps, control)
     raw = _solve_nlp(grid, guess, tol, max_iter, ipopt_options, verbose, deadline)
@@ -960,19 +968,22 @@ def _rows_without_b(problem: ControlProblem):
 # -- the smallest working bound --------------------------------------------------------------------------------
 def smallest_bound(problem: ControlProblem, *, low: float = 0.0, high: float | None = None, resolution: float = 1e-3,
                    intervals: int = 200, substeps: int = 4, control: str = "constant", double_grid: bool = True,
-                   tol: float = 1e-9, max_iter: int = 1000, progress=None,
+                   tol: float = 1e-9, max_iter: int = CONTROL_MAX_ITER, progress=None,
                    time_limit: float | None = None, deadline: float | None = None) -> dict:
     """Bisection on a common bound ``|u_i| <= U`` for the smallest U whose NLP is feasible on the grid.
 
     Feasible means: IPOPT converged and casbvp's recomputed residuals are within ``tol``.  ``high``
     (default: the problem's largest bound) must be feasible and ``low`` not; both are checked.  With
     ``double_grid`` the search is repeated on twice the intervals (same substeps), to show how the
-    bound depends on the discretization.  Every probe is kept in ``probes``.  ``time_limit``
-    (seconds): no probe starts after it, and a
+    bound depends on the discretization.  Every probe is kept in ``probes``.  ``max_iter``: IPOPT's
+    iterations per probe (at most 10 000).  ``time_limit`` (seconds): no probe starts after it, and a
     probe it stops counts neither way; the search then reports the bracket it has
     (``time_limit_reached``), no bound.  ``deadline``: the same as a ``time.perf_counter()`` value.
     """
+    from .solvers import check_max_iter
+
     started = time.perf_counter()
+    max_iter = check_max_iter(max_iter)
     deadline = deadline_of(time_limit, deadline, started)
     if not resolution > 0:
         raise InputError(f"`resolution` must be positive, got {resolution!r}")
@@ -1209,8 +1220,8 @@ def passive_design(model: Model, design: Mapping[str, tuple], *, params=None, ob
         negative: every quenched design beats every design that keeps a cycle, and among quenched
         ones the more stable wins, so the value is continuous through a supercritical Hopf point.
         Searched derivative-free (bounded Nelder-Mead from the best of a Sobol sample) within
-        ``max_evaluations`` orbit solves.  Success means the cycle was removed and the verification
-        run from the original cycle decays.
+        ``max_evaluations`` orbit solves (at most 10 000).  Success means the cycle was removed and
+        the verification run from the original cycle decays.
 
     time_limit : float, optional
         A wall-clock limit in seconds: no start, stage or evaluation begins after it.  The best point
@@ -1388,8 +1399,9 @@ def _amplitude_design(model, names, lower, upper, base, start_values, baseline, 
     from .errors import NotFoundError
     from .periodic import periodic
 
-    if isinstance(max_evaluations, bool) or not isinstance(max_evaluations, int) or max_evaluations < 1:
-        raise InputError(f"`max_evaluations` must be a positive integer, got {max_evaluations!r}")
+    from .solvers import check_max_iter
+
+    check_max_iter(max_evaluations, "max_evaluations")
     start = np.full(model.n_states, 0.1) if orbit_start is None else np.asarray(orbit_start, dtype=float).reshape(-1)
     if start.shape != (model.n_states,):
         raise InputError(f"`orbit_start` must have {model.n_states} entries (one per state), got {start.size}")

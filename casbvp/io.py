@@ -227,10 +227,12 @@ def _design(section, model: Model, params: dict) -> dict:
         out["amplitude_state"] = _typed(section["amplitude_state"], str, "design.amplitude_state")
         model.state_index(out["amplitude_state"])
     if "max_evaluations" in section:
-        value = section["max_evaluations"]
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ProblemFileError(f"[design] `max_evaluations` must be a positive integer, got {value!r}")
-        out["max_evaluations"] = value
+        from .solvers import check_max_iter
+
+        try:  # each evaluation is an orbit solve: bounded like every iteration count
+            out["max_evaluations"] = check_max_iter(section["max_evaluations"], "max_evaluations")
+        except InputError as err:
+            raise ProblemFileError(f"[design] {err}") from None
     if "margin" in section:
         out["margin"] = _number(section["margin"], "design.margin")
     if "starts" in section:

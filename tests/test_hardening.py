@@ -730,6 +730,40 @@ def test_reproduce_keeps_no_case_the_time_limit_stopped(tmp_path, capsys):
     assert not (out / ".rows").exists()
 
 
+# --- the control command's iterations --------------------------------------------------------------
+
+def test_control_iterations_are_bounded(tmp_path, capsys):
+    from casbvp.io import problems_dir
+    from casbvp.solvers import MAX_ITER
+
+    line = _refused(["control", "van-der-pol-actuated", "--max-iter", "1000000000"], tmp_path, capsys)
+    assert f"`max_iter` must be at most {MAX_ITER}, got 1000000000" in line
+    problem = casbvp.load_system("van-der-pol-actuated").control["problem"]
+    for call in (casbvp.optimal_control, casbvp.smallest_bound):
+        with pytest.raises(ValueError, match=f"`max_iter` must be at most {MAX_ITER}, got {10**9}"):
+            call(problem, max_iter=10**9)
+    # The design's evaluations (orbit solves, for the amplitude objective) likewise.
+    text = (problems_dir() / "control" / "hopf-2dof-quench.toml").read_text()
+    path = tmp_path / "quench.toml"
+    path.write_text(text.replace('objective = "amplitude"', 'objective = "amplitude"\nmax_evaluations = 1000000000'))
+    line = _refused(["control", str(path)], tmp_path, capsys)
+    assert f"[design] `max_evaluations` must be at most {MAX_ITER}, got 1000000000" in line
+
+
+def test_control_max_iter_reaches_ipopt(tmp_path, capsys):
+    import inspect
+
+    from casbvp.solvers import MAX_ITER
+
+    assert main(["control", "van-der-pol-actuated", "--max-iter", "3", "--json"]) == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["status"] == "max_iterations" and summary["stats"]["iterations"] == 3
+    assert summary["stats"]["ipopt_options"]["max_iter"] == 3
+    # The default (which solves this problem in tens of iterations) is within the cap.
+    default = inspect.signature(casbvp.optimal_control).parameters["max_iter"].default
+    assert default == inspect.signature(casbvp.smallest_bound).parameters["max_iter"].default <= MAX_ITER
+
+
 # --- fuzzing problem files and expressions ------------------------------------------------------------
 # Every generated file or expression below is wrong by construction (a broken line, a wrong type, a
 # missing or unknown key, an impossible value, a name or construct the expression language does not
