@@ -610,6 +610,10 @@ def run_request(request: dict) -> dict:
     options = dict(request["options"])
     if request.get("deadline") is not None:
         options["deadline"] = local(request["deadline"])
+        if expired(options["deadline"]):  # passed while this process started: build nothing
+            result = _not_started(request["method"], options.get("time_limit"))
+            result["isolated"] = True
+            return result
     if request.get("task") == "reference":
         return run_reference(bvp, options, request["times"])
     return run_solve(bvp, request["method"], options, request["times"])

@@ -656,8 +656,8 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
                              f"{_state_text(y0)} {what}; give a start state near the orbit or a guess")
         if expired(deadline):
             raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the time limit "
-                                f"was reached before the motion from {_state_text(y0)} settled; allow more time or give "
-                                "a start state near the orbit")
+                                f"was reached before the motion from {_state_text(y0)} settled; allow more time or "
+                                "give a start state near the orbit")
         t0, y = result.t[-1], end
         length *= 2.0
 

@@ -237,7 +237,12 @@ def plot_comparison(frame, path=None):
         drawable = y is not None and bool(np.all(np.isfinite(y))) and (
             record["success"] or (error == error and error <= 1.0))  # error == error: not NaN
         if not drawable:
-            why = (f"error {error:.1e}, over 100 %" if y is not None and error == error else "no finite trajectory")
+            if y is None or not np.all(np.isfinite(y)):
+                why = "no finite trajectory"
+            elif error == error:
+                why = f"error {error:.1e}, over 100 %"
+            else:  # an unsolved run's last iterate, with no reference to say how far off it is
+                why = "not solved, error not measured"
             hidden.append(f"{record['method']} ({record['status']}: {why})")
             continue
         color, style = _COMPARISON_STYLES[k % len(_COMPARISON_STYLES)]

@@ -372,10 +372,17 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
                                   for e in folds)
         row["seconds"] = time.perf_counter() - started
         return row
-    if expired(deadline):  # what follows (files, a long-time IVP over ten horizons) is part of the case
+
+    def out_of_time(what: str) -> bool:
+        """Whether the time limit has passed before ``what``, part of the case (the row then says so)."""
+        if not expired(deadline):
+            return False
         row.update(solved=False, status="time_limit", time_limit_reached=True, seconds=time.perf_counter() - started,
                    message=f"solved and verified ({sol.status.value}), but {describe(time_limit)} was reached before "
-                           "its files and long-time behaviour were written")
+                           f"{what}")
+        return True
+
+    if out_of_time("its files and long-time behaviour were written"):
         return row
     directory = Path(out) / case_id
     sol.save(directory)
@@ -387,6 +394,8 @@ def reproduce_case(case_id: str, out: str, budget: float | None = None, stored_g
     row["end_envelope"] = float(np.max(np.abs(Y[positions][:, tenth])))
     first = float(np.max(np.abs(Y[positions][:, t <= bvp.a + 0.1 * (bvp.b - bvp.a)])))
     row["horizon_trend"] = _trend(row["end_envelope"] / first if first > 0 else math.inf)
+    if out_of_time("its long-time behaviour (an IVP over ten horizons) was computed"):
+        return row
     # Long-time behaviour of the IVP from the solved y(a): ten horizons, by LSODA (it switches to a
     # stiff method where the cubic dampers at these velocities would make a fixed step unstable).
     row["ivp_long_time"] = _long_time(model, bvp, sol.y_a, positions, 10 * (bvp.b - bvp.a))

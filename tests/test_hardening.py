@@ -527,7 +527,8 @@ def test_every_command_refuses_a_bad_time_limit(tmp_path, capsys, command, value
 @pytest.mark.parametrize("value", [0, -1.0, math.nan, math.inf, "5", True])
 def test_the_api_refuses_a_bad_time_limit(value):
     bvp = casbvp.load("table4-set1-fdv")
-    for call in (lambda: casbvp.solve(bvp, time_limit=value), lambda: casbvp.periodic(casbvp.van_der_pol(), time_limit=value),
+    for call in (lambda: casbvp.solve(bvp, time_limit=value),
+                 lambda: casbvp.periodic(casbvp.van_der_pol(), time_limit=value),
                  lambda: casbvp.compare(bvp, ["newton"], time_limit=value)):
         with pytest.raises(ValueError, match="`time_limit` must be a positive number of seconds"):
             call()
@@ -670,6 +671,36 @@ def test_compare_stops_at_the_time_limit(clock, tmp_path, capsys, small_solution
     assert sorted(p.name for p in out.iterdir()) == COMPARISON_FILES
 
 
+def test_a_comparison_run_whose_time_ran_out_while_its_process_started_builds_nothing(small_solution):
+    from casbvp.comparison import _values, run_request
+
+    path, _ = small_solution
+    bvp = casbvp.load(path)
+    request = {"source": str(path), "values": _values(bvp), "method": "newton", "options": {"time_limit": 5.0},
+               "times": np.linspace(bvp.a, bvp.b, 11), "task": "solve", "deadline": time.time() - 1.0}
+    result = run_request(request)
+    assert result["status"] == "time_limit" and result["segments"] is None  # no transcription was made
+    assert result["message"] == "not run: the time limit of 5 s was reached before it started"
+
+
+def test_a_comparison_figure_names_why_a_stopped_run_is_not_drawn(clock, small_solution):
+    from casbvp.plotting import plot_comparison
+
+    path, _ = small_solution
+    clock.jump_after(importlib.import_module("casbvp.solvers.newton"), "_record")  # after one iteration
+    frame = casbvp.compare(casbvp.load(path), ["newton"], segments=4, step=0.01, accuracy=1e-4, isolate=False,
+                           time_limit=60)
+    assert frame["status"].tolist() == ["time_limit"]
+    assert np.all(np.isfinite(frame.attrs["trajectories"].samples["newton"]))
+    figure = plot_comparison(frame)
+    title = figure._suptitle.get_text().replace("\n", " ")
+    # Its last iterate is finite; what is missing is a reference to measure it against.
+    assert "newton (time_limit: not solved, error not measured)" in title and "no finite trajectory" not in title
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)
+
+
 def test_control_stops_at_the_time_limit(clock, tmp_path, capsys):
     control = importlib.import_module("casbvp.control")
 
@@ -714,6 +745,22 @@ def test_a_sweep_stops_between_chunks_and_resumes(clock, tmp_path, capsys):
     assert sorted(p.name for p in out.glob("part-*")) == ["part-000000.parquet"]
     assert main([*argv, "--resume"]) == 0
     assert len(list(out.glob("part-*"))) == 3
+
+
+@pytest.mark.parametrize("until, before", [("solve", "its files"), ("save", "its long-time behaviour")])
+def test_a_reproduced_case_the_time_limit_cut_is_not_kept_as_done(clock, tmp_path, until, before):
+    from casbvp.thesis import reproduce
+
+    # Solved and verified; the time is up before its files are written, or before the IVP over ten horizons.
+    owner = importlib.import_module("casbvp.solvers") if until == "solve" else casbvp.Solution
+    clock.jump_after(owner, until)
+    frame = reproduce(tmp_path / "thesis", only="table4-set1-fd", workers=1, progress=False, time_limit=60)
+    (row,) = frame.to_dict("records")
+    assert not row["solved"] and row["status"] == "time_limit" and row["time_limit_reached"]
+    assert row["message"].startswith(f"solved and verified (solved), but the time limit of 60 s was reached before "
+                                     f"{before}")
+    assert (tmp_path / "thesis" / "table4-set1-fd").exists() == (until == "save")
+    assert not (tmp_path / "thesis" / ".rows").exists()  # --resume solves it again
 
 
 def test_reproduce_keeps_no_case_the_time_limit_stopped(tmp_path, capsys):

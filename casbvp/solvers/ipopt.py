@@ -22,7 +22,8 @@ _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Feasible_Point_Fou
 
 
 def ipopt(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, verbose: int = 0,
-          objective: str = "feasibility", bounds=None, ipopt_options=None, deadline: float | None = None) -> NewtonResult:
+          objective: str = "feasibility", bounds=None, ipopt_options=None,
+          deadline: float | None = None) -> NewtonResult:
     """Solve the transcription with ``nlpsol('ipopt')``.
 
     Parameters
