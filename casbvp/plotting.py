@@ -586,6 +586,8 @@ def plot_design(result, path=None, *, points: int = 61):
     names, lower, upper = result.names, result.lower, result.upper
     best = np.array([result.values[n] for n in names])
     evaluate = result.abscissa_function
+    stopped = getattr(result, "time_limit_reached", False)
+    found = "best so far" if stopped else "optimum"  # a search the time limit stopped found no optimum
     if len(names) == 2:
         xs, ys = np.linspace(lower[0], upper[0], points), np.linspace(lower[1], upper[1], points)
         Z = np.array([[evaluate(np.array([x, y])) for x in xs] for y in ys])
@@ -598,7 +600,7 @@ def plot_design(result, path=None, *, points: int = 61):
             ax.contour(xs, ys, Z, levels=[result.margin], colors="k", linewidths=0.8, linestyles="--")
         ax.plot(*[result.baseline_values[n] for n in names], "o", color="tab:orange", label="given")
         # Unclipped: the optimum often sits on the box's edge or corner.
-        ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"optimum ({result.abscissa:.4g})",
+        ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"{found} ({result.abscissa:.4g})",
                 clip_on=False, zorder=5)
         ax.set_xlabel(result.model.state_label(names[0]))
         ax.set_ylabel(result.model.state_label(names[1]))
@@ -622,11 +624,13 @@ def plot_design(result, path=None, *, points: int = 61):
             if result.margin is not None:
                 ax.axhline(result.margin, color="k", lw=0.8, ls="--")
             ax.plot(best[j], result.abscissa, "*", ms=12, color="gold", mec="k")
-            ax.set_xlabel(result.model.state_label(name) + ("" if len(names) == 1 else ", others at the optimum"))
+            ax.set_xlabel(result.model.state_label(name) + ("" if len(names) == 1 else f", others at the {found}"))
             ax.set_ylabel("largest real part (1/s)")
             ax.grid(alpha=0.3)
     _suptitle(fig, f"{result.model.name}: stability margin of the equilibrium over the design box\n"
-                 "solid: 0 (stability boundary), dashed: required margin", 10)
+                 "solid: 0 (stability boundary), dashed: required margin"
+                 + ("; star: the best point when the time limit stopped the search (not verified)" if stopped else
+                    ""), 10)
     fig.tight_layout()
     return _finish(fig, path)
 

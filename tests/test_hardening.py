@@ -731,6 +731,14 @@ def test_passive_design_stops_at_the_time_limit(clock):
     assert not result.success and result.time_limit_reached and result.verification is None
     assert result.message.startswith("stopped by the time limit of 60 s before the search ended")
     assert result.summary()["time_limit_reached"] is True
+    from casbvp.plotting import plot_design  # the figure's star is no optimum either
+
+    figure = plot_design(result, points=5)
+    assert "the best point when the time limit stopped the search (not verified)" in \
+        figure._suptitle.get_text().replace("\n", " ")
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)
 
 
 def test_a_sweep_stops_between_chunks_and_resumes(clock, tmp_path, capsys):
