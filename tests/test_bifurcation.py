@@ -1,0 +1,411 @@
+"""Branches and their special points against independent computations: the forced Duffing
+frequency response (folds from the Poincaré map's extended system, amplitudes from long
+simulations), folds and branch points of scalar equilibria with exact values, the Brusselator's
+Hopf point, the van der Pol branch at labelled values against DOP853, and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import fsolve, minimize_scalar
+
+import casbvp
+
+from reference import van_der_pol_cycle
+
+DELTA, GAMMA = 0.1, 0.5
+# Scipy's DOP853 at these tolerances reproduces the Poincaré map to about 1e-12.
+TIGHT = dict(method="DOP853", rtol=1e-12, atol=1e-12)
+
+
+def _duffing_rhs(omega):
+    def f(t, z):
+        x, v = z[0], z[1]
+        dx = [v, GAMMA * math.cos(omega * t) - DELTA * v - x - x ** 3]
+        if z.size == 2:
+            return dx
+        # Variational equations: d/dt Φ = A(t) Φ, Φ(0) = I (row-major 2x2).
+        a = np.array([[0.0, 1.0], [-1.0 - 3.0 * x ** 2, -DELTA]])
+        phi = z[2:].reshape(2, 2)
+        return np.concatenate([dx, (a @ phi).reshape(-1)])
+    return f
+
+
+def _poincare(z0, omega):
+    """P(z0) after one forcing period and its Jacobian ∂P/∂z0."""
+    T = 2 * math.pi / omega
+    out = solve_ivp(_duffing_rhs(omega), (0.0, T), np.concatenate([z0, np.eye(2).reshape(-1)]), **TIGHT)
+    return out.y[:2, -1], out.y[2:, -1].reshape(2, 2)
+
+
+def _fixed_point(z0, omega):
+    z = fsolve(lambda z: _poincare(z, omega)[0] - z, z0, xtol=1e-13)
+    P, DP = _poincare(z, omega)
+    assert np.max(np.abs(P - z)) < 1e-11
+    return z, DP
+
+
+def _fold(z0, omega0):
+    """A cyclic fold: P(z; ω) = z and det(∂P/∂z - I) = 0, solved for (z, ω)."""
+    def F(u):
+        P, DP = _poincare(u[:2], u[2])
+        return np.append(P - u[:2], np.linalg.det(DP - np.eye(2)))
+    u = fsolve(F, np.append(z0, omega0), xtol=1e-13)
+    assert np.max(np.abs(F(u))) < 1e-10
+    return u
+
+
+def _amplitude(z0, omega):
+    """max |x| over one forcing period from the fixed point z0 (dense output, bounded optimizer)."""
+    T = 2 * math.pi / omega
+    run = solve_ivp(_duffing_rhs(omega), (0.0, T), z0, dense_output=True, **TIGHT)
+    grid = np.linspace(0.0, T, 4001)
+    values = np.abs(run.sol(grid)[0])
+    j = int(np.argmax(values))
+    found = minimize_scalar(lambda s: -abs(run.sol(s)[0]), bounds=(grid[max(j - 1, 0)], grid[min(j + 1, 4000)]),
+                            method="bounded", options={"xatol": 1e-13})
+    return max(-found.fun, values[j])
+
+
+@pytest.fixture(scope="module")
+def duffing_response():
+    model = casbvp.duffing(delta=DELTA, alpha=1.0, beta=1.0, gamma=GAMMA, omega=0.5)
+    orbit = casbvp.periodic(model, period=4 * math.pi)
+    return casbvp.continuation(orbit, "omega", to=2.5, at=[1.8])
+
+
+def test_forced_response_keeps_the_forcing_period_and_passes_both_folds(duffing_response):
+    branch = duffing_response
+    assert branch.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(branch["period"], 2 * math.pi / branch["omega"], rtol=1e-14)
+    assert branch["error_estimate"].max() <= 0.5e-8  # every point meets the default accuracy
+    folds = [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+    assert len(folds) == 2 and all(f["located"] for f in folds)
+    for fold in folds:
+        # The extended system of the Poincaré map, from a start 1e-3 away from casbvp's fold.
+        reference = _fold(np.asarray(fold["y"]) + 1e-3, fold["omega"] + 1e-3)
+        assert abs(fold["omega"] - reference[2]) <= 1e-8 * (1 + reference[2])
+        assert fold["error_estimate"] <= 0.5e-8
+    assert [round(f["omega"], 4) for f in folds] == [2.2119, 1.4387]
+
+
+def test_forced_response_at_a_labelled_frequency_against_the_poincare_map(duffing_response):
+    branch = duffing_response
+    at = branch[branch["label"] == 1.8]
+    assert len(at) == 3 and np.all(at["omega"] == 1.8)  # upper, middle and lower branch
+    for _, row in at.iterrows():
+        z, DP = _fixed_point(np.array([row["x(0)"], row["v(0)"]]) + 1e-3, 1.8)
+        np.testing.assert_allclose([row["x(0)"], row["v(0)"]], z, atol=1e-8 * row["amplitude_x"])
+        assert row["amplitude_x"] == pytest.approx(_amplitude(z, 1.8), rel=1e-7)
+        stable = bool(np.max(np.abs(np.linalg.eigvals(DP))) < 1.0)
+        assert row["stability"] == ("stable" if stable else "unstable")
+        assert row["max_multiplier"] == pytest.approx(np.max(np.abs(np.linalg.eigvals(DP))), rel=1e-7)
+    assert list(at["stability"]) == ["stable", "unstable", "stable"]
+
+
+def test_forced_response_stable_branches_are_where_long_simulations_go(duffing_response):
+    at = duffing_response[duffing_response["label"] == 1.8]
+    stable = at[at["stability"] == "stable"]
+    T = 2 * math.pi / 1.8
+    for _, row in stable.iterrows():
+        # 300 forcing periods from a start 5 % off the orbit: the attractor's own amplitude.
+        start = np.array([row["x(0)"], row["v(0)"]]) * 1.05
+        settle = solve_ivp(_duffing_rhs(1.8), (0.0, 300 * T), start, method="DOP853", rtol=1e-11, atol=1e-11)
+        assert _amplitude(settle.y[:, -1], 1.8) == pytest.approx(row["amplitude_x"], rel=1e-6)
+
+
+def test_a_fold_of_equilibria_and_a_pitchfork_are_located_at_their_exact_values():
+    fold_model = casbvp.Model(["x"], lambda t, y, p: [p["mu"] - y["x"] ** 2], {"mu": 1.0})
+    branch = casbvp.continuation(fold_model, "mu", to=-1.0, guess=[1.0], params={"mu": 1.0})
+    folds = [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+    assert len(folds) == 1 and folds[0]["located"]
+    # The fold of μ = x² at μ = 0; located to the corrector's tolerance (1e-9 on the residual μ - x²).
+    assert abs(folds[0]["mu"]) < 1e-9 and abs(folds[0]["y"][0]) < 1e-4
+    pitchfork = casbvp.Model(["x"], lambda t, y, p: [p["lam"] * y["x"] - y["x"] ** 3], {"lam": -1.0})
+    branch = casbvp.continuation(pitchfork, "lam", to=1.0, guess=[0.0], params={"lam": -1.0})
+    points = [e for e in branch.attrs["events"] if e["kind"] == "branch_point"]
+    assert len(points) == 1 and points[0]["located"] and abs(points[0]["lam"]) < 1e-10
+    assert not [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+
+
+def test_brusselator_hopf_point():
+    model = _brusselator()
+    branch = casbvp.continuation(model, "B", to=3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    assert len(hopf) == 1 and abs(hopf[0]["B"] - 2.0) <= 1e-10  # B = 1 + A²
+    assert hopf[0]["omega"] == pytest.approx(1.0, rel=1e-9)  # ω² = A² at the Hopf point
+
+
+def test_van_der_pol_branch_at_labelled_values_against_dop853():
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0})
+    branch = casbvp.continuation(orbit, "mu", to=5.0, at=[2.0, 3.0])
+    assert branch.attrs["stop"] == "target reached"
+    assert branch["error_estimate"].max() <= 0.5e-8
+    for mu in (2.0, 3.0, 5.0):
+        row = branch[branch["mu"] == mu].iloc[-1]
+        reference = van_der_pol_cycle(mu)
+        # The period is measured relative to 1 + T; 3x the estimate bounds the true error.
+        assert abs(row["period"] - reference["period"]) / (1 + reference["period"]) <= 1e-8
+        assert row["amplitude_x"] == pytest.approx(reference["amplitude"]["x"], rel=1e-8)
+    assert not [e for e in branch.attrs["events"] if e["kind"] in ("fold", "branch_point")]
+
+
+def test_a_fixed_step_that_misses_the_accuracy_stops_the_branch_and_says_why():
+    orbit = casbvp.periodic(casbvp.van_der_pol(), params={"mu": 1.0})
+    branch = casbvp.continuation(orbit, "mu", to=5.0, integrator="rk4", step=0.2)
+    assert branch.attrs["limit"] == "accuracy"
+    assert "`step` fixed by the caller" in branch.attrs["stop"] and branch.attrs["stop"].startswith("accuracy not reached")
+    # Without the error control the same step gives a branch, said to be discrete only.
+    discrete = casbvp.continuation(orbit, "mu", to=2.0, integrator="rk4", step=0.2, estimate_error=False)
+    assert discrete.attrs["stop"] == "target reached" and discrete.attrs["accuracy"] is None
+    assert "error_estimate" not in discrete.columns
+
+
+def test_continuation_bad_input_for_labels_and_forced_responses():
+    model = casbvp.duffing(delta=DELTA, gamma=GAMMA, omega=1.0)
+    orbit = casbvp.periodic(model, period=2 * math.pi, segments=20)
+    with pytest.raises(casbvp.InputError, match="`at` must hold finite numbers"):
+        casbvp.continuation(orbit, "omega", to=1.1, at=[1.05, math.nan])
+    with pytest.raises(casbvp.InputError, match="`at` must be a list of parameter values"):
+        casbvp.continuation(orbit, "omega", to=1.1, at=object())
+    with pytest.raises(casbvp.InputError, match="`phase` does not apply"):
+        casbvp.continuation(orbit, "omega", to=1.1, phase="integral")
+    squared = casbvp.Model(["x", "v"], lambda t, y, p: [y["v"], p["g"] * ca.cos(p["w"] ** 2 * t)
+                                                       - 0.1 * y["v"] - y["x"]], {"g": 0.5, "w": 1.0})
+    forced = casbvp.periodic(squared, period=2 * math.pi, segments=20)
+    with pytest.raises(casbvp.InputError, match="the forcing period changes with 'w' in a way casbvp cannot infer"):
+        casbvp.continuation(forced, "w", to=1.1)
+    # The amplitude of the forcing does not change its period: a branch in it keeps T.
+    branch = casbvp.continuation(forced, "g", to=1.0)
+    assert branch.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(branch["period"], 2 * math.pi, rtol=1e-15)
+    # Linear: the response amplitude is proportional to g.
+    np.testing.assert_allclose(branch["amplitude_x"] / branch["g"], branch["amplitude_x"].iloc[0] / 0.5, rtol=1e-8)
+
+
+def _brusselator():
+    return casbvp.Model(["x", "y"], lambda t, y, p: [p["A"] - (p["B"] + 1) * y["x"] + y["x"] ** 2 * y["y"],
+                                                     p["B"] * y["x"] - y["x"] ** 2 * y["y"]], {"A": 1.0, "B": 1.5})
+
+
+@pytest.mark.parametrize("s, omega", [(-1.0, 1.0), (0.5, 2.0), (-0.3, 3.0)])
+def test_first_lyapunov_coefficient_of_the_hopf_normal_form(s, omega):
+    # x' = μx - ωy + s·x·r², y' = ωx + μy + s·y·r²: z' = (μ + iω)z + s·z|z|², and with Kuznetsov's
+    # unit eigenvector (z = (x + iy)/√2 in his coordinates) l₁ = 2s/ω exactly.
+    model = casbvp.Model(["x", "y"], lambda t, y, p: [
+        p["mu"] * y["x"] - p["w"] * y["y"] + p["s"] * y["x"] * (y["x"] ** 2 + y["y"] ** 2),
+        p["w"] * y["x"] + p["mu"] * y["y"] + p["s"] * y["y"] * (y["x"] ** 2 + y["y"] ** 2)],
+        {"mu": -0.5, "s": s, "w": omega})
+    branch = casbvp.continuation(model, "mu", to=0.5, guess=[0.0, 0.0])
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    assert len(hopf) == 1 and abs(hopf[0]["mu"]) < 1e-12
+    assert hopf[0]["lyapunov_coefficient"] == pytest.approx(2 * s / omega, rel=1e-12)
+    assert hopf[0]["criticality"] == ("supercritical" if s < 0 else "subcritical")
+
+
+def test_brusselator_criticality_agrees_with_the_orbit_branch_born_there():
+    model = _brusselator()
+    branch = casbvp.continuation(model, "B", to=3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"][0]
+    assert hopf["criticality"] == "supercritical" and hopf["lyapunov_coefficient"] < 0
+    # Supercritical: the small orbit lies on the unstable side (B > 2) and is stable.
+    orbit = casbvp.hopf_orbit(model, hopf, "B", params={"A": 1.0, "B": 1.5})
+    assert orbit.params["B"] > hopf["B"] and orbit.stability == "stable"
+
+
+# -- two-parameter curves --------------------------------------------------------------------------
+def _hopf_event(model, param, to, **kwargs):
+    branch = casbvp.continuation(model, param, to=to, **kwargs)
+    return [e for e in branch.attrs["events"] if e["kind"] == "hopf"][0]
+
+
+@pytest.mark.parametrize("to", [2.0, 0.5])
+def test_brusselator_hopf_curve_is_b_equals_one_plus_a_squared(to):
+    model = _brusselator()
+    hopf = _hopf_event(model, "B", 3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    curve = casbvp.continuation(model, ("A", "B"), to=to, start=hopf, params={"A": 1.0})
+    assert curve.attrs["stop"] == "target reached" and curve.attrs["kind"] == "hopf_curve"
+    assert curve["A"].iloc[-1] == to and len(curve) >= 5
+    np.testing.assert_allclose(curve["B"], 1 + curve["A"] ** 2, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(curve["omega"], curve["A"], rtol=1e-8)  # ω² = det J = A² on the curve
+    assert (curve["criticality"] == "supercritical").all()
+
+
+def test_chain_hopf_curve_against_the_eigenvalue_crossing():
+    from scipy.optimize import brentq
+
+    model = casbvp.load_system("hopf-2dof").model
+    hopf = _hopf_event(model, "beta[1]", 0.3, params={"beta[1]": 0.0})
+    curve = casbvp.continuation(model, ("c[2]", "beta[1]"), to=0.5, start=hopf, params={"beta[1]": 0.0},
+                                at=np.linspace(0.1, 0.45, 8))
+    assert curve.attrs["stop"] == "target reached" and len(curve) >= 10
+
+    def crossing(c2):
+        def largest(beta):
+            p = model.param_values({"c[2]": c2, "beta[1]": beta})
+            return float(np.max(np.linalg.eigvals(model.jacobian(0.0, np.zeros(4), p)).real))
+        return brentq(largest, 0.0, 2.0, xtol=1e-15)
+
+    for _, row in curve.iterrows():
+        assert abs(row["beta[1]"] - crossing(row["c[2]"])) <= 1e-8
+    assert (curve["criticality"] == "supercritical").all()  # the cubic dampers: soft everywhere
+    assert not [e for e in curve.attrs["events"] if e["kind"] == "bautin"]
+
+
+def test_bautin_point_where_the_lyapunov_coefficient_changes_sign():
+    # r' = μr + νr³ - r⁵ in Cartesian form: the Hopf curve is μ = 0, with l₁ = 2ν/ω (ω = 1).
+    def rhs(t, y, p):
+        r2 = y["x"] ** 2 + y["y"] ** 2
+        g = p["nu"] * r2 - r2 ** 2
+        return [p["mu"] * y["x"] - y["y"] + g * y["x"], y["x"] + p["mu"] * y["y"] + g * y["y"]]
+
+    model = casbvp.Model(["x", "y"], rhs, {"mu": -0.5, "nu": -1.0})
+    hopf = _hopf_event(model, "mu", 0.5, guess=[0.0, 0.0])
+    curve = casbvp.continuation(model, ("nu", "mu"), to=1.0, start=hopf, params={"mu": 0.0, "nu": -1.0})
+    assert curve.attrs["stop"] == "target reached"
+    np.testing.assert_allclose(curve["mu"], 0.0, atol=1e-12)
+    bautin = [e for e in curve.attrs["events"] if e["kind"] == "bautin"]
+    assert len(bautin) == 1 and abs(bautin[0]["nu"]) < 1e-10
+    assert set(curve.loc[curve["nu"] < 0, "criticality"]) == {"supercritical"}
+    assert set(curve.loc[curve["nu"] > 0, "criticality"]) == {"subcritical"}
+
+
+def test_fold_curves_with_a_cusp_and_a_bogdanov_takens_point():
+    # x' = β1 + β2 x - x³: folds where β2 = 3x², β1 = -2x³; the cusp at the origin.
+    cusp_model = casbvp.Model(["x"], lambda t, y, p: [p["b1"] + p["b2"] * y["x"] - y["x"] ** 3], {"b1": -1.0, "b2": 1.0})
+    branch = casbvp.continuation(cusp_model, "b1", to=1.0, guess=[-1.2], params={"b1": -1.0, "b2": 1.0})
+    fold = [e for e in branch.attrs["events"] if e["kind"] == "fold"][0]
+    curve = casbvp.continuation(cusp_model, ("b1", "b2"), to=-1.0, start=fold, params={"b2": 1.0}, max_steps=400)
+    cusp = [e for e in curve.attrs["events"] if e["kind"] == "cusp"]
+    assert len(cusp) == 1 and abs(cusp[0]["b1"]) < 1e-10 and abs(cusp[0]["b2"]) < 1e-6
+    np.testing.assert_allclose(curve["b1"], -2 * curve["x"] ** 3, atol=1e-10)
+    np.testing.assert_allclose(curve["b2"], 3 * curve["x"] ** 2, atol=1e-10)
+    # x' = y, y' = β1 + β2 x + x² - xy: the fold curve β1 = β2²/4 has a Bogdanov-Takens point at 0.
+    bt_model = casbvp.Model(["x", "y"], lambda t, y, p: [y["y"], p["b1"] + p["b2"] * y["x"] + y["x"] ** 2
+                                                          - y["x"] * y["y"]], {"b1": -1.0, "b2": -1.0})
+    branch = casbvp.continuation(bt_model, "b1", to=1.0, guess=[1.6, 0.0], params={"b1": -1.0, "b2": -1.0})
+    fold = [e for e in branch.attrs["events"] if e["kind"] == "fold"][0]
+    assert fold["b1"] == pytest.approx(0.25, abs=1e-9)
+    curve = casbvp.continuation(bt_model, ("b2", "b1"), to=1.0, start=fold, params={"b1": 0.25})
+    np.testing.assert_allclose(curve["b1"], curve["b2"] ** 2 / 4, atol=1e-10)
+    bt = [e for e in curve.attrs["events"] if e["kind"] == "bogdanov_takens"]
+    assert len(bt) == 1 and abs(bt[0]["b2"]) < 1e-10 and abs(bt[0]["b1"]) < 1e-10
+
+
+def test_two_parameter_bad_input():
+    model = _brusselator()
+    hopf = _hopf_event(model, "B", 3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})
+    with pytest.raises(casbvp.InputError, match="two different parameters, got 'A' twice"):
+        casbvp.continuation(model, ("A", "A"), to=2.0, start=hopf)
+    with pytest.raises(casbvp.InputError, match="starts at a Hopf or fold event"):
+        casbvp.continuation(model, ("A", "B"), to=2.0)
+    with pytest.raises(casbvp.InputError, match="unknown parameter"):
+        casbvp.continuation(model, ("A", "C"), to=2.0, start=hopf)
+    with pytest.raises(casbvp.InputError, match="give `param` as two names"):
+        casbvp.continuation(model, "A", to=2.0, start=hopf)
+
+
+# -- period doubling and branch switching ------------------------------------------------------------
+A_ROSSLER = B_ROSSLER = 0.2
+
+
+def _rossler():
+    return casbvp.Model(["x", "y", "z"], lambda t, y, p: [-y["y"] - y["z"], y["x"] + p["a"] * y["y"],
+                                                          p["b"] + y["z"] * (y["x"] - p["c"])],
+                        {"a": A_ROSSLER, "b": B_ROSSLER, "c": 2.5})
+
+
+def _rossler_rhs(c):
+    def f(t, w):
+        x, y, z = w[:3]
+        dw = [-y - z, x + A_ROSSLER * y, B_ROSSLER + z * (x - c)]
+        if w.size == 3:
+            return dw
+        a = np.array([[0.0, -1.0, -1.0], [1.0, A_ROSSLER, 0.0], [z, 0.0, x - c]])
+        return np.concatenate([dw, (a @ w[3:].reshape(3, 3)).reshape(-1)])
+    return f
+
+
+def _rossler_return(u, c, returns=1):
+    """From (x, 0, z) on the plane y = 0 (crossed upwards) to its ``returns``-th return: the point,
+    the time, and the monodromy matrix over that time."""
+    def section(t, w):
+        return w[1]
+    section.direction = 1.0
+    w = np.concatenate([[u[0], 0.0, u[1]], np.eye(3).reshape(-1)])
+    elapsed = 0.0
+    for _ in range(returns):
+        # Leave the plane first (0.5 s is well under a period), then stop at the next crossing.
+        start = solve_ivp(_rossler_rhs(c), (0.0, 0.5), w, **TIGHT)
+        run = solve_ivp(_rossler_rhs(c), (0.5, 20.0), start.y[:, -1], events=section, **TIGHT)
+        elapsed += run.t_events[0][0]
+        w = run.y_events[0][0]
+    return np.array([w[0], w[2]]), elapsed, w[3:].reshape(3, 3)
+
+
+def _rossler_orbit(guess, c, returns=1):
+    u = fsolve(lambda u: _rossler_return(u, c, returns)[0] - u, guess, xtol=1e-13)
+    _, T, monodromy = _rossler_return(u, c, returns)
+    return u, T, monodromy
+
+
+@pytest.fixture(scope="module")
+def rossler_branch():
+    orbit = casbvp.periodic(_rossler(), guess=[1.0, 1.0, 0.0])
+    return orbit, casbvp.continuation(orbit, "c", to=3.5)
+
+
+def test_period_doubling_of_the_rossler_orbit_against_its_monodromy(rossler_branch):
+    from scipy.optimize import brentq
+
+    _, branch = rossler_branch
+    doubling = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
+    assert len(doubling) == 1 and doubling[0]["multiplier"][0] == pytest.approx(-1.0, abs=1e-9)
+    assert doubling[0]["error_estimate"] <= 0.5e-8
+    guess = [-4.0, 0.03]
+
+    def flip(c):
+        nonlocal guess
+        guess, _, monodromy = _rossler_orbit(guess, c)
+        return float(np.linalg.det(monodromy + np.eye(3)))  # 2(1 + μ2)(1 + μ3)
+
+    reference = brentq(flip, 2.82, 2.84, xtol=1e-13)
+    assert abs(doubling[0]["c"] - reference) <= 1e-8 * (1 + reference)
+    before = branch[branch["c"] < reference]
+    after = branch[branch["c"] > reference]
+    assert (before["stability"] == "stable").all() and (after["stability"] == "unstable").all()
+
+
+def test_switch_at_the_period_doubling_onto_the_doubled_orbit(rossler_branch):
+    orbit, branch = rossler_branch
+    doubling = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"][0]
+    doubled = casbvp.continuation(orbit, "c", to=3.2, switch=doubling, at=[3.0])
+    assert doubled.attrs["stop"] == "target reached"
+    # The first point is one step (ds) off the period-doubling point along the new branch.
+    assert doubled["period"].iloc[0] == pytest.approx(2 * doubling["period"], rel=1e-4)
+    assert doubled["c"].iloc[0] == pytest.approx(doubling["c"], abs=1e-3)
+    assert doubled["error_estimate"].max() <= 0.5e-8
+    row = doubled[doubled["label"] == 3.0].iloc[0]
+    # The doubled orbit at c = 3 as the fixed point of the second return to y = 0.
+    _, T, monodromy = _rossler_orbit([-4.0, 0.03], 3.0, returns=2)
+    single, _, _ = _rossler_orbit([-4.0, 0.03], 3.0, returns=1)
+    assert abs(_rossler_return(single, 3.0)[1] * 2 - T) > 1e-3  # not the period-1 orbit taken twice
+    assert row["period"] == pytest.approx(T, rel=1e-8)
+    assert row["stability"] == "stable" and np.sort(np.abs(np.linalg.eigvals(monodromy)))[1] < 1.0
+
+
+def test_switch_at_a_pitchfork_onto_the_other_branch():
+    model = casbvp.Model(["x"], lambda t, y, p: [p["lam"] * y["x"] - y["x"] ** 3], {"lam": -1.0})
+    branch = casbvp.continuation(model, "lam", to=1.0, guess=[0.0], params={"lam": -1.0})
+    point = [e for e in branch.attrs["events"] if e["kind"] == "branch_point"][0]
+    other = casbvp.continuation(model, "lam", to=1.0, switch=point, params={"lam": -1.0})
+    assert other.attrs["stop"] == "target reached"
+    assert np.all(np.abs(other["x"]) > 0) and abs(abs(other["x"].iloc[-1]) - 1.0) < 1e-9
+    np.testing.assert_allclose(other["x"] ** 2, other["lam"], atol=1e-8)  # x = ±√λ
+    assert (other["stability"] == "stable").all() and (branch.loc[branch["lam"] > 1e-6, "stability"] == "unstable").all()
+    with pytest.raises(casbvp.InputError, match="no branch to switch to there"):
+        casbvp.continuation(model, "lam", to=1.0, switch={"kind": "fold", "lam": 0.0}, params={"lam": -1.0})
