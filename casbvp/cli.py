@@ -726,8 +726,15 @@ def _continue(args) -> int:
     if curve is not None:
         branches.append(curve)
     reached = [b.attrs["stop"] == "target reached" for b in branches]
+    # The branch asked for, and the switched branch or the curve asked for after it, must arrive (the
+    # periodic branch of --follow-hopf ends where its window does); a branch the time limit stopped,
+    # that one too, is a run cut short.
+    counted = [branch, *extra.values(), *([curve] if curve is not None else [])]
+    stopped = any(b.attrs.get("limit") == "time" for b in [*branches, *counted])
+    ok = all(b.attrs["stop"] == "target reached" for b in counted) and not stopped
     if args.json:
-        print(json.dumps({"title": system.title, "param": args.param, "success": reached[0], "reached": reached,
+        print(json.dumps({"title": system.title, "param": args.param, "success": reached[0] and ok,
+                          "time_limit_reached": stopped, "reached": reached,
                           "kind": [b.attrs["kind"] for b in branches],
                           "points": [len(b) for b in branches], "stop": [b.attrs["stop"] for b in branches],
                           "events": [b.attrs["events"] for b in branches], "files": files,
@@ -741,10 +748,7 @@ def _continue(args) -> int:
                 print(f"  {event['kind']}: {event['detail']}")
         if files:
             print(f"  wrote {', '.join(files.values())}")
-    # The branch asked for, and the switched branch or the curve asked for after it, must arrive (the
-    # periodic branch of --follow-hopf ends where its window does).
-    counted = [branch, *extra.values(), *([curve] if curve is not None else [])]
-    return 0 if all(b.attrs["stop"] == "target reached" for b in counted) else 1
+    return 0 if ok else 1
 
 
 def _sweep(args) -> int:

@@ -646,6 +646,17 @@ def test_continuation_stops_at_the_time_limit_and_resumes(clock, tmp_path, capsy
     assert len(api) == 1 and api.attrs["limit"] == "time"
 
 
+def test_a_hopf_branch_the_time_limit_stopped_fails_the_command(clock, tmp_path, capsys):
+    # The equilibrium branch arrives; the time is up once the orbit at its Hopf point is found.
+    clock.jump_after(importlib.import_module("casbvp.periodic"), "hopf_orbit")
+    argv = ["continue", "hopf-2dof", "--of", "equilibrium", "--param", "beta[1]", "--from", "0", "--to", "0.3",
+            "--follow-hopf", "--time-limit", "60", "--json", "-q"]
+    assert main(argv) == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["stop"][0] == "target reached" and summary["stop"][1].startswith("time limit reached at")
+    assert not summary["success"] and summary["time_limit_reached"]
+
+
 def pd_read(path):
     import pandas as pd
 
