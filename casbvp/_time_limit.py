@@ -21,8 +21,8 @@ import time
 
 from .errors import InputError
 
-# What a client passes on to the work it calls when its own deadline has (nearly) passed: the
-# callee stops at its first safe point.  Not zero, which ``check_time_limit`` refuses.
+# What is left of a deadline that has passed, for a backend that takes its own wall-time limit
+# (IPOPT's max_wall_time): it stops at its first check.  Not zero, which such options may refuse.
 AT_ONCE = 1e-9
 
 
@@ -61,8 +61,8 @@ def expired(deadline: float | None) -> bool:
 
 
 def left(deadline: float | None) -> float | None:
-    """The seconds left before the deadline, as a ``time_limit`` for the work a client calls
-    (at least :data:`AT_ONCE`); None without a deadline."""
+    """The seconds left before the deadline, for a backend's own wall-time option (at least
+    :data:`AT_ONCE`); None without a deadline."""
     if deadline is None:
         return None
     return max(deadline - time.perf_counter(), AT_ONCE)
