@@ -9,7 +9,7 @@ Two tasks, each asked of both codes at a period error of 1e-10 (relative):
 2. the Brusselator (A = 1): the rest state continued in B to 3 with its Hopf point, then the
    orbit branch born there to B = 3 (casbvp: ``continuation`` of the model, ``hopf_orbit``,
    ``continuation(orbit, "B", to=3, grow=True, accuracy=1e-10)``; AUTO: an equilibrium run and
-   its restart at the Hopf point, ISW = -1).
+   its restart at the Hopf point onto the orbits, ISW = 1).
 
 Every period is compared with an independent DOP853 value (rtol = atol = 1e-13: van der Pol's
 from tests/reference.py, the Brusselator's from the crossings below), and the Hopf point with
@@ -25,7 +25,7 @@ AUTO is an optional peer: ``pip install -e '.[auto]'`` (bifpy compiles AUTO's Fo
 gfortran must be on the machine first). Without bifpy the AUTO columns are skipped, and the script
 says so.
 
-    .venv/bin/python benchmarks/bench_auto.py [--out benchmarks/results/auto.json]
+    .venv/bin/python benchmarks/bench_auto.py [--jit] [--out benchmarks/results/auto.json]
 """
 
 from __future__ import annotations
@@ -33,8 +33,11 @@ from __future__ import annotations
 import os
 import tempfile
 
-# A fresh compiled-code cache, so that the --jit rows' first runs include their C compilation.
-os.environ.setdefault("CASBVP_CACHE", tempfile.mkdtemp(prefix="casbvp-bench-auto-"))
+# A fresh compiled-code cache, so that the --jit rows' first runs include their C compilation
+# (removed at the end unless the caller named one).
+OWN_CACHE = None if "CASBVP_CACHE" in os.environ else tempfile.mkdtemp(prefix="casbvp-bench-auto-")
+if OWN_CACHE is not None:
+    os.environ["CASBVP_CACHE"] = OWN_CACHE
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -62,8 +65,8 @@ MU_START, MU_END, MU_LABELS = 0.1, 10.0, (1.0, 2.0, 5.0)
 B_END = 3.0
 # AUTO's constants. NTST = 100 intervals of NCOL = 4 collocation points with its adaptive mesh
 # (IAD = 3); Newton to 1e-10 in the state and parameters (EPSL, EPSU); special points and user
-# values located to 1e-12 (EPSS; at AUTO's default 1e-5, and even at 1e-6, the UZ point "mu = 1"
-# lands at 1.0000002, a period 1e-7 off); the exact Jacobian that bifpy derives with sympy.
+# values located to 1e-12 (EPSS; at 1e-6 the UZ point "mu = 1" landed at 1.0000002, its period 1e-7
+# off); the exact Jacobian that bifpy derives with sympy.
 AUTO_CONSTANTS = dict(ntst=100, ncol=4, iad=3, epsl=1e-10, epsu=1e-10, epss=1e-12, ds=0.01, dsmin=1e-5, dsmax=0.5,
                       itnw=7, nwtn=3, nmx=2000, npr=10000, iid=2, jac=1)
 
@@ -325,7 +328,8 @@ def main() -> int:
     record["load_end"] = load()
     record["seconds"] = time.perf_counter() - begun
 
-    titles = {"vdp": f"van der Pol, mu {MU_START:g} → {MU_END:g}", "bru": f"Brusselator, Hopf + orbits to B = {B_END:g}"}
+    titles = {"vdp": f"van der Pol, mu {MU_START:g} → {MU_END:g}",
+              "bru": f"Brusselator, Hopf + orbits to B = {B_END:g}"}
     print()
     print("| task | code | first run | second run (compared) | of which | points | ÷ AUTO's second run |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
@@ -391,6 +395,8 @@ def main() -> int:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=2, default=str) + "\n")
     print(f"wrote {path}")
+    if OWN_CACHE is not None:
+        shutil.rmtree(OWN_CACHE, ignore_errors=True)
     return 0
 
 
