@@ -227,8 +227,10 @@ def plot_comparison(frame, path=None):
     fig, axes = plt.subplots(len(panels), 2, figsize=(12, 2.2 + 1.8 * len(panels)), sharex=True, squeeze=False,
                              gridspec_kw={"width_ratios": [3, 2]})
     reference = frame.attrs.get("reference", {})
+    rtol = reference.get("rtol")  # None for a reference never computed (a time limit) or whose process died
     ref_label = ("reference (given)" if reference.get("source") == "given" else
-                 f"reference ({reference.get('method')}, {reference.get('integrator')} {reference.get('rtol'):g})")
+                 f"reference ({reference.get('method')}, {reference.get('integrator')}"
+                 + ("" if rtol is None else f" {rtol:g}") + ")")
     hidden = []
     largest = np.zeros(len(panels))  # per panel, the largest deviation drawn
     for k, record in enumerate(frame.to_dict("records")):
@@ -237,7 +239,12 @@ def plot_comparison(frame, path=None):
         drawable = y is not None and bool(np.all(np.isfinite(y))) and (
             record["success"] or (error == error and error <= 1.0))  # error == error: not NaN
         if not drawable:
-            why = (f"error {error:.1e}, over 100 %" if y is not None and error == error else "no finite trajectory")
+            if y is None or not np.all(np.isfinite(y)):
+                why = "no finite trajectory"
+            elif error == error:
+                why = f"error {error:.1e}, over 100 %"
+            else:  # an unsolved run's last iterate, with no reference to say how far off it is
+                why = "not solved, error not measured"
             hidden.append(f"{record['method']} ({record['status']}: {why})")
             continue
         color, style = _COMPARISON_STYLES[k % len(_COMPARISON_STYLES)]
@@ -671,6 +678,8 @@ def plot_design(result, path=None, *, points: int = 61):
     names, lower, upper = result.names, result.lower, result.upper
     best = np.array([result.values[n] for n in names])
     evaluate = result.abscissa_function
+    stopped = getattr(result, "time_limit_reached", False)
+    found = "best so far" if stopped else "optimum"  # a search the time limit stopped found no optimum
     if len(names) == 2:
         xs, ys = np.linspace(lower[0], upper[0], points), np.linspace(lower[1], upper[1], points)
         Z = np.array([[evaluate(np.array([x, y])) for x in xs] for y in ys])
@@ -683,7 +692,7 @@ def plot_design(result, path=None, *, points: int = 61):
             ax.contour(xs, ys, Z, levels=[result.margin], colors="k", linewidths=0.8, linestyles="--")
         ax.plot(*[result.baseline_values[n] for n in names], "o", color="tab:orange", label="given")
         # Unclipped: the optimum often sits on the box's edge or corner.
-        ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"optimum ({result.abscissa:.4g})",
+        ax.plot(best[0], best[1], "*", ms=14, color="gold", mec="k", label=f"{found} ({result.abscissa:.4g})",
                 clip_on=False, zorder=5)
         ax.set_xlabel(result.model.state_label(names[0]))
         ax.set_ylabel(result.model.state_label(names[1]))
@@ -707,11 +716,13 @@ def plot_design(result, path=None, *, points: int = 61):
             if result.margin is not None:
                 ax.axhline(result.margin, color="k", lw=0.8, ls="--")
             ax.plot(best[j], result.abscissa, "*", ms=12, color="gold", mec="k")
-            ax.set_xlabel(result.model.state_label(name) + ("" if len(names) == 1 else ", others at the optimum"))
+            ax.set_xlabel(result.model.state_label(name) + ("" if len(names) == 1 else f", others at the {found}"))
             ax.set_ylabel("largest real part (1/s)")
             ax.grid(alpha=0.3)
     _suptitle(fig, f"{result.model.name}: stability margin of the equilibrium over the design box\n"
-                 "solid: 0 (stability boundary), dashed: required margin", 10)
+                 "solid: 0 (stability boundary), dashed: required margin"
+                 + ("; star: the best point when the time limit stopped the search (not verified)" if stopped else
+                    ""), 10)
     fig.tight_layout()
     return _finish(fig, path)
 

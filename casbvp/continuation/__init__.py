@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._time_limit import deadline_of
 from ..errors import InputError, NotFoundError
 from ..models.ode import Model
 from ..problem import BVP
@@ -53,7 +54,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
                  phase: str | None = None, mirror: float | None = None, accuracy: float | None = None,
-                 estimate_error: bool = True, at=None, start=None, switch=None):
+                 estimate_error: bool = True, at=None, start=None, switch=None, time_limit: float | None = None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -84,6 +85,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     deadline : float, optional
         ``time.perf_counter()`` value after which no new step is started: a wall-clock limit the
         caller sets (``max_steps`` is the budget that does not depend on the machine's speed).
+    time_limit : float, optional
+        The same in seconds from the call (the earlier of the two applies); the branch computed
+        until then is kept (and saved in ``out``, so ``resume`` continues it).
     grow : bool
         Start in the direction in which the solution grows rather than towards ``to`` (for the
         small orbit born at a Hopf point, which exists on one side only).
@@ -127,6 +131,7 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     import pandas as pd
 
     started = time.perf_counter()
+    deadline = deadline_of(time_limit, deadline, started)
     if isinstance(param, (list, tuple)) and len(param) == 2 and all(isinstance(p, str) for p in param):
         param = tuple(param)
         if param[0] == param[1]:
