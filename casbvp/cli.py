@@ -172,6 +172,9 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--chunk-size", type=int, dest="chunk_size", help="points per task (default by --what)")
     sw.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                     help="--what bvp: direct solves only (by default a failed point tries the fallback steps)")
+    sw.add_argument("--accuracy", type=float,
+                    help="--what bvp or periodic: target for each point's estimated global error (default: the "
+                         "file's [solver] or [periodic] accuracy, else 1e-8); a point is solved only when it is met")
     sw.add_argument("--color", help="column that colours the map (default: the figure of merit, e.g. max_real_eig; "
                                     "amplitude_x1 for a limit-cycle amplitude map)")
     sw.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
@@ -613,7 +616,7 @@ def _continue(args) -> int:
 def _sweep(args) -> int:
     from pathlib import Path
 
-    from .sweep import sweep_summary, plot_map, sweep
+    from .sweep import plot_map, sweep, sweep_summary
 
     started = time.perf_counter()
     out = Path(args.out)
@@ -624,13 +627,13 @@ def _sweep(args) -> int:
 
         names = [parse_param(text, lhs=args.lhs is not None).name for text in args.param]
         columns = [c for c in result_columns(_system(problem_spec(args.file)), names, args.what)
-                   if c not in ("point", "stability", "status", "message")]
+                   if c not in ("point", "stability", "status", "message", "start")]
         if args.color not in columns:
             raise InputError(f"--color {args.color!r} is not a column of a {args.what} sweep; expected one of: "
                              f"{', '.join(columns)}")
     frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
                   workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
-                  fallback=None if args.no_fallback else "auto")
+                  accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
     stem = out.with_suffix("") if out.suffix == ".parquet" else out
     summary = sweep_summary(frame)
     files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
@@ -640,15 +643,25 @@ def _sweep(args) -> int:
     plot_map(frame, files["map"], value=args.color,
              title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
     failed = int((frame["stability"] == "failed").sum())
+    solves = {key: frame.attrs[key] for key in ("accuracy", "starts", "solves") if frame.attrs.get(key) is not None}
     if args.json:
         print(json.dumps({"points": int(len(frame)), "classes": {r["class"]: r["points"] for r in summary.to_dict("records")},
                           "failed": failed, "files": files, "wall_time": time.perf_counter() - started,
-                          "points_per_second": frame.attrs["points_per_second"]}))
+                          "points_per_second": frame.attrs["points_per_second"], **solves}))
     else:
-        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.0f} points/s")
+        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.3g} points/s")
+        if "starts" in solves:
+            print(f"accuracy {solves['accuracy']:g}; {_starts(solves['starts'])}; {solves['solves']} solves in all")
         print(summary.to_string(index=False))
         print(f"wrote {', '.join(files.values())}")
     return 0 if failed == 0 else 1
+
+
+def _starts(starts: dict) -> str:
+    said = {"previous_step": "solved at the step the previous point ended on",
+            "previous_solution": "from the previous solution, the step refined",
+            "cold": "from the problem's own guess"}
+    return ", ".join(f"{starts[key]} {text}" for key, text in said.items() if starts.get(key))
 
 
 def _reproduce(args) -> int:

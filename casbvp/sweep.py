@@ -15,11 +15,20 @@ Classes (column ``stability``):
 * ``what="simulate"``: the IVP from the problem's y(a) over its interval -- ``decays`` (the
   envelope of the last tenth is below a tenth of the first tenth's), ``grows`` (above ten times, or
   not finite), ``bounded`` otherwise; figure of merit ``log10_growth`` of the envelope;
-* ``what="periodic"``: the limit cycle from a simulated guess -- ``stable_cycle`` /
-  ``unstable_cycle`` / ``inconclusive_cycle`` (Floquet verdict), ``no_cycle`` (the motion decays,
-  grows or never settles); figures of merit ``amplitude_<state>``, ``period``, ``max_multiplier``;
-* ``what="bvp"``: ``solved`` / ``unsolved`` by casbvp's own residual check; ``max_residual`` and
-  the states at a.
+* ``what="periodic"``: the limit cycle from a simulated guess, to ``accuracy`` like
+  :func:`casbvp.periodic` -- ``stable_cycle`` / ``unstable_cycle`` / ``inconclusive_cycle`` (Floquet
+  verdict), ``no_cycle`` (the motion decays, grows or never settles), ``accuracy_not_reached`` (an
+  orbit of the discrete equations whose error is not shown within the accuracy); figures of merit
+  ``amplitude_<state>``, ``period``, ``max_multiplier``, with ``error_estimate``, ``period_error``
+  and ``worst_amplitude_error``;
+* ``what="bvp"``: ``solved`` (casbvp's residual check *and* the estimated global error within
+  ``accuracy``, as :func:`casbvp.solve` decides), ``accuracy_not_reached`` (the discrete equations
+  hold, the accuracy is not shown; the message says what limits it), ``unsolved``;
+  ``error_estimate``, ``max_residual`` and the states at a.
+
+Solved points warm-start the next point of their chunk: first at the step the previous point ended
+on (usually enough, and it skips the refinement from the default step), then from its solution with
+the step free, then cold (``start``, ``solves``).
 
 A point whose evaluation fails gets class ``failed`` with its status and message; the sweep goes on.
 """
@@ -287,16 +296,21 @@ def run_chunk(spec: dict, what: str, names: list, points: list, options: dict) -
                 "bvp": _bvp_rows}[what]
     columns = result_columns(system, names, what)
     rows = evaluate(system, names, points, options)
-    text = {"stability", "status", "message"}
-    return [{c: row.get(c, "" if c in text else math.nan) for c in columns} for row in rows]
+    return [{c: row.get(c, "" if c in _TEXT else math.nan) for c in columns} for row in rows]
+
+
+_TEXT = {"stability", "status", "message", "start"}
+# How a bvp or periodic point was solved (column ``start``, counted in ``solves``).
+_ERROR_COLUMNS = ["error_estimate", "step", "solves", "start"]
 
 
 def result_columns(system, names, what) -> list[str]:
     states = system.model.states
     merit = {"stability": ["max_real_eig", "frequency"],
              "simulate": ["log10_growth", "final_amplitude"],
-             "periodic": ["period", *(f"amplitude_{s}" for s in states), "max_multiplier"],
-             "bvp": ["max_residual", "iterations", *(f"{s}(a)" for s in states)]}[what]
+             "periodic": ["period", *(f"amplitude_{s}" for s in states), "max_multiplier", "period_error",
+                          "worst_amplitude_error", *_ERROR_COLUMNS],
+             "bvp": ["max_residual", "iterations", *(f"{s}(a)" for s in states), *_ERROR_COLUMNS]}[what]
     return ["point", *names, "stability", *merit, "status", "message"]
 
 
@@ -403,24 +417,86 @@ def _simulate_rows(system, names, points, options):
     return rows
 
 
+def _discretization(solution) -> dict:
+    """The segments, integrator and step (CVODES: tolerances) a solution ended on, for the next
+    point's first try; an orbit's step in seconds (its solve's is in time scaled by the period)."""
+    stats = solution.stats
+    period = getattr(solution, "period", 1.0)
+    settings = {"integrator": stats["integrator"], "segments": len(solution.t_nodes) - 1}
+    if stats["integrator"] == "cvodes":
+        settings.update(rtol=stats["rtol"], atol=stats["atol"])
+    else:
+        settings["step"] = stats["step"] * period
+    return settings
+
+
+def _fixes_discretization(options) -> bool:
+    """Whether the problem's own settings fix the step or tolerances: then every try uses them."""
+    return any(options.get(key) is not None for key in ("step", "rtol", "atol"))
+
+
+def _solve_point(warm, cold, previous, reuse: bool):
+    """A point's solution from the chunk's previous one, by the cheapest route that is solved.
+
+    1. ``warm(previous, settings)`` at the discretization the previous point ended on: a step that
+       met the accuracy there usually meets it here, and the refinement from the default step (a
+       solve whose answer the estimate discards) is skipped.  A step passed this way is fixed, so
+       this try is kept only when it is solved;
+    2. ``warm(guess, {})``, the step free: refined from the default step, from the better guess;
+    3. ``cold()``, as a single solve of the point would be (the problem's guess, the fallback).
+
+    Returns (solution, start, solves): the first solved one, else the cold one unless a warm try got
+    further (its discrete equations hold); the route; the solves of every try's refinement.
+    """
+    tried = []
+    if previous is not None:
+        guess = previous
+        if reuse:
+            first = warm(previous, _discretization(previous))
+            tried.append(("previous_step", first))
+            # Discrete equations that do not hold from the warm start: the cold solve is next.
+            guess = first if first.discretely_solved else None
+        if guess is not None and not (tried and tried[-1][1].success):
+            tried.append(("previous_solution", warm(guess, {})))
+    if not (tried and tried[-1][1].success):
+        tried.append(("cold", cold()))
+    solves = sum(len(sol.stats.get("refinements") or (None,)) for _, sol in tried)
+    start, solution = next(((how, sol) for how, sol in tried if sol.success), tried[-1])
+    if not solution.success and not solution.discretely_solved:
+        start, solution = next(((how, sol) for how, sol in tried if sol.discretely_solved), tried[-1])
+    return solution, start, solves
+
+
+def _error_columns(solution, start: str, solves: int, period: float = 1.0) -> dict:
+    step = solution.stats.get("step")
+    estimate = solution.stats.get("error_estimate")
+    return {"error_estimate": math.nan if estimate is None else float(estimate),
+            "step": math.nan if step is None else float(step) * period, "solves": float(solves), "start": start}
+
+
 def _periodic_rows(system, names, points, options):
     from .errors import NotFoundError
     from .periodic import periodic
 
-    settings = {k: v for k, v in system.periodic.items() if k not in ("guess",)}
+    settings = {k: v for k, v in system.periodic.items() if k not in ("guess", "accuracy")}
+    accuracy = options["accuracy"]
+    reuse = not _fixes_discretization(settings)
     start = system.periodic.get("guess")
     rows, previous = [], None
     for point, values in points:
         row = {"point": int(point), **dict(zip(names, map(float, values)))}
         params = _params(system, names, values)
+
+        def warm(guess, discretization, params=params):
+            return periodic(system.model, guess=guess, params=params, inputs=system.inputs, throw=False,
+                            accuracy=accuracy, **{**settings, **discretization})
+
+        def cold(params=params):
+            return periodic(system.model, guess=start, params=params, inputs=system.inputs, throw=False,
+                            accuracy=accuracy, **settings)
+
         try:
-            orbit = None
-            if previous is not None:  # warm start inside the chunk only: results do not depend on scheduling
-                orbit = periodic(system.model, guess=previous, params=params, inputs=system.inputs, throw=False,
-                                 estimate_error=False, **settings)
-            if orbit is None or not orbit.success:
-                orbit = periodic(system.model, guess=start, params=params, inputs=system.inputs, throw=False,
-                                 estimate_error=False, **settings)
+            orbit, how, solves = _solve_point(warm, cold, previous, reuse)
         except NotFoundError as err:
             rows.append({**row, "stability": "no_cycle", "period": math.nan, "max_multiplier": math.nan,
                          "status": "no_cycle", "message": str(err)})
@@ -430,13 +506,19 @@ def _periodic_rows(system, names, points, options):
             rows.append({**row, **_failed(point, names, values, err)})
             previous = None
             continue
+        errors = {**_error_columns(orbit, how, solves, orbit.period),
+                  "period_error": math.nan if orbit.period_error is None else float(orbit.period_error),
+                  "worst_amplitude_error": max((v for v in orbit.amplitude_error.values() if v is not None),
+                                         default=math.nan)}
         if not orbit.success:
-            rows.append({**row, "stability": "failed", "period": math.nan, "max_multiplier": math.nan,
+            # Period, amplitude and multipliers of an orbit whose accuracy is not shown are not reported.
+            kind = "accuracy_not_reached" if orbit.discretely_solved else "failed"
+            rows.append({**row, **errors, "stability": kind, "period": math.nan, "max_multiplier": math.nan,
                          "status": orbit.status.value, "message": orbit.message})
             previous = None
             continue
         others = [abs(v) for v in orbit.multipliers if v != orbit.trivial_multiplier]
-        rows.append({**row, "stability": f"{orbit.stability}_cycle", "period": orbit.period,
+        rows.append({**row, **errors, "stability": f"{orbit.stability}_cycle", "period": orbit.period,
                      **{f"amplitude_{k}": v for k, v in orbit.amplitude.items()},
                      "max_multiplier": float(max(others)) if others else math.nan,
                      "status": "ok", "message": ""})
@@ -444,30 +526,45 @@ def _periodic_rows(system, names, points, options):
     return rows
 
 
+def _bvp_class(solution) -> str:
+    if solution.success:
+        return "solved"
+    return "accuracy_not_reached" if solution.discretely_solved else "unsolved"
+
+
 def _bvp_rows(system, names, points, options):
     from .solvers import solve
 
     bvp = system.bvp
+    accuracy = options["accuracy"]
+    fallback, budget = options.get("fallback", "auto"), options.get("fallback_budget")
+    reuse = not _fixes_discretization(bvp.solver_options)
     rows, previous = [], None
-    fallback = options.get("fallback", "auto")
     for point, values in points:
         row = {"point": int(point), **dict(zip(names, map(float, values)))}
         try:
             problem = bvp.replace(params={k: float(v) for k, v in zip(names, values)})
-            sol = None
-            if previous is not None:  # warm start from the chunk's previous point
-                sol = solve(problem, guess=previous, throw=False, fallback=None, estimate_error=False)
-            if sol is None or not sol.success:
-                sol = solve(problem, throw=False, fallback=fallback, fallback_budget=float(options.get("fallback_budget", 60.0)),
-                            estimate_error=False)
+
+            def warm(guess, discretization, problem=problem):
+                if discretization and not problem.unknowns:
+                    guess = guess.y_nodes  # the same nodes: no re-integration of the previous trajectory
+                return solve(problem, guess=guess, throw=False, fallback=None, accuracy=accuracy, **discretization)
+
+            def cold(problem=problem):
+                return solve(problem, throw=False, fallback=fallback, fallback_budget=budget, accuracy=accuracy)
+
+            sol, how, solves = _solve_point(warm, cold, previous, reuse)
         except CasbvpError as err:
             rows.append({**row, **_failed(point, names, values, err)})
             previous = None
             continue
-        rows.append({**row, "stability": "solved" if sol.success else "unsolved", "max_residual": sol.max_residual,
+        rows.append({**row, "stability": _bvp_class(sol), "max_residual": sol.max_residual,
                      "iterations": float(sol.stats.get("iterations", 0)),
                      **{f"{s}(a)": float(v) for s, v in zip(bvp.model.states, sol.y_a)},
+                     **_error_columns(sol, how, solves),
                      "status": sol.status.value, "message": "" if sol.success else sol.message})
+        # Only a solution shown to the accuracy is a start for the next point: the discrete solution
+        # of a problem without one (RK4's v(a) ~ 1e5) would lead the warm start astray.
         previous = sol if sol.success else None
     return rows
 
@@ -475,8 +572,8 @@ def _bvp_rows(system, names, points, options):
 # -- running a sweep ------------------------------------------------------------------------------
 def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, seed: int = 0, out=None,
           resume: bool = False, workers: int | None = None, scheduler: str | None = None,
-          chunk_size: int | None = None, progress: bool = True, fallback: str | None = "auto",
-          fallback_budget: float = 60.0):
+          chunk_size: int | None = None, progress: bool = True, accuracy: float | None = None,
+          fallback: str | None = "auto", fallback_budget: float | None = None):
     """Evaluate a problem over a parameter grid; one row per point.
 
     Parameters
@@ -497,13 +594,25 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         a Dask scheduler (``tcp://host:8786``).
     chunk_size : int, optional
         Points per task (default by ``what``); fixed by the grid, never by the scheduling.
+    accuracy : float, optional
+        ``bvp`` and ``periodic``: every point is solved to this estimated global error, as
+        :func:`casbvp.solve` and :func:`casbvp.periodic` decide it (default: the problem file's
+        ``[solver]`` or ``[periodic]`` accuracy, else 1e-8); a point is ``solved`` (or a classified
+        cycle) only when it is met.  Equilibria's eigenvalues and simulations take none.
+    fallback, fallback_budget
+        ``bvp``: :func:`casbvp.solve`'s fallback for a point the warm starts do not solve, bounded
+        by work like solve's; ``fallback_budget`` adds a time limit in seconds per point.
 
     Returns
     -------
     pandas.DataFrame
         ``point``, one column per swept parameter, ``stability`` (the class), the figures of
-        merit, ``status``, ``message``; sorted by point.  ``attrs``: ``what``, ``params``, ``seconds``,
-        ``points_per_second``.
+        merit, ``status``, ``message``; for ``bvp`` and ``periodic`` also ``error_estimate``,
+        ``step`` (s), ``solves`` and ``start`` (``previous_step``: solved at once at the step the
+        previous point ended on; ``previous_solution``: from its solution, the step refined from the
+        default; ``cold``: as a single solve would).  Sorted by point.  ``attrs``: ``what``,
+        ``params``, ``seconds``, ``points_per_second``, ``accuracy``, ``starts`` (points per start) and
+        ``solves`` (in all).
     """
     import pandas as pd
 
@@ -528,7 +637,7 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         raise InputError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
     if resume and out is None:
         raise InputError("`resume` needs `out`, the dataset to resume")
-    options = {"fallback": fallback, "fallback_budget": fallback_budget}
+    options = _options(system, what, accuracy, fallback, fallback_budget)
     identity = _identity(spec, what, names, points, chunk_size, options)
     out = Path(out) if out is not None else None
     done = _prepare_out(out, identity, resume)
@@ -560,8 +669,39 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     frame = frame.sort_values("point", kind="stable").reset_index(drop=True)
     seconds = time.perf_counter() - started
     frame.attrs.update(what=what, params=names, seconds=seconds, units=_units(system),
-                       points_per_second=(len(points) - sum(len(f) for c, f in chunks if c in done)) / max(seconds, 1e-9))
+                       points_per_second=sum(len(f) for c, f in todo) / max(seconds, 1e-9),
+                       accuracy=options.get("accuracy"))
+    if "start" in frame:  # counted over the whole dataset, resumed chunks included
+        frame.attrs.update(starts={k: int(v) for k, v in frame["start"].value_counts().items() if k},
+                           solves=int(np.nansum(frame["solves"].to_numpy(float))))
     return frame
+
+
+def _options(system, what, accuracy, fallback, fallback_budget) -> dict:
+    """What the evaluation of a point depends on beyond the problem and the grid (and what a resumed
+    sweep must share): the accuracy actually used, and the bvp fallback."""
+    from .solvers import check_accuracy
+    from .solvers.accuracy import DEFAULT_ACCURACY
+
+    if what in ("stability", "simulate"):
+        if accuracy is not None:
+            raise InputError(f"`accuracy` applies to sweeps of bvp and periodic points; --what {what} takes none "
+                             "(eigenvalues of an equilibrium, or a simulation classified by its growth)")
+        return {}
+    if accuracy is None:
+        own = system.bvp.solver_options if what == "bvp" else system.periodic
+        accuracy = own.get("accuracy", DEFAULT_ACCURACY)
+    options = {"accuracy": check_accuracy(accuracy)}
+    if what == "bvp":
+        if fallback not in ("auto", None):
+            raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
+        if fallback_budget is not None and (isinstance(fallback_budget, bool)
+                                            or not isinstance(fallback_budget, (int, float))
+                                            or not math.isfinite(fallback_budget) or fallback_budget < 0):
+            raise InputError(f"`fallback_budget` must be None or a non-negative number of seconds, got "
+                             f"{fallback_budget!r}")
+        options.update(fallback=fallback, fallback_budget=None if fallback_budget is None else float(fallback_budget))
+    return options
 
 
 def _axes(grid, lhs):
@@ -603,7 +743,12 @@ def _prepare_out(out: Path | None, identity: dict, resume: bool) -> set:
         if not meta.exists():
             raise InputError(f"{str(out)!r} has result files but no _sweep.json: not a casbvp sweep to resume")
         saved = json.loads(meta.read_text())
-        different = [k for k in identity if saved.get(k) != identity[k]]
+        different = [k for k in identity if k != "options" and saved.get(k) != identity[k]]
+        # Options by what this kind of sweep depends on: a stability map saved with the bvp
+        # fallback's settings (which never applied to it) is the same sweep; a bvp sweep saved
+        # without an accuracy (its points verified on the discrete equations only) is not.
+        saved_options = saved.get("options") or {}
+        different += [k for k, v in identity["options"].items() if saved_options.get(k) != v]
         if different:
             raise InputError(f"{str(out)!r} holds another sweep (different {', '.join(different)}): cannot resume it "
                              "with these settings")
@@ -718,7 +863,7 @@ def sweep_summary(frame):
 
 
 def _merit_column(frame):
-    for name in ("max_real_eig", "max_multiplier", "log10_growth", "max_residual"):
+    for name in ("max_real_eig", "max_multiplier", "log10_growth", "error_estimate", "max_residual"):
         if name in frame:
             return name
     return None
@@ -751,18 +896,27 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     x = x or params[0]
     value = value or _merit_column(frame)
     failed = frame["status"].astype(str).isin(["failed", "no_equilibrium", "non_finite"]) | \
-        (frame["stability"] == "failed")
+        frame["stability"].isin(["failed", "unsolved"])
+    marked = "failed or unsolved" if (frame["stability"] == "unsolved").any() else "failed"
+    accuracy = frame.attrs.get("accuracy")
     if len(params) < 2 or y is None and len(params) < 2:
         fig, ax = plt.subplots(figsize=(8, 4))
         order = frame.sort_values(x)
-        columns = [c for c in frame.columns if c.startswith("amplitude_")][:2] or [value]
+        columns = [c for c in frame.columns if c.startswith("amplitude_") and c not in _RESERVED][:2] or [value]
         for column in columns:
             ax.plot(order[x], order[column], "o-", ms=3, label=column)
+        if columns == [value] and value in _ERROR_VALUES:  # errors span decades: against the accuracy
+            ax.set_yscale("log")
+            if accuracy:
+                ax.axhline(accuracy, color="tab:red", ls="--", lw=1, label=f"accuracy {accuracy:g}")
         if "period" in frame:
             twin = ax.twinx()
             twin.plot(order[x], order["period"], "s--", ms=3, color="tab:gray", label="period")
             twin.set_ylabel("period (s)")
-        ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", label="failed")
+        # At the bottom of the axes, whatever their scale: a failed point has no value to place it at.
+        if failed.any():
+            ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", clip_on=False,
+                    transform=ax.get_xaxis_transform(), label=marked)
         ax.set_xlabel(_label(frame, x))
         if len(columns) == 1:
             ax.set_ylabel(_label(frame, columns[0]))
@@ -775,6 +929,13 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
     level = {"max_real_eig": 0.0, "max_multiplier": 1.0, "log10_growth": 0.0}.get(value)
     data = frame[[x, y, value]].astype(float)
+    label, boundary = _label(frame, value), "stability boundary"
+    if value in _ERROR_VALUES:  # decades, centred on the accuracy: the solved region's boundary
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logs = np.log10(data[value].to_numpy())
+        data[value] = np.where(np.isfinite(logs), logs, np.nan)
+        label, boundary = f"log10 {value}", f"accuracy {accuracy:g}" if accuracy else ""
+        level = math.log10(accuracy) if accuracy else None
     xs, ys = np.unique(data[x]), np.unique(data[y])
     regular = len(xs) * len(ys) == len(data)
     values = data[value].to_numpy()
@@ -790,14 +951,14 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
         mesh = ax.pcolormesh(xs, ys, Z, shading="nearest", cmap=cmap, norm=norm)
         if level is not None and np.isfinite(Z).any() and np.nanmin(Z) < level < np.nanmax(Z):
             contour = ax.contour(xs, ys, Z, levels=[level], colors="k", linewidths=1.6)
-            ax.clabel(contour, fmt={level: "stability boundary"}, fontsize=8)
+            ax.clabel(contour, fmt={level: boundary}, fontsize=8)
     else:
         mesh = ax.scatter(data[x], data[y], c=values, cmap=cmap, norm=norm, s=18)
         if level is not None and finite.sum() >= 3 and values[finite].min() < level < values[finite].max():
             ax.tricontour(data[x][finite], data[y][finite], values[finite], levels=[level], colors="k", linewidths=1.6)
-    fig.colorbar(mesh, ax=ax, label=_label(frame, value))
+    fig.colorbar(mesh, ax=ax, label=label)
     if failed.any():
-        ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label="failed")
+        ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label=marked)
         ax.legend(fontsize=8, loc="upper right")
     ax.set_xlabel(_label(frame, x))
     ax.set_ylabel(_label(frame, y))
@@ -806,5 +967,7 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     return _finish(fig, path)
 
 
+_ERROR_VALUES = ("error_estimate", "period_error", "worst_amplitude_error")
 _RESERVED = {"point", "stability", "status", "message", "max_real_eig", "frequency", "period", "max_multiplier",
-             "log10_growth", "final_amplitude", "max_residual", "iterations"}
+             "log10_growth", "final_amplitude", "max_residual", "iterations", "period_error", "worst_amplitude_error",
+             *_ERROR_COLUMNS}

@@ -81,8 +81,10 @@ def test_local_and_dask_give_the_same_results():
         assert list(other["stability"]) == list(local["stability"])
         np.testing.assert_allclose(other["max_real_eig"], local["max_real_eig"], rtol=0, atol=1e-9)
     bvp_grid = ["k[1]=80:120:4"]
-    bvp_local = sweep("table4-set1-fdv", bvp_grid, "bvp", progress=False, workers=1, chunk_size=1)
-    bvp_dask = sweep("table4-set1-fdv", bvp_grid, "bvp", progress=False, scheduler="local:2", chunk_size=1)
+    # RK4 (fixed by the file) to 1e-8 over 100 s takes about a second a point: 1e-6 is enough here.
+    bvp_local = sweep("table4-set1-fdv", bvp_grid, "bvp", progress=False, workers=1, chunk_size=1, accuracy=1e-6)
+    bvp_dask = sweep("table4-set1-fdv", bvp_grid, "bvp", progress=False, scheduler="local:2", chunk_size=1,
+                     accuracy=1e-6)
     assert (bvp_local["stability"] == "solved").all() and list(bvp_dask["stability"]) == list(bvp_local["stability"])
     np.testing.assert_allclose(bvp_dask["v1(a)"], bvp_local["v1(a)"], rtol=1e-9, atol=1e-12)
 
@@ -90,7 +92,7 @@ def test_local_and_dask_give_the_same_results():
 def test_a_killed_sweep_resumes_with_every_point_once(tmp_path):
     out = tmp_path / "killed.parquet"
     command = [sys.executable, "-m", "casbvp.cli", "sweep", "table4-set1-fdv", "--what", "bvp", "--param",
-               "k[1]=80:120:12", "--chunk-size", "1", "--workers", "1", "--out", str(out), "-q"]
+               "k[1]=80:120:12", "--chunk-size", "1", "--workers", "1", "--accuracy", "1e-5", "--out", str(out), "-q"]
     child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and len(list(out.glob("part-*.parquet"))) < 3:
@@ -106,7 +108,8 @@ def test_a_killed_sweep_resumes_with_every_point_once(tmp_path):
     assert sorted(frame["point"]) == list(range(12)) and summary["points"] == 12
     assert (frame["stability"] == "solved").all()
     # The same sweep run whole gives the same values: nothing depends on where it was interrupted.
-    whole = sweep("table4-set1-fdv", ["k[1]=80:120:12"], "bvp", progress=False, workers=1, chunk_size=1)
+    whole = sweep("table4-set1-fdv", ["k[1]=80:120:12"], "bvp", progress=False, workers=1, chunk_size=1,
+                  accuracy=1e-5)
     np.testing.assert_allclose(frame.sort_values("point")["v1(a)"], whole["v1(a)"], rtol=1e-9)
 
 
