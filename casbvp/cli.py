@@ -616,7 +616,7 @@ def _continue(args) -> int:
 def _sweep(args) -> int:
     from pathlib import Path
 
-    from .sweep import plot_map, sweep, sweep_summary
+    from .sweep import SweepWriteError, plot_map, sweep, sweep_summary, write_atomically
 
     started = time.perf_counter()
     out = Path(args.out)
@@ -631,17 +631,27 @@ def _sweep(args) -> int:
         if args.color not in columns:
             raise InputError(f"--color {args.color!r} is not a column of a {args.what} sweep; expected one of: "
                              f"{', '.join(columns)}")
-    frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
-                  workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
-                  accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
+    try:
+        frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
+                      workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size,
+                      progress=not args.quiet, accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
+    except SweepWriteError as err:  # a full disk: what is on disk stays, and --resume goes on from it
+        print(f"casbvp: {err}", file=sys.stderr)
+        return 1
     stem = out.with_suffix("") if out.suffix == ".parquet" else out
     summary = sweep_summary(frame)
     files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
              "map": f"{stem}-map.png"}
-    summary.to_csv(files["summary_csv"], index=False)
-    Path(files["summary"]).write_text(_markdown(summary) + "\n")
-    plot_map(frame, files["map"], value=args.color,
-             title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
+    title = f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}"
+    try:
+        write_atomically({files["summary_csv"]: lambda path: summary.to_csv(path, index=False),
+                          files["summary"]: lambda path: Path(path).write_text(_markdown(summary) + "\n"),
+                          files["map"]: lambda path: plot_map(frame, path, value=args.color, title=title)})
+    except OSError as err:
+        print(f"casbvp: cannot write the summary and map beside {str(out)!r} ({err.strerror or err}); the results "
+              f"of all {len(frame)} points in it are complete: make room and run the same command with --resume "
+              "to write them", file=sys.stderr)
+        return 1
     failed = int((frame["stability"] == "failed").sum())
     solves = {key: frame.attrs[key] for key in ("accuracy", "starts", "solves") if frame.attrs.get(key) is not None}
     if args.json:

@@ -640,7 +640,11 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     options = _options(system, what, accuracy, fallback, fallback_budget)
     identity = _identity(spec, what, names, points, chunk_size, options)
     out = Path(out) if out is not None else None
-    done = _prepare_out(out, identity, resume)
+    try:
+        done = _prepare_out(out, identity, resume)
+    except OSError as err:
+        raise SweepWriteError(f"cannot write the sweep's description to {str(out)!r} ({err.strerror or err}); "
+                              "nothing was evaluated") from err
     chunks = [(c, points.iloc[i:i + chunk_size]) for c, i in enumerate(range(0, len(points), chunk_size))]
     todo = [(c, [(int(i), [float(v) for v in row]) for i, row in zip(frame["point"], frame[names].to_numpy(float))])
             for c, frame in chunks if c not in done]
@@ -649,7 +653,13 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     def finished(chunk_id, rows):
         frame = pd.DataFrame(rows)
         if out is not None:
-            _write_part(out, chunk_id, frame)
+            try:
+                _write_part(out, chunk_id, frame)
+            except OSError as err:
+                complete = len(list(out.glob("part-*.parquet")))
+                raise SweepWriteError(f"cannot write the results of chunk {chunk_id} to {str(out)!r} "
+                                      f"({err.strerror or err}); the {complete} chunks in it are complete: make room "
+                                      "and run the same sweep with --resume for the rest") from err
         else:
             results[chunk_id] = frame
 
@@ -704,6 +714,11 @@ def _options(system, what, accuracy, fallback, fallback_budget) -> dict:
     return options
 
 
+class SweepWriteError(CasbvpError):
+    """The results could not be written (a full disk): what is in ``out`` is complete, and the same
+    sweep with ``resume`` goes on from it."""
+
+
 def _axes(grid, lhs):
     if isinstance(grid, dict):
         axes = []
@@ -753,27 +768,46 @@ def _prepare_out(out: Path | None, identity: dict, resume: bool) -> set:
             raise InputError(f"{str(out)!r} holds another sweep (different {', '.join(different)}): cannot resume it "
                              "with these settings")
         return {int(p.stem.split("-")[1]) for p in out.glob("part-*.parquet")}
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(meta, json.dumps(identity, indent=2) + "\n")
+    try:
+        _atomic_write(meta, json.dumps(identity, indent=2) + "\n")
+    except OSError:
+        if created:  # nothing evaluated, nothing left behind
+            out.rmdir()
+        raise
     return set()
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as handle:
-        handle.write(text)
-    os.replace(tmp, path)
+    write_atomically({path: lambda partial: Path(partial).write_text(text)})
+
+
+def write_atomically(writers: dict) -> None:
+    """``write(partial)`` for each ``path: write``, each into a temporary file beside its path (same
+    suffix, so a figure keeps its format; a leading dot, which Parquet readers skip), and all renamed
+    into place only once every one is written.  A failure while writing (a full disk) leaves every
+    old file as it was and removes the temporaries; no file in place is ever half-written, not even
+    after a kill (which may leave a hidden temporary)."""
+    partials = {}
+    try:
+        for path, write in writers.items():
+            path = Path(path)
+            fd, partial = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+            os.close(fd)
+            partials[path] = partial
+            write(partial)
+        for path, partial in partials.items():
+            os.replace(partial, path)
+    finally:
+        for partial in partials.values():
+            if os.path.exists(partial):
+                os.unlink(partial)
 
 
 def _write_part(out: Path, chunk_id: int, frame) -> None:
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".part-{chunk_id:06d}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        frame.to_parquet(tmp, engine="pyarrow", index=False)
-        os.replace(tmp, out / f"part-{chunk_id:06d}.parquet")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_atomically({out / f"part-{chunk_id:06d}.parquet":
+                      lambda partial: frame.to_parquet(partial, engine="pyarrow", index=False)})
 
 
 def _bar(progress, total, initial, what):
@@ -796,7 +830,8 @@ def _run_local(workers, spec, what, names, todo, options, finished, bar):
         return
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(run_chunk, spec, what, names, points, options): (chunk_id, len(points))
                    for chunk_id, points in todo}
         try:
@@ -811,6 +846,54 @@ def _run_local(workers, spec, what, names, todo, options, finished, bar):
             for future in pending:
                 future.cancel()
             raise
+
+
+# prctl(2) option: the signal this process gets when its parent dies.
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(sweep_pid: int) -> None:
+    """Pool worker initializer: end this worker when the process that started it dies.
+
+    A SIGKILLed sweep runs no cleanup, and its workers would finish their chunks and then wait for
+    more for ever: each inherited the queues' ends too (fork), so none sees an end of file.  On Linux
+    the kernel itself kills the worker when its parent dies (``PR_SET_PDEATHSIG``): nothing polls,
+    and it acts at once even while the worker computes inside CasADi, where a watching thread would
+    wait for the GIL.  The signal follows the thread that forked the worker, and the pool's workers
+    are forked by the thread running the sweep, which shuts the pool down before it returns.
+    Elsewhere a daemon thread polls the parent's pid.  The parent is the sweep itself (fork, spawn)
+    or a fork server that exits with it; a sweep that died before this ran is caught by its pid.
+    """
+    parent = os.getppid()
+    if parent != sweep_pid and not _alive(sweep_pid):
+        os._exit(1)
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+            if os.getppid() != parent:  # it died before the call: no signal will come
+                os._exit(1)
+            return
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="casbvp-parent-watch", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process has the pid now: ours is gone
+        return False
+    return True
 
 
 def _run_dask(scheduler, spec, what, names, todo, options, finished, bar):
