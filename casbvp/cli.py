@@ -669,7 +669,8 @@ def _sweep(args) -> int:
 
 def _starts(starts: dict) -> str:
     said = {"previous_step": "solved at the step the previous point ended on",
-            "previous_solution": "from the previous solution, the step refined",
+            "refined_step": "at the step that first try's error estimate asked for",
+            "previous_solution": "from the previous solution, the step refined from the default",
             "cold": "from the problem's own guess"}
     return ", ".join(f"{starts[key]} {text}" for key, text in said.items() if starts.get(key))
 

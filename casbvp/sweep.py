@@ -27,8 +27,8 @@ Classes (column ``stability``):
   ``error_estimate``, ``max_residual`` and the states at a.
 
 Solved points warm-start the next point of their chunk: first at the step the previous point ended
-on (usually enough, and it skips the refinement from the default step), then from its solution with
-the step free, then cold (``start``, ``solves``).
+on (usually enough, and it skips the refinement from the default step), then at the step that try's
+estimate asks for, then from its solution with the step free, then cold (``start``, ``solves``).
 
 A point whose evaluation fails gets class ``failed`` with its status and message; the sweep goes on.
 """
@@ -301,7 +301,7 @@ def run_chunk(spec: dict, what: str, names: list, points: list, options: dict) -
 
 _TEXT = {"stability", "status", "message", "start"}
 # How a bvp or periodic point was solved (column ``start``, counted in ``solves``).
-_ERROR_COLUMNS = ["error_estimate", "step", "solves", "start"]
+_ERROR_COLUMNS = ["error_estimate", "step", "solves", "start", "seconds"]
 
 
 def result_columns(system, names, what) -> list[str]:
@@ -417,17 +417,32 @@ def _simulate_rows(system, names, points, options):
     return rows
 
 
-def _discretization(solution) -> dict:
-    """The segments, integrator and step (CVODES: tolerances) a solution ended on, for the next
-    point's first try; an orbit's step in seconds (its solve's is in time scaled by the period)."""
+def _discretization(solution, settings: dict | None = None) -> dict:
+    """Segments and integrator of a solution with ``settings`` (a step, or CVODES tolerances; by
+    default the ones it ended on), for a warm try at the next point; a step in seconds (an orbit's
+    solve has it in time scaled by the period)."""
     stats = solution.stats
-    period = getattr(solution, "period", 1.0)
-    settings = {"integrator": stats["integrator"], "segments": len(solution.t_nodes) - 1}
-    if stats["integrator"] == "cvodes":
-        settings.update(rtol=stats["rtol"], atol=stats["atol"])
-    else:
-        settings["step"] = stats["step"] * period
-    return settings
+    if settings is None:
+        keys = ("rtol", "atol") if stats["integrator"] == "cvodes" else ("step",)
+        settings = {key: stats[key] for key in keys}
+    settings = dict(settings)
+    if "step" in settings:
+        settings["step"] *= getattr(solution, "period", 1.0)
+    return {"integrator": stats["integrator"], "segments": len(solution.t_nodes) - 1, **settings}
+
+
+def _finer(solution, accuracy: float) -> dict | None:
+    """The discretization that a trusted estimate short of the accuracy asks for, by the
+    refinement's own rule; None where the estimate is not trusted (no solution, rounding) and only
+    solve's whole refinement can say what limits it."""
+    from .solvers.accuracy import refined_settings
+
+    error = solution.stats.get("error_estimate")
+    if not (solution.discretely_solved and solution.stats.get("error_trusted") and error is not None
+            and math.isfinite(error)):
+        return None
+    settings = refined_settings(solution._flow, error, accuracy)
+    return None if settings is None else _discretization(solution, settings)
 
 
 def _fixes_discretization(options) -> bool:
@@ -435,43 +450,55 @@ def _fixes_discretization(options) -> bool:
     return any(options.get(key) is not None for key in ("step", "rtol", "atol"))
 
 
-def _solve_point(warm, cold, previous, reuse: bool):
+def _solve_point(warm, cold, previous, reuse: bool, accuracy: float):
     """A point's solution from the chunk's previous one, by the cheapest route that is solved.
 
     1. ``warm(previous, settings)`` at the discretization the previous point ended on: a step that
        met the accuracy there usually meets it here, and the refinement from the default step (a
        solve whose answer the estimate discards) is skipped.  A step passed this way is fixed, so
        this try is kept only when it is solved;
-    2. ``warm(guess, {})``, the step free: refined from the default step, from the better guess;
-    3. ``cold()``, as a single solve of the point would be (the problem's guess, the fallback).
+    2. when its estimate is trusted but short of the accuracy, at the step that estimate asks for;
+    3. ``warm(guess, {})``, the step free: solve's own refinement from the default step;
+    4. ``cold()``, as a single solve of the point would be (the problem's guess, the fallback).
 
-    Returns (solution, start, solves): the first solved one, else the cold one unless a warm try got
-    further (its discrete equations hold); the route; the solves of every try's refinement.
+    Returns the first solved one (else the cold one, unless a warm try got further: its discrete
+    equations hold) and how: ``start`` (the route), ``solves`` (of every try's refinement) and
+    ``seconds``.
     """
+    started = time.perf_counter()
     tried = []
+
+    def attempt(how, solution) -> bool:
+        tried.append((how, solution))
+        return solution.success
+
+    done = False
     if previous is not None:
         guess = previous
         if reuse:
             first = warm(previous, _discretization(previous))
-            tried.append(("previous_step", first))
+            done = attempt("previous_step", first)
+            finer = None if done else _finer(first, accuracy)
+            if finer is not None:
+                done = attempt("refined_step", warm(first, finer))
             # Discrete equations that do not hold from the warm start: the cold solve is next.
             guess = first if first.discretely_solved else None
-        if guess is not None and not (tried and tried[-1][1].success):
-            tried.append(("previous_solution", warm(guess, {})))
-    if not (tried and tried[-1][1].success):
-        tried.append(("cold", cold()))
+        if not done and guess is not None:
+            done = attempt("previous_solution", warm(guess, {}))
+    if not done:
+        attempt("cold", cold())
     solves = sum(len(sol.stats.get("refinements") or (None,)) for _, sol in tried)
     start, solution = next(((how, sol) for how, sol in tried if sol.success), tried[-1])
     if not solution.success and not solution.discretely_solved:
         start, solution = next(((how, sol) for how, sol in tried if sol.discretely_solved), tried[-1])
-    return solution, start, solves
+    return solution, {"start": start, "solves": float(solves), "seconds": time.perf_counter() - started}
 
 
-def _error_columns(solution, start: str, solves: int, period: float = 1.0) -> dict:
+def _error_columns(solution, route: dict, period: float = 1.0) -> dict:
     step = solution.stats.get("step")
     estimate = solution.stats.get("error_estimate")
     return {"error_estimate": math.nan if estimate is None else float(estimate),
-            "step": math.nan if step is None else float(step) * period, "solves": float(solves), "start": start}
+            "step": math.nan if step is None else float(step) * period, **route}
 
 
 def _periodic_rows(system, names, points, options):
@@ -496,7 +523,7 @@ def _periodic_rows(system, names, points, options):
                             accuracy=accuracy, **settings)
 
         try:
-            orbit, how, solves = _solve_point(warm, cold, previous, reuse)
+            orbit, route = _solve_point(warm, cold, previous, reuse, accuracy)
         except NotFoundError as err:
             rows.append({**row, "stability": "no_cycle", "period": math.nan, "max_multiplier": math.nan,
                          "status": "no_cycle", "message": str(err)})
@@ -506,7 +533,7 @@ def _periodic_rows(system, names, points, options):
             rows.append({**row, **_failed(point, names, values, err)})
             previous = None
             continue
-        errors = {**_error_columns(orbit, how, solves, orbit.period),
+        errors = {**_error_columns(orbit, route, orbit.period),
                   "period_error": math.nan if orbit.period_error is None else float(orbit.period_error),
                   "worst_amplitude_error": max((v for v in orbit.amplitude_error.values() if v is not None),
                                          default=math.nan)}
@@ -553,7 +580,7 @@ def _bvp_rows(system, names, points, options):
             def cold(problem=problem):
                 return solve(problem, throw=False, fallback=fallback, fallback_budget=budget, accuracy=accuracy)
 
-            sol, how, solves = _solve_point(warm, cold, previous, reuse)
+            sol, route = _solve_point(warm, cold, previous, reuse, accuracy)
         except CasbvpError as err:
             rows.append({**row, **_failed(point, names, values, err)})
             previous = None
@@ -561,7 +588,7 @@ def _bvp_rows(system, names, points, options):
         rows.append({**row, "stability": _bvp_class(sol), "max_residual": sol.max_residual,
                      "iterations": float(sol.stats.get("iterations", 0)),
                      **{f"{s}(a)": float(v) for s, v in zip(bvp.model.states, sol.y_a)},
-                     **_error_columns(sol, how, solves),
+                     **_error_columns(sol, route),
                      "status": sol.status.value, "message": "" if sol.success else sol.message})
         # Only a solution shown to the accuracy is a start for the next point: the discrete solution
         # of a problem without one (RK4's v(a) ~ 1e5) would lead the warm start astray.
@@ -608,11 +635,12 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
     pandas.DataFrame
         ``point``, one column per swept parameter, ``stability`` (the class), the figures of
         merit, ``status``, ``message``; for ``bvp`` and ``periodic`` also ``error_estimate``,
-        ``step`` (s), ``solves`` and ``start`` (``previous_step``: solved at once at the step the
-        previous point ended on; ``previous_solution``: from its solution, the step refined from the
-        default; ``cold``: as a single solve would).  Sorted by point.  ``attrs``: ``what``,
-        ``params``, ``seconds``, ``points_per_second``, ``accuracy``, ``starts`` (points per start) and
-        ``solves`` (in all).
+        ``step`` (s), ``solves``, ``seconds`` (the point's wall time) and ``start``
+        (``previous_step``: solved at once at the step the previous point ended on;
+        ``refined_step``: at the step that try's error estimate asked for; ``previous_solution``:
+        from its solution, the step refined from the default; ``cold``: as a single solve would).
+        Sorted by point.  ``attrs``: ``what``, ``params``, ``seconds``, ``points_per_second``,
+        ``accuracy``, ``starts`` (points per start) and ``solves`` (in all).
     """
     import pandas as pd
 
