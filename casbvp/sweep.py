@@ -458,12 +458,15 @@ def _solve_point(warm, cold, previous, reuse: bool, accuracy: float):
        solve whose answer the estimate discards) is skipped.  A step passed this way is fixed, so
        this try is kept only when it is solved;
     2. when its estimate is trusted but short of the accuracy, at the step that estimate asks for;
-    3. ``warm(guess, {})``, the step free: solve's own refinement from the default step;
-    4. ``cold()``, as a single solve of the point would be (the problem's guess, the fallback).
+    3. ``warm(guess, {})``, the step free: solve's own refinement from the default step, whose
+       verdict stands when its discrete equations hold (what limits it is then solve's to say; a
+       cold solve would refine the same way, at twice the cost where the accuracy is out of reach);
+    4. ``cold()``, as a single solve of the point would be (the problem's guess, the fallback),
+       when the warm start does not even solve the discrete equations.
 
-    Returns the first solved one (else the cold one, unless a warm try got further: its discrete
-    equations hold) and how: ``start`` (the route), ``solves`` (of every try's refinement) and
-    ``seconds``.
+    Returns the first solved one, else the verdict of 3 or 4 (never of a fixed-step try: its
+    limit would be a step the caller did not fix), and how: ``start`` (the route), ``solves`` (of
+    every try's refinement) and ``seconds``.
     """
     started = time.perf_counter()
     tried = []
@@ -485,12 +488,10 @@ def _solve_point(warm, cold, previous, reuse: bool, accuracy: float):
             guess = first if first.discretely_solved else None
         if not done and guess is not None:
             done = attempt("previous_solution", warm(guess, {}))
-    if not done:
+    if not done and not (tried and tried[-1][1].discretely_solved):
         attempt("cold", cold())
     solves = sum(len(sol.stats.get("refinements") or (None,)) for _, sol in tried)
-    start, solution = next(((how, sol) for how, sol in tried if sol.success), tried[-1])
-    if not solution.success and not solution.discretely_solved:
-        start, solution = next(((how, sol) for how, sol in tried if sol.discretely_solved), tried[-1])
+    start, solution = tried[-1]
     return solution, {"start": start, "solves": float(solves), "seconds": time.perf_counter() - started}
 
 
