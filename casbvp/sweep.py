@@ -41,7 +41,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -822,8 +821,7 @@ def write_atomically(writers: dict) -> None:
     try:
         for path, write in writers.items():
             path = Path(path)
-            fd, partial = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-            os.close(fd)
+            partial = _new_file(path.parent, f".{path.stem}.", path.suffix)
             partials[path] = partial
             write(partial)
         for path, partial in partials.items():
@@ -832,6 +830,20 @@ def write_atomically(writers: dict) -> None:
         for partial in partials.values():
             if os.path.exists(partial):
                 os.unlink(partial)
+
+
+def _new_file(folder: Path, prefix: str, suffix: str) -> str:
+    """A new empty file of a name nobody else has, with the permissions the umask gives a file
+    (mkstemp's are 0600: the results would be readable by their owner alone)."""
+    import secrets
+
+    while True:
+        name = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return name
+        except FileExistsError:
+            continue
 
 
 def _write_part(out: Path, chunk_id: int, frame) -> None:

@@ -111,6 +111,11 @@ def test_a_full_disk_while_writing_results_keeps_the_complete_chunks(tmp_path, c
     assert main(["sweep", "table16-set3-comb1", *GRID, "--out", str(out), "--resume"]) == 0
     assert sorted(pd.read_parquet(out)["point"]) == list(range(120))
     assert (tmp_path / "t16-map.png").stat().st_size > 10_000
+    # Written through temporaries, with the permissions the umask gives any file (not mkstemp's 0600).
+    umask = os.umask(0)
+    os.umask(umask)
+    for written in (tmp_path / "t16-map.png", tmp_path / "t16-summary.md", out / "part-000000.parquet"):
+        assert written.stat().st_mode & 0o777 == 0o666 & ~umask, written
 
 
 def test_a_full_disk_while_writing_the_map_leaves_the_results_and_the_old_reports(tmp_path, capsys, monkeypatch):
