@@ -723,8 +723,10 @@ def _options(system, what, accuracy, fallback, fallback_budget) -> dict:
 
     if what in ("stability", "simulate"):
         if accuracy is not None:
+            why = ("the eigenvalues of an equilibrium have no discretization to refine" if what == "stability" else
+                   "a simulation is classified by a factor of ten in its growth")
             raise InputError(f"`accuracy` applies to sweeps of bvp and periodic points; --what {what} takes none "
-                             "(eigenvalues of an equilibrium, or a simulation classified by its growth)")
+                             f"({why})")
         return {}
     if accuracy is None:
         own = system.bvp.solver_options if what == "bvp" else system.periodic
@@ -1022,6 +1024,7 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     failed = frame["status"].astype(str).isin(["failed", "no_equilibrium", "non_finite"]) | \
         frame["stability"].isin(["failed", "unsolved"])
     marked = "failed or unsolved" if (frame["stability"] == "unsolved").any() else "failed"
+    short = frame["stability"] == "accuracy_not_reached"
     accuracy = frame.attrs.get("accuracy")
     if len(params) < 2 or y is None and len(params) < 2:
         fig, ax = plt.subplots(figsize=(8, 4))
@@ -1041,6 +1044,9 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
         if failed.any():
             ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", clip_on=False,
                     transform=ax.get_xaxis_transform(), label=marked)
+        if short.any():
+            ax.plot(frame.loc[short, x], np.zeros(int(short.sum())), "ko", mfc="none", clip_on=False,
+                    transform=ax.get_xaxis_transform(), label="accuracy not reached")
         ax.set_xlabel(_label(frame, x))
         if len(columns) == 1:
             ax.set_ylabel(_label(frame, columns[0]))
@@ -1060,6 +1066,8 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
         data[value] = np.where(np.isfinite(logs), logs, np.nan)
         label, boundary = f"log10 {value}", f"accuracy {accuracy:g}" if accuracy else ""
         level = math.log10(accuracy) if accuracy else None
+        if level is not None:
+            label += f" (white: the accuracy {accuracy:g})"
     xs, ys = np.unique(data[x]), np.unique(data[y])
     regular = len(xs) * len(ys) == len(data)
     values = data[value].to_numpy()
@@ -1069,6 +1077,11 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     norm = None
     if level is not None and finite.any() and values[finite].min() < level < values[finite].max():
         norm = TwoSlopeNorm(vcenter=level, vmin=values[finite].min(), vmax=values[finite].max())
+    elif value in _ERROR_VALUES and level is not None and finite.any():
+        # All within the accuracy (or all above): still blue below it and red above, never the
+        # other way round.
+        norm = TwoSlopeNorm(vcenter=level, vmin=min(values[finite].min(), level - 1.0),
+                            vmax=max(values[finite].max(), level + 1.0))
     cmap = "coolwarm" if level is not None else "viridis"
     if regular:
         Z = data.pivot_table(index=y, columns=x, values=value).reindex(index=ys, columns=xs).to_numpy()
@@ -1083,6 +1096,9 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     fig.colorbar(mesh, ax=ax, label=label)
     if failed.any():
         ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label=marked)
+    if short.any():
+        ax.plot(frame.loc[short, x], frame.loc[short, y], "ko", mfc="none", ms=7, label="accuracy not reached")
+    if failed.any() or short.any():
         ax.legend(fontsize=8, loc="upper right")
     ax.set_xlabel(_label(frame, x))
     ax.set_ylabel(_label(frame, y))

@@ -143,3 +143,27 @@ def test_accuracy_from_the_file_the_flag_and_bad_input(tmp_path, capsys):
         assert main(["sweep", str(path), "--param", "k=1:2:2", *extra, "--out", str(target)]) == 2
         err = capsys.readouterr().err
         assert fragment in err and err.count("\n") == 1 and not target.exists()
+
+
+def test_error_maps_are_centred_on_the_accuracy():
+    import pandas as pd
+
+    from casbvp.sweep import plot_map
+
+    a, b = np.meshgrid([0.0, 1.0, 2.0], [0.0, 1.0], indexing="ij")
+    errors = np.array([1e-10, 3e-9, 2e-9, 1e-11, 4e-9, 1e-12])
+    frame = pd.DataFrame({"point": range(6), "a": a.ravel(), "b": b.ravel(), "stability": "solved",
+                          "error_estimate": errors, "status": "solved"})
+    frame.attrs.update(params=["a", "b"], what="bvp", accuracy=1e-8)
+    # Every point within the accuracy: every colour on the blue side of the accuracy's white.
+    mesh = plot_map(frame).axes[0].collections[0]
+    assert mesh.norm.vcenter == pytest.approx(-8.0) and np.all(mesh.norm(np.log10(errors)) < 0.5)
+    frame.loc[4, ["stability", "status", "error_estimate"]] = ["accuracy_not_reached", "accuracy_not_reached", 0.3]
+    ax = plot_map(frame).axes[0]
+    assert ax.collections[0].norm(np.log10(0.3)) > 0.5
+    marked = [line for line in ax.get_lines() if line.get_label() == "accuracy not reached"]
+    assert len(marked) == 1 and list(marked[0].get_xdata()) == [2.0] and list(marked[0].get_ydata()) == [0.0]
+    line = frame[frame["b"] == 1.0].reset_index(drop=True)
+    line.attrs.update(params=["a"], what="bvp", accuracy=1e-8)
+    ax = plot_map(line).axes[0]
+    assert ax.get_yscale() == "log" and any(h.get_label() == "accuracy 1e-08" for h in ax.get_lines())
