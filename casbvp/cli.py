@@ -215,6 +215,9 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--chunk-size", type=int, dest="chunk_size", help="points per task (default by --what)")
     sw.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                     help="--what bvp: direct solves only (by default a failed point tries the fallback steps)")
+    sw.add_argument("--accuracy", type=float,
+                    help="--what bvp or periodic: target for each point's estimated global error (default: the "
+                         "file's [solver] or [periodic] accuracy, else 1e-8); a point is solved only when it is met")
     sw.add_argument("--color", help="column that colours the map (default: the figure of merit, e.g. max_real_eig; "
                                     "amplitude_x1 for a limit-cycle amplitude map)")
     sw.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
@@ -754,7 +757,7 @@ def _continue(args) -> int:
 def _sweep(args) -> int:
     from pathlib import Path
 
-    from .sweep import sweep_summary, plot_map, sweep
+    from .sweep import SweepWriteError, plot_map, sweep, sweep_summary, write_atomically
 
     started = time.perf_counter()
     out = Path(args.out)
@@ -765,13 +768,18 @@ def _sweep(args) -> int:
 
         names = [parse_param(text, lhs=args.lhs is not None).name for text in args.param]
         columns = [c for c in result_columns(_system(problem_spec(args.file)), names, args.what)
-                   if c not in ("point", "stability", "status", "message")]
+                   if c not in ("point", "stability", "status", "message", "start")]
         if args.color not in columns:
             raise InputError(f"--color {args.color!r} is not a column of a {args.what} sweep; expected one of: "
                              f"{', '.join(columns)}")
-    frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
-                  workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
-                  fallback=None if args.no_fallback else "auto", time_limit=args.time_limit)
+    try:
+        frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
+                      workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size,
+                      progress=not args.quiet, accuracy=args.accuracy, fallback=None if args.no_fallback else "auto",
+                      time_limit=args.time_limit)
+    except SweepWriteError as err:  # a full disk: what is on disk stays, and --resume goes on from it
+        print(f"casbvp: {err}", file=sys.stderr)
+        return 1
     stopped = frame.attrs["time_limit_reached"]
     if stopped:
         print(f"casbvp: stopped by the time limit of {args.time_limit:g} s: {len(frame)} points evaluated, "
@@ -782,21 +790,38 @@ def _sweep(args) -> int:
     summary = sweep_summary(frame)
     files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
              "map": f"{stem}-map.png"}
-    summary.to_csv(files["summary_csv"], index=False)
-    Path(files["summary"]).write_text(_markdown(summary) + "\n")
-    plot_map(frame, files["map"], value=args.color,
-             title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
+    title = f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}"
+    try:
+        write_atomically({files["summary_csv"]: lambda path: summary.to_csv(path, index=False),
+                          files["summary"]: lambda path: Path(path).write_text(_markdown(summary) + "\n"),
+                          files["map"]: lambda path: plot_map(frame, path, value=args.color, title=title)})
+    except OSError as err:
+        print(f"casbvp: cannot write the summary and map beside {str(out)!r} ({err.strerror or err}); the results "
+              f"of all {len(frame)} points in it are complete: make room and run the same command with --resume "
+              "to write them", file=sys.stderr)
+        return 1
     failed = int((frame["stability"] == "failed").sum())
+    solves = {key: frame.attrs[key] for key in ("accuracy", "starts", "solves") if frame.attrs.get(key) is not None}
     if args.json:
         print(json.dumps({"points": int(len(frame)), "classes": {r["class"]: r["points"] for r in summary.to_dict("records")},
                           "failed": failed, "points_left": frame.attrs["points_left"],
                           "time_limit_reached": stopped, "files": files, "wall_time": time.perf_counter() - started,
-                          "points_per_second": frame.attrs["points_per_second"]}))
+                          "points_per_second": frame.attrs["points_per_second"], **solves}))
     else:
-        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.0f} points/s")
+        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.3g} points/s")
+        if "starts" in solves:
+            print(f"accuracy {solves['accuracy']:g}; {_starts(solves['starts'])}; {solves['solves']} solves in all")
         print(summary.to_string(index=False))
         print(f"wrote {', '.join(files.values())}")
     return 0 if failed == 0 and not stopped else 1
+
+
+def _starts(starts: dict) -> str:
+    said = {"previous_step": "solved at the step the previous point ended on",
+            "refined_step": "at the step that first try's error estimate asked for",
+            "previous_solution": "from the previous solution, the step refined from the default",
+            "cold": "from the problem's own guess"}
+    return ", ".join(f"{starts[key]} {text}" for key, text in said.items() if starts.get(key))
 
 
 def _reproduce(args) -> int:
