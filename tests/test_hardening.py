@@ -1081,3 +1081,10 @@ def pd_read(path):
     import pandas as pd
 
     return pd.read_csv(path)
+
+
+def test_a_chain_beyond_the_size_cap_is_refused_with_what_limits_n():
+    from casbvp.models.chain import MAX_MASSES
+
+    with pytest.raises(casbvp.InputError, match=r"at most 10000 masses .* the solve, measured .* N = 200"):
+        casbvp.chain([1.0] * (MAX_MASSES + 1), 1.0)

@@ -39,6 +39,10 @@ def _per_mass(name: str, value, n_dof: int | None) -> list[float]:
     return values
 
 
+# Building is linear in N (benchmarks/bench_build.py); beyond this a model is no use on one machine.
+MAX_MASSES = 10_000
+
+
 def chain(
     m: Sequence[float],
     k: Sequence[float] | float,
@@ -77,6 +81,11 @@ def chain(
     n_dof = len(masses)
     if n_dof < 1:
         raise InputError("`m` must list at least one mass")
+    if n_dof > MAX_MASSES:
+        raise InputError(f"a chain of at most {MAX_MASSES} masses can be built (1.1 s and 162 MB at 10 000), got "
+                         f"{n_dof}; what limits N further is the solve, measured on a 2-core machine at 107 s and "
+                         "2.3 GB for N = 100, 86 s and 7.9 GB for N = 200, over 200 s and 5.9 GB for N = 500 "
+                         "(docs/benchmarks.md)")
     values = {"m": masses}
     for key, value in (("k", k), ("k3", k3), ("c", c), ("c3", c3), ("alpha", alpha), ("beta", beta), ("gamma", gamma)):
         values[key] = _per_mass(key, value, n_dof)
