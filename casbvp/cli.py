@@ -24,6 +24,23 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _seconds(text: str) -> float:
+    """``--time-limit``'s value, refused by argparse (one line, exit 2) unless positive and finite."""
+    from ._time_limit import check_time_limit
+    from .errors import InputError
+
+    try:
+        return check_time_limit(float(text))
+    except (ValueError, InputError):  # not a number; or zero, negative, NaN, infinite
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}") from None
+
+
+def _add_time_limit(command, what: str) -> None:
+    command.add_argument("--time-limit", type=_seconds, dest="time_limit", metavar="SECONDS",
+                         help=f"wall-clock limit on the whole run (default: none): {what}; the run then exits 1 and "
+                              "says so")
+
+
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -35,7 +52,8 @@ def _parser() -> argparse.ArgumentParser:
 
     solve = sub.add_parser("solve", help="solve a problem file (or a bundled problem by name)")
     solve.add_argument("file", help="problem file, or a bundled problem name (see `casbvp list`)")
-    from .solvers import METHODS
+    from .control import CONTROL_MAX_ITER
+    from .solvers import MAX_ITER, METHODS
 
     solve.add_argument("--method", choices=list(METHODS), help="solver (default: the file's, else newton)")
     solve.add_argument("--segments", type=int, help="number of shooting segments (default: from the linearization)")
@@ -62,6 +80,8 @@ def _parser() -> argparse.ArgumentParser:
                             "by --fallback-steps, so a slow machine gives the same answer, only later)")
     solve.add_argument("--fallback-steps", type=int, dest="fallback_steps", metavar="N",
                        help="continuation steps the fallback may take together (default 20000)")
+    _add_time_limit(solve, "it stops between iterations, refinements and fallback steps, keeping the last iterate "
+                           "(status time_limit)")
     solve.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     solve.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     solve.add_argument("-v", "--verbose", action="count", default=0,
@@ -74,6 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     simulate.add_argument("--integrator", choices=["rk4", "rk8", "cvodes", "collocation"], help="default rk4")
     simulate.add_argument("--step", type=float, help="fixed step in s")
     simulate.add_argument("--segments", type=int, help="output nodes are the segment ends")
+    _add_time_limit(simulate, "it stops between segments, keeping the nodes computed")
     simulate.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png")
     simulate.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
 
@@ -95,6 +116,8 @@ def _parser() -> argparse.ArgumentParser:
                               f"method may have to meet the accuracy (default {DEFAULT_ACCURACY:g})")
     compare.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                          help="direct newton only (by default a failed newton run falls back as in `solve`)")
+    _add_time_limit(compare, "each run gets what is left of it, and the runs (and the reference) not started by then "
+                             "are not made")
     compare.add_argument("--out", help="directory for comparison.csv, comparison.md, comparison.png")
     compare.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -115,6 +138,7 @@ def _parser() -> argparse.ArgumentParser:
                                                           "is refined until it is met")
     periodic.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                           help="override a parameter, e.g. --param mu=3 (repeatable)")
+    _add_time_limit(periodic, "it stops as solve does, or while the guess is simulated")
     periodic.add_argument("--out", help="directory for trajectory.csv, summary.json, xt.png, phase.png, multipliers.png")
     periodic.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     periodic.add_argument("-v", "--verbose", action="count", default=0,
@@ -146,7 +170,24 @@ def _parser() -> argparse.ArgumentParser:
     cont.add_argument("--ds", type=float, help="first step (default: 1/50 of the way)")
     cont.add_argument("--max-steps", type=int, default=200, dest="max_steps", help="default 200")
     cont.add_argument("--segments", type=int, help="shooting segments (BVPs, orbits)")
-    cont.add_argument("--step", type=float, help="fixed RK4 step in s (BVPs, orbits)")
+    cont.add_argument("--step", type=float, help="fixed RK4 step in s (BVPs, orbits); kept as given, so --accuracy "
+                                                 "is then only checked")
+    cont.add_argument("--accuracy", type=float, help="global error every point of a BVP or orbit branch must meet, "
+                                                     "relative to each state's largest value (default 1e-8)")
+    cont.add_argument("--at", type=float, nargs="+", metavar="VALUE",
+                      help="parameter values to land on exactly on the way (the rows with a `label`)")
+    cont.add_argument("--guess", help="comma-separated state: where the equilibrium search starts (--of equilibrium) or "
+                                      "where the simulated orbit guess starts (--of periodic); default: the file's")
+    cont.add_argument("--switch", choices=["branch_point", "period_doubling"],
+                      help="then follow the other branch through the first such point of the branch, to --to")
+    cont.add_argument("--curve", choices=["hopf", "fold"],
+                      help="then follow the first Hopf point (or fold) of the equilibrium branch in two parameters: "
+                           "--param free, --along varied to --along-to (the stability boundary itself)")
+    cont.add_argument("--along", metavar="PARAM", help="the varied parameter of --curve")
+    cont.add_argument("--along-to", type=float, dest="along_to", metavar="VALUE", help="where --along goes")
+    cont.add_argument("--map", metavar="SWEEP", help="a `casbvp sweep` output (Parquet) of the same plane: "
+                                                    "boundary.png draws the --curve over its stability map")
+    _add_time_limit(cont, "no continuation step starts after it, and the branch so far is kept (--resume continues it)")
     cont.add_argument("--out", help="directory for branch.csv, events.json, bifurcation.png (and the resume state)")
     cont.add_argument("--resume", action="store_true", help="continue the branch saved in --out from its last point")
     cont.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
@@ -166,12 +207,17 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default="sweep.parquet", help="Parquet dataset (a directory, one file per chunk) "
                                                            "(default sweep.parquet); the map and summary go beside it")
     sw.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping the chunks done")
+    _add_time_limit(sw, "no chunk starts after it (those running finish), and the chunks done are kept "
+                        "(--resume continues)")
     sw.add_argument("--workers", type=int, help="local worker processes (default: the machine's cores)")
     sw.add_argument("--scheduler", help="local:N for a Dask LocalCluster of N workers, or a scheduler address "
                                         "(tcp://host:8786)")
     sw.add_argument("--chunk-size", type=int, dest="chunk_size", help="points per task (default by --what)")
     sw.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                     help="--what bvp: direct solves only (by default a failed point tries the fallback steps)")
+    sw.add_argument("--accuracy", type=float,
+                    help="--what bvp or periodic: target for each point's estimated global error (default: the "
+                         "file's [solver] or [periodic] accuracy, else 1e-8); a point is solved only when it is met")
     sw.add_argument("--color", help="column that colours the map (default: the figure of merit, e.g. max_real_eig; "
                                     "amplitude_x1 for a limit-cycle amplitude map)")
     sw.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
@@ -198,6 +244,11 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--bisect", action="store_true", help="also find the smallest working bound to 1e-3 by bisection, "
                                                            "on the grid and on twice the intervals")
     ctl.add_argument("--design", action="store_true", help="run the file's [design] (the default when it has no [control])")
+    ctl.add_argument("--max-iter", type=int, dest="max_iter",
+                     help=f"IPOPT iterations of each optimal-control solve (default {CONTROL_MAX_ITER}, at most "
+                          f"{MAX_ITER})")
+    _add_time_limit(ctl, "IPOPT stops between its iterations, the bisection and the design between their "
+                         "evaluations, keeping what they have")
     ctl.add_argument("--out", help="directory for trajectory.csv, summary.json and the figures")
     ctl.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     ctl.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
@@ -216,6 +267,8 @@ def _parser() -> argparse.ArgumentParser:
                           "continuation steps decides, so the verdicts do not depend on the machine's speed)")
     rep.add_argument("--accuracy", type=float, help="target for each case's estimated global error (default 1e-8, "
                                                      "as solve)")
+    _add_time_limit(rep, "no case starts after it, and a case it stops is not kept as done (--resume solves it "
+                         "again)")
     rep.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     rep.add_argument("--resume", action="store_true", help="keep the cases an earlier run into --out finished (same "
                                                            "problem file and casbvp source); solve the rest")
@@ -336,7 +389,8 @@ def _solve(args) -> int:
                      rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy, max_iter=args.max_iter,
                      guess=_guess(args.guess, bvp.model),
                      jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
-                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps)
+                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps,
+                     time_limit=args.time_limit)
     changed = solution.stats.get("settings_changed")
     if changed:
         print(f"casbvp: note: {_changed_settings(changed)} (solved by the fallback; see stats.fallback)",
@@ -378,7 +432,7 @@ def _simulate(args) -> int:
                     if v is not None})
     solution = simulate(bvp.model, y0, bvp.interval, params={k: v for k, v in bvp.params.items()},
                         inputs=dict(bvp.inputs), title=f"{bvp.title} (initial value problem)", source=bvp.source,
-                        **options)
+                        time_limit=args.time_limit, **options)
     return _report(solution, args, started)
 
 
@@ -391,7 +445,7 @@ def _compare(args) -> int:
     bvp = load(args.file)
     methods = [name.strip() for name in args.methods.split(",")]
     frame = compare(bvp, methods, segments=args.segments, integrator=args.integrator, step=args.step,
-                    accuracy=args.accuracy, fallback=None if args.no_fallback else "auto")
+                    accuracy=args.accuracy, fallback=None if args.no_fallback else "auto", time_limit=args.time_limit)
     files = {}
     if args.out:
         try:
@@ -475,12 +529,18 @@ def _periodic(args) -> int:
             options[key] = getattr(args, key)
     phase = _phase(args.phase)
     if phase is not None:
+        from .errors import InputError
+        from .periodic import is_autonomous
+
+        if not is_autonomous(system.model):
+            raise InputError("the model depends on t (a forced response): its period and phase are the forcing's, "
+                             "so --phase does not apply")
         options["phase"] = phase
     params = _overrides(args.param, system)
     changed = ", ".join(f"{k} = {v:g}" for k, v in params.items() if v != system.params.get(k))
     title = f"{system.title}: periodic orbit" + (f" ({changed})" if changed else "")
     solution = periodic(system.model, guess=guess, params=params, inputs=system.inputs, throw=False,
-                        verbose=args.verbose, title=title, **options)
+                        verbose=args.verbose, title=title, time_limit=args.time_limit, **options)
     code = _report(solution, args, started)
     if not args.json and solution.discretely_solved:
         error = "" if solution.period_error is None else f" (estimated error {solution.period_error:.1e} of 1 + T)"
@@ -505,7 +565,7 @@ def _stability(args) -> int:
     from .stability import equilibrium
 
     system = load_system(args.file)
-    guess = None if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
+    guess = system.equilibrium_guess if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
     eq = equilibrium(system.model, params=_overrides(args.param, system), inputs=system.inputs, guess=guess)
     if args.json:
         print(json.dumps({"title": system.title, **eq.summary()}))
@@ -520,7 +580,7 @@ def _stability(args) -> int:
 
 def _continue(args) -> int:
     from . import continuation
-    from .errors import InputError
+    from .errors import InputError, NotFoundError
     from .io import load_system
     from .periodic import hopf_orbit, periodic
 
@@ -535,12 +595,34 @@ def _continue(args) -> int:
             raise InputError(f"{flag} must be a positive number, got {value:g}")
     if args.segments is not None and args.segments < 1:
         raise InputError(f"--segments must be a positive integer, got {args.segments}")
+    if args.accuracy is not None:
+        from .solvers import check_accuracy
+
+        check_accuracy(args.accuracy)
+    for flag, value in (("--along", args.along), ("--along-to", args.along_to)):
+        if (value is None) != (args.curve is None):
+            raise InputError(f"--curve needs --along and --along-to (and they go with --curve only): {flag} is "
+                             f"{'missing' if value is None else 'given without --curve'}")
+    if args.curve is not None and args.along == args.param:
+        raise InputError(f"--along must be another parameter than --param ({args.param!r}): a curve needs two")
+    if args.map is not None and (args.curve is None or args.out is None):
+        raise InputError("--map draws a --curve over a sweep's map: it needs --curve and --out")
     system = load_system(args.file)
     what = args.of or ("bvp" if system.bvp is not None else "equilibrium")
     if what == "bvp" and system.bvp is None:
         raise InputError(f"{args.file}: --of bvp needs [interval] and [bc] in the file")
     if args.follow_hopf and what != "equilibrium":
         raise InputError("--follow-hopf goes with --of equilibrium")
+    if args.curve is not None and what != "equilibrium":
+        raise InputError("--curve follows special points of equilibria: it goes with --of equilibrium")
+    if args.curve is not None and args.along not in system.model.param_names:
+        raise InputError(f"unknown parameter {args.along!r} for --along; expected one of: "
+                         f"{', '.join(system.model.param_names)}")
+    if args.switch == "period_doubling" and what != "periodic":
+        raise InputError("--switch period_doubling goes with --of periodic (a period doubling is an event of orbits)")
+    if args.switch is not None and what == "bvp":
+        raise InputError("--switch goes with --of equilibrium or --of periodic")
+    guess = None if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
     if what != "bvp" and args.param not in system.model.param_names:
         raise InputError(f"unknown parameter {args.param!r} to continue in; expected one of: "
                          f"{', '.join(system.model.param_names)}")
@@ -550,21 +632,51 @@ def _continue(args) -> int:
             raise InputError("--from sets a model parameter's starting value; a homotopy starts at 0 and a boundary "
                              "value at the file's value")
         params[args.param] = args.start
+    from ._time_limit import deadline_after
+
+    # One limit for the whole command: the orbit to start from, the branch, and a Hopf branch after it.
     options = dict(to=args.to, arclength=not args.natural, ds=args.ds, max_steps=args.max_steps,
-                   progress=not args.quiet, out=args.out, resume=args.resume)
+                   progress=not args.quiet, out=args.out, resume=args.resume, accuracy=args.accuracy, at=args.at,
+                   deadline=deadline_after(args.time_limit, started))
     branches = []
+    orbit = None
     if what == "bvp":
         bvp = system.bvp if args.start is None else system.bvp.replace(params={args.param: args.start})
         branch = continuation(bvp, args.param, segments=args.segments, step=args.step, **options)
     elif what == "equilibrium":
-        branch = continuation(system.model, args.param, params=params, inputs=system.inputs, **options)
+        branch = continuation(system.model, args.param, params=params, inputs=system.inputs,
+                              guess=guess if guess is not None else system.equilibrium_guess, **options)
     else:
         settings = {k: v for k, v in system.periodic.items() if k != "guess"}
-        settings.update({k: v for k, v in (("segments", args.segments), ("step", args.step)) if v is not None})
-        orbit = periodic(system.model, guess=system.periodic.get("guess"), params=params, inputs=system.inputs,
-                         **settings)
+        settings.update({k: v for k, v in (("segments", args.segments), ("step", args.step),
+                                           ("accuracy", args.accuracy)) if v is not None})
+        orbit = periodic(system.model, guess=guess if guess is not None else system.periodic.get("guess"),
+                         params=params, inputs=system.inputs, time_limit=args.time_limit, deadline=options["deadline"],
+                         throw=False, **settings)
+        if not orbit.success:  # an outcome (the time limit among them), not bad input
+            raise NotFoundError(f"the periodic orbit to start the branch from was not solved: {orbit.message}")
         branch = continuation(orbit, args.param, segments=args.segments, step=args.step, **options)
     branches.append(branch)
+    extra = {}  # name -> (branch, subfolder)
+    if args.switch is not None:
+        points = [e for e in branch.attrs["events"] if e["kind"] == args.switch]
+        if not points:
+            raise InputError(f"--switch {args.switch}: the branch has no {args.switch.replace('_', ' ')} between "
+                             f"{args.param} = {branch[args.param].iloc[0]:g} and {branch[args.param].iloc[-1]:g}")
+        sub_out = None if args.out is None else f"{args.out}/switched"
+        extra["switched"] = continuation(orbit if orbit is not None else system.model, args.param, switch=points[0],
+                                         params=params, inputs=system.inputs,
+                                         **{**options, "out": sub_out, "resume": False})
+        branches.append(extra["switched"])
+    curve = None
+    if args.curve is not None:
+        points = [e for e in branch.attrs["events"] if e["kind"] == args.curve]
+        if not points:
+            raise InputError(f"--curve {args.curve}: the branch has no {args.curve} point between {args.param} = "
+                             f"{branch[args.param].iloc[0]:g} and {branch[args.param].iloc[-1]:g}")
+        curve = continuation(system.model, (args.along, args.param), to=args.along_to, start=points[0], params=params,
+                             inputs=system.inputs, ds=None, max_steps=args.max_steps, progress=not args.quiet,
+                             out=None if args.out is None else f"{args.out}/curve", deadline=options["deadline"])
     hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
     if args.follow_hopf and not hopf and not args.json:
         print(f"no Hopf point on the equilibrium branch between {args.param} = {branch[args.param].iloc[0]:g} and "
@@ -591,29 +703,61 @@ def _continue(args) -> int:
         plot_bifurcation(branches, path, title=f"{system.title}\n{what}")
         files = {"branch": str(Path(args.out) / "branch.csv"), "events": str(Path(args.out) / "events.json"),
                  "bifurcation": str(path)}
-        if len(branches) > 1:
+        if args.follow_hopf and hopf:
             files.update(periodic_branch=f"{sub}/branch.csv", periodic_events=f"{sub}/events.json")
+        if "switched" in extra:
+            files.update(switched_branch=f"{args.out}/switched/branch.csv",
+                         switched_events=f"{args.out}/switched/events.json")
+        if curve is not None:
+            from .plotting import plot_boundary
+
+            sweep_map = None
+            if args.map is not None:
+                import pandas as pd
+
+                try:
+                    sweep_map = pd.read_parquet(args.map)
+                except (OSError, ValueError) as err:
+                    raise InputError(f"--map {args.map}: not a sweep output that can be read ({type(err).__name__})") \
+                        from None
+                sweep_map.attrs["params"] = [c for c in (args.along, args.param) if c in sweep_map.columns]
+            boundary = Path(args.out) / "boundary.png"
+            plot_boundary(curve, boundary, sweep=sweep_map,
+                          title=f"{system.title}\n{args.curve} curve in ({args.along}, {args.param})")
+            files.update(curve=f"{args.out}/curve/branch.csv", curve_events=f"{args.out}/curve/events.json",
+                         boundary=str(boundary))
+    if curve is not None:
+        branches.append(curve)
     reached = [b.attrs["stop"] == "target reached" for b in branches]
+    # The branch asked for, and the switched branch or the curve asked for after it, must arrive (the
+    # periodic branch of --follow-hopf ends where its window does); a branch the time limit stopped,
+    # that one too, is a run cut short.
+    counted = [branch, *extra.values(), *([curve] if curve is not None else [])]
+    stopped = any(b.attrs.get("limit") == "time" for b in [*branches, *counted])
+    ok = all(b.attrs["stop"] == "target reached" for b in counted) and not stopped
     if args.json:
-        print(json.dumps({"title": system.title, "param": args.param, "success": reached[0], "reached": reached,
+        print(json.dumps({"title": system.title, "param": args.param, "success": reached[0] and ok,
+                          "time_limit_reached": stopped, "reached": reached,
                           "kind": [b.attrs["kind"] for b in branches],
                           "points": [len(b) for b in branches], "stop": [b.attrs["stop"] for b in branches],
                           "events": [b.attrs["events"] for b in branches], "files": files,
                           "wall_time": time.perf_counter() - started}, default=float))
     else:
         for b in branches:
-            print(f"{system.title}: {b.attrs['kind']} branch in {args.param}, {len(b)} points: {b.attrs['stop']}")
+            plane = f"({b.attrs['param']}, {b.attrs['free']})" if "free" in b.attrs else b.attrs["param"]
+            print(f"{system.title}: {b.attrs['kind'].replace('_', ' ')} branch in {plane}, {len(b)} points: "
+                  f"{b.attrs['stop']}")
             for event in b.attrs["events"]:
                 print(f"  {event['kind']}: {event['detail']}")
         if files:
             print(f"  wrote {', '.join(files.values())}")
-    return 0 if reached[0] else 1
+    return 0 if ok else 1
 
 
 def _sweep(args) -> int:
     from pathlib import Path
 
-    from .sweep import sweep_summary, plot_map, sweep
+    from .sweep import SweepWriteError, plot_map, sweep, sweep_summary, write_atomically
 
     started = time.perf_counter()
     out = Path(args.out)
@@ -624,31 +768,60 @@ def _sweep(args) -> int:
 
         names = [parse_param(text, lhs=args.lhs is not None).name for text in args.param]
         columns = [c for c in result_columns(_system(problem_spec(args.file)), names, args.what)
-                   if c not in ("point", "stability", "status", "message")]
+                   if c not in ("point", "stability", "status", "message", "start")]
         if args.color not in columns:
             raise InputError(f"--color {args.color!r} is not a column of a {args.what} sweep; expected one of: "
                              f"{', '.join(columns)}")
-    frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
-                  workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet,
-                  fallback=None if args.no_fallback else "auto")
+    try:
+        frame = sweep(args.file, args.param, args.what, lhs=args.lhs, seed=args.seed, out=out, resume=args.resume,
+                      workers=args.workers, scheduler=args.scheduler, chunk_size=args.chunk_size,
+                      progress=not args.quiet, accuracy=args.accuracy, fallback=None if args.no_fallback else "auto",
+                      time_limit=args.time_limit)
+    except SweepWriteError as err:  # a full disk: what is on disk stays, and --resume goes on from it
+        print(f"casbvp: {err}", file=sys.stderr)
+        return 1
+    stopped = frame.attrs["time_limit_reached"]
+    if stopped:
+        print(f"casbvp: stopped by the time limit of {args.time_limit:g} s: {len(frame)} points evaluated, "
+              f"{frame.attrs['points_left']} not; `--resume` evaluates the rest", file=sys.stderr)
+        if not len(frame):
+            return 1  # nothing to summarize or map
     stem = out.with_suffix("") if out.suffix == ".parquet" else out
     summary = sweep_summary(frame)
     files = {"results": str(out), "summary": f"{stem}-summary.md", "summary_csv": f"{stem}-summary.csv",
              "map": f"{stem}-map.png"}
-    summary.to_csv(files["summary_csv"], index=False)
-    Path(files["summary"]).write_text(_markdown(summary) + "\n")
-    plot_map(frame, files["map"], value=args.color,
-             title=f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}")
+    title = f"{Path(args.file).stem}: {args.what} over {', '.join(frame.attrs['params'])}"
+    try:
+        write_atomically({files["summary_csv"]: lambda path: summary.to_csv(path, index=False),
+                          files["summary"]: lambda path: Path(path).write_text(_markdown(summary) + "\n"),
+                          files["map"]: lambda path: plot_map(frame, path, value=args.color, title=title)})
+    except OSError as err:
+        print(f"casbvp: cannot write the summary and map beside {str(out)!r} ({err.strerror or err}); the results "
+              f"of all {len(frame)} points in it are complete: make room and run the same command with --resume "
+              "to write them", file=sys.stderr)
+        return 1
     failed = int((frame["stability"] == "failed").sum())
+    solves = {key: frame.attrs[key] for key in ("accuracy", "starts", "solves") if frame.attrs.get(key) is not None}
     if args.json:
         print(json.dumps({"points": int(len(frame)), "classes": {r["class"]: r["points"] for r in summary.to_dict("records")},
-                          "failed": failed, "files": files, "wall_time": time.perf_counter() - started,
-                          "points_per_second": frame.attrs["points_per_second"]}))
+                          "failed": failed, "points_left": frame.attrs["points_left"],
+                          "time_limit_reached": stopped, "files": files, "wall_time": time.perf_counter() - started,
+                          "points_per_second": frame.attrs["points_per_second"], **solves}))
     else:
-        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.0f} points/s")
+        print(f"{len(frame)} points ({args.what}), {frame.attrs['points_per_second']:.3g} points/s")
+        if "starts" in solves:
+            print(f"accuracy {solves['accuracy']:g}; {_starts(solves['starts'])}; {solves['solves']} solves in all")
         print(summary.to_string(index=False))
         print(f"wrote {', '.join(files.values())}")
-    return 0 if failed == 0 else 1
+    return 0 if failed == 0 and not stopped else 1
+
+
+def _starts(starts: dict) -> str:
+    said = {"previous_step": "solved at the step the previous point ended on",
+            "refined_step": "at the step that first try's error estimate asked for",
+            "previous_solution": "from the previous solution, the step refined from the default",
+            "cold": "from the problem's own guess"}
+    return ", ".join(f"{starts[key]} {text}" for key, text in said.items() if starts.get(key))
 
 
 def _reproduce(args) -> int:
@@ -667,17 +840,24 @@ def _reproduce(args) -> int:
 
         check_accuracy(args.accuracy)
     frame = reproduce(args.out, only=args.only, workers=args.workers, budget=args.budget, progress=not args.quiet,
-                      resume=args.resume, stored_guesses=args.stored_guesses, accuracy=args.accuracy)
+                      resume=args.resume, stored_guesses=args.stored_guesses, accuracy=args.accuracy,
+                      time_limit=args.time_limit)
     solved = int(frame["solved"].sum())
+    # Cases the time limit stopped or never started (rows a resumed run kept have no such column).
+    stopped = frame["time_limit_reached"].eq(True) if "time_limit_reached" in frame else frame["solved"] & False
     if args.json:
         print(json.dumps({"cases": int(len(frame)), "solved": solved,
                           "unsolved": [r for r in frame.loc[~frame["solved"], "case"]],
+                          "stopped_by_time_limit": [r for r in frame.loc[stopped, "case"]],
                           "files": {"summary": f"{args.out}/summary.md", "summary_csv": f"{args.out}/summary.csv"},
                           "wall_time": time.perf_counter() - started}))
     else:
         print(f"{solved} of {len(frame)} cases solved and verified in {time.perf_counter() - started:.0f} s")
-        for record in frame.loc[~frame["solved"]].to_dict("records"):
+        for record in frame.loc[~frame["solved"] & ~stopped].to_dict("records"):
             print(f"  not solved: {record['case']}: {record.get('status')}")
+        if stopped.any():
+            print(f"  stopped by the time limit of {args.time_limit:g} s: {int(stopped.sum())} case(s) not finished or "
+                  "not started (`--resume` solves them)")
         print(f"wrote {args.out}/summary.md, {args.out}/summary.csv and one folder per solved case")
     return 0 if solved == len(frame) else 1
 
@@ -691,6 +871,15 @@ def _control(args) -> int:
     for flag, value in (("--umax", args.umax), ("--horizon", args.horizon)):
         if value is not None and not (value >= 0 if flag == "--umax" else value > 0):
             raise InputError(f"{flag} must be {'non-negative' if flag == '--umax' else 'positive'}, got {value:g}")
+    if args.max_iter is not None:
+        from .solvers import check_max_iter
+
+        check_max_iter(args.max_iter)
+    from ._time_limit import deadline_after
+
+    # One limit for everything the command does: the optimal control, the LQR comparison, the
+    # bisection and the design.
+    args.deadline = deadline_after(args.time_limit, started)
     system = load_system(args.file)
     if system.control is None and system.design is None:
         raise InputError(f"{args.file}: the file has neither [control] nor [design]")
@@ -699,7 +888,7 @@ def _control(args) -> int:
         raise InputError(f"{args.file}: --design needs a [design] section")
     control_flags = {"--umax": args.umax, "--horizon": args.horizon, "--lqr": args.lqr or None,
                      "--bisect": args.bisect or None, "--intervals": args.intervals, "--substeps": args.substeps,
-                     "--control": args.shape, "--objective": args.objective}
+                     "--control": args.shape, "--objective": args.objective, "--max-iter": args.max_iter}
     given = [flag for flag, value in control_flags.items() if value is not None]
     if system.control is None and given:
         raise InputError(f"{args.file}: {', '.join(given)} need(s) a [control] section")
@@ -738,7 +927,7 @@ def _control(args) -> int:
 
 
 def _control_problem(args, system, report) -> dict:
-    from .control import check_grid, lqr_comparison, optimal_control, smallest_bound
+    from .control import CONTROL_MAX_ITER, check_grid, lqr_comparison, optimal_control, smallest_bound
     from .errors import InputError
     from .plotting import plot_lqr_comparison
 
@@ -754,7 +943,8 @@ def _control_problem(args, system, report) -> dict:
         changes["objective"] = args.objective
     if changes:
         problem = problem.replace(**changes)
-    for key, value in (("intervals", args.intervals), ("substeps", args.substeps), ("control", args.shape)):
+    for key, value in (("intervals", args.intervals), ("substeps", args.substeps), ("control", args.shape),
+                       ("max_iter", args.max_iter)):
         if value is not None:
             options[key] = value
     # Everything that can be refused is refused before the first solve.
@@ -770,7 +960,7 @@ def _control_problem(args, system, report) -> dict:
     report(f"optimal control over [{problem.a:g}, {problem.b:g}] s, {problem.objective} objective, "
            + ", ".join(f"{name} in [{lo:g}, {hi:g}]" for name, lo, hi in zip(problem.model.inputs, problem.lower, problem.upper)))
     # IPOPT's log goes to stdout, which --json reserves for the summary.
-    solution = optimal_control(problem, verbose=bool(args.verbose) and not args.json, **options)
+    solution = optimal_control(problem, verbose=bool(args.verbose) and not args.json, **_limits(args), **options)
     summary = solution.summary()
     files = {}
     if args.out:
@@ -783,9 +973,11 @@ def _control_problem(args, system, report) -> dict:
               f"{solution.peak:.6g}, horizon {solution.horizon:g} s, {solution.grid.N} intervals x "
               f"{solution.grid.substeps} RK4 steps, {solution.stats['iterations']} IPOPT iterations")
         print("  re-simulated y(b): " + ", ".join(f"{k} {v:.3e}" for k, v in solution.y_end.items()))
-    if args.lqr:
+    if args.lqr and _out_of_time(args, "--lqr", summary):
+        ok = False
+    elif args.lqr:
         report("LQR comparison: saturated LQR, then the optimal control warm-started from it")
-        comparison = lqr_comparison(problem, **options)
+        comparison = lqr_comparison(problem, **_limits(args), **options)
         optimal = comparison["optimal"]
         summary["lqr"] = {**comparison["lqr"].summary(), "optimal_cost": _json_number(optimal.cost),
                           "optimal_success": optimal.success, "optimal_message": optimal.message,
@@ -799,11 +991,15 @@ def _control_problem(args, system, report) -> dict:
         if not args.json:
             print(f"  LQR comparison (terminal cost, no terminal condition): saturated LQR cost "
                   f"{comparison['lqr_cost']:.10g}, optimal control {optimal.cost:.10g} ({optimal.status.value})")
-    if args.bisect:
+    if args.bisect and _out_of_time(args, "--bisect", summary):
+        ok = False
+    elif args.bisect:
         report(f"bisection for the smallest working bound in [{bisect_low:g}, {high:g}]")
         search = smallest_bound(problem, low=bisect_low, high=high, intervals=options.get("intervals", 200),
                                 substeps=options.get("substeps", 4), control=options.get("control", "constant"),
-                                progress=report)
+                                max_iter=options.get("max_iter", CONTROL_MAX_ITER), progress=report,
+                                **_limits(args))
+        ok = ok and not search.get("time_limit_reached")
         summary["bisection"] = {k: _json_number(v) if isinstance(v, float) else v
                                 for k, v in search.items() if k != "probes"}
         summary["bisection"]["probes"] = search["probes"].to_dict(orient="records")
@@ -826,8 +1022,12 @@ def _design_study(args, system, report) -> dict:
     from .control import passive_design
     from .plotting import plot_decay, plot_design
 
+    summary = {}
+    if _out_of_time(args, "--design", summary):
+        message = f"not run: the time limit of {args.time_limit:g} s was reached first"
+        return {"summary": {"success": False, "message": message, **summary}, "files": {}, "ok": False}
     report("passive design: smoothed spectral abscissa, then the exact one")
-    result = passive_design(system.model, progress=report, **system.design)
+    result = passive_design(system.model, progress=report, **_limits(args), **system.design)
     files = {}
     if args.out:
         def figures():
@@ -840,6 +1040,24 @@ def _design_study(args, system, report) -> dict:
     if not args.json:
         print(f"  design: {result.message}")
     return {"summary": result.summary(), "files": files, "ok": result.success}
+
+
+def _limits(args) -> dict:
+    """The command's time limit for a piece of its work: named as given, counted from the start."""
+    return {"time_limit": args.time_limit, "deadline": args.deadline}
+
+
+def _out_of_time(args, what: str, summary: dict) -> bool:
+    """Whether the command's time limit has passed before ``what`` could start; if so it is said
+    (stderr, and ``summary["not_run"]``)."""
+    from ._time_limit import expired
+
+    if not expired(args.deadline):
+        return False
+    summary.setdefault("not_run", []).append(what)
+    if not args.json:
+        print(f"  {what}: not run: the time limit of {args.time_limit:g} s was reached first")
+    return True
 
 
 def _written(write, out) -> dict:

@@ -15,6 +15,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from ._time_limit import deadline_of, expired
 from .bc import LinearBC
 from .errors import InputError, NotFoundError, SolveError
 from .models.ode import Model
@@ -200,7 +201,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
              segments: int | None = None, integrator: str | None = None, step: float | None = None, rtol=None,
              atol=None, method: str = "newton", tol: float = 1e-9, accuracy: float | None = None, max_iter: int = 50,
              jit: bool = False, throw: bool = True, verbose: int = 0, transient: float | None = None,
-             estimate_error: bool = True, title: str | None = None) -> PeriodicSolution:
+             estimate_error: bool = True, title: str | None = None,
+             time_limit: float | None = None, deadline: float | None = None) -> PeriodicSolution:
     """A periodic orbit of ``model``, its period, amplitude and Floquet multipliers.
 
     Parameters
@@ -232,6 +234,11 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         oscillation settles.
     title : str, optional
         For output and figures (default: the model's name and its parameters).
+    time_limit : float, optional
+        A wall-clock limit in seconds on the simulation of the guess and the solve together, as in
+        :func:`casbvp.solve`; a guess still being simulated at the limit raises
+        :class:`casbvp.NotFoundError` (no orbit to keep yet).  ``deadline``: the same as a
+        ``time.perf_counter()`` value, as in :func:`casbvp.solve`.
 
     Returns
     -------
@@ -249,13 +256,14 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
                                    and math.isfinite(period) and period > 0):
         raise InputError(f"`period` must be a positive number of seconds, got {period!r}")
     _check_grid(segments, step)
+    deadline = deadline_of(time_limit, deadline, started)
     if accuracy is not None:
         from .solvers import check_accuracy
 
         accuracy = check_accuracy(accuracy)  # before the simulation of the guess, not after it
     p = model.param_values(params)
     u = model.input_values(inputs)
-    shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient)
+    shape, T0 = _orbit_guess(model, guess, p, u, period, phase if autonomous else None, transient, deadline)
     if not autonomous:
         T0 = float(period)
     scaled = time_scaled(model)
@@ -298,7 +306,7 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     Y0 = shape(tau)
     inner = solve(bvp, method, segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
                   accuracy=accuracy, max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose,
-                  estimate_error=estimate_error, fallback=None)
+                  estimate_error=estimate_error, fallback=None, time_limit=time_limit, deadline=deadline)
     solution = _finish(model, inner, name, autonomous, phase_note, started)
     if throw and not solution.success:
         raise SolveError(solution)
@@ -486,24 +494,47 @@ def _trace_integral(model, solution) -> float:
 def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:
     """∫ tr ∂f/∂y dt along the orbit through the nodes (Liouville's formula: it equals the sum
     of log|λ| of the multipliers): each segment integrated from its node, tightly and
-    independently of the solve's integrator (DOP853, rtol = atol = 1e-12)."""
-    from scipy.integrate import solve_ivp
+    independently of the solve's integrator (CVODES at rtol = atol = 1e-12 on the state and the
+    trace together, all segments in one mapped call)."""
+    t_nodes = np.asarray(t_nodes, dtype=float)
+    M = len(t_nodes) - 1
+    mapped = _trace_map(model, M)
+    starts = np.vstack([np.asarray(y_nodes, dtype=float)[:, :M], np.zeros((1, M))])
+    params = np.vstack([np.tile(np.asarray(p_values, dtype=float).reshape(-1, 1), (1, M)),
+                        np.tile(np.asarray(u_values, dtype=float).reshape(-1, 1), (1, M)),
+                        t_nodes[:-1][None, :], np.diff(t_nodes)[None, :]])
+    from .integrators import _native_stderr_silenced
 
+    try:
+        with _native_stderr_silenced():
+            ends = np.array(mapped(starts, params))
+    except RuntimeError:  # CVODES gave up on a segment (the orbit is not one of the model)
+        return math.nan
+    total = float(np.sum(ends[-1]))
+    return total if math.isfinite(total) else math.nan
+
+
+def _trace_map(model, segments: int):
+    """The augmented flow (y, ∫ tr J) over a segment of length dt from t0, mapped over segments."""
+    cache = model.__dict__.setdefault("_trace_maps", {})
+    if segments in cache:
+        return cache[segments]
     n = model.n_states
-    trace = ca.trace(ca.jacobian(model.f, model.y))
-    function = ca.Function("trace_rhs", [model.t, model.y, model.p, model.u], [ca.vertcat(model.f, trace)])
-
-    def rhs(time_, state):
-        return np.array(function(time_, state[:n], p_values, u_values)).reshape(-1)
-
-    total = 0.0
-    for i in range(len(t_nodes) - 1):
-        start = np.append(y_nodes[:, i], 0.0)
-        result = solve_ivp(rhs, (t_nodes[i], t_nodes[i + 1]), start, method="DOP853", rtol=1e-12, atol=1e-12)
-        if not result.success:
-            return math.nan
-        total += float(result.y[n, -1])
-    return total
+    y = ca.SX.sym("y", n + 1)
+    tau = ca.SX.sym("tau")
+    p, u = ca.SX.sym("p", len(model.param_names)), ca.SX.sym("u", len(model.inputs))
+    t0, dt = ca.SX.sym("t0"), ca.SX.sym("dt")
+    time_ = t0 + dt * tau
+    f = ca.substitute([model.f], [model.t, model.y, model.p, model.u], [time_, y[:n], p, u])[0]
+    trace = ca.substitute([ca.trace(ca.jacobian(model.f, model.y))], [model.t, model.y, model.p, model.u],
+                          [time_, y[:n], p, u])[0]
+    dae = {"x": y, "p": ca.vertcat(p, u, t0, dt), "t": tau, "ode": dt * ca.vertcat(f, trace)}
+    options = {"abstol": 1e-12, "reltol": 1e-12, "max_num_steps": 100000}
+    integrator = ca.integrator("liouville_trace", "cvodes", dae, 0.0, 1.0, options)
+    x0, q = ca.MX.sym("x0", n + 1), ca.MX.sym("q", len(model.param_names) + len(model.inputs) + 2)
+    segment = ca.Function("liouville_segment", [x0, q], [integrator(x0=x0, p=q)["xf"]])
+    cache[segments] = segment.map(segments)
+    return cache[segments]
 
 
 def _amplitudes(solution, evaluate=None) -> dict:
@@ -537,7 +568,7 @@ def refined_amplitudes(evaluate, T: float, states, samples: int) -> dict:
 
 
 # -- guesses -------------------------------------------------------------------------------------
-def _orbit_guess(model, guess, p, u, period, phase, transient):
+def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
     """(shape(τ) -> (n, len(τ)) node states on τ ∈ [0, 1], period guess)."""
     n = model.n_states
     if isinstance(guess, PeriodicSolution):
@@ -567,7 +598,7 @@ def _orbit_guess(model, guess, p, u, period, phase, transient):
             raise InputError(f"a start state for the simulated guess must have {n} finite entries, got {np.size(y0)}")
     if period is not None and not is_autonomous(model):
         return _forced_guess(model, y0, p, u, float(period), transient)
-    dense, t_start, T = simulated_orbit(model, y0, p, u, transient=transient, phase=phase)
+    dense, t_start, T = simulated_orbit(model, y0, p, u, transient=transient, phase=phase, deadline=deadline)
     return (lambda tau: dense(t_start + np.asarray(tau) * T)), float(period or T)
 
 
@@ -612,8 +643,10 @@ def _state_text(y) -> str:
     return "(" + ", ".join(f"{float(v):.6g}" for v in np.asarray(y).reshape(-1)) + ")"
 
 
-def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_multiple: float = 5000.0):
-    """Simulate from y0 until the motion repeats; (dense(t), start time, period).
+def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_multiple: float = 5000.0,
+                    deadline: float | None = None):
+    """Simulate from y0 until the motion repeats; (dense(t), start time, period).  No longer
+    stretch of simulation starts past ``deadline`` (a ``time.perf_counter()`` value).
 
     The state with the largest range over the last stretch defines the crossings (upward through
     the middle of its range, or through the phase condition's value); the period is the spacing
@@ -638,12 +671,20 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
         end = result.y[:, -1]
         if float(np.max(np.abs(end))) > 1e8 * (1.0 + float(np.max(np.abs(y0)))):
             raise NotFoundError(f"no periodic orbit found by simulation: the motion from {_state_text(y0)} grows "
-                             f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s)")
+                             f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s); an "
+                             f"unstable orbit needs guess=(function of t, period) or a PeriodicSolution")
         if t0 + length >= limit:
             spread = float(np.ptp(result.y[:, result.t >= result.t[-1] - length / 2], axis=1).max())
             what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
             raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
-                             f"{_state_text(y0)} {what}; give a start state near the orbit or a guess")
+                             f"{_state_text(y0)} {what}. A simulation finds stable orbits only: for an unstable one "
+                                f"give guess=(function of t, period) or a PeriodicSolution (Newton from there, no "
+                                f"simulation), or follow it by continuation from a Hopf point (hopf_orbit) or a "
+                                f"stable orbit")
+        if expired(deadline):
+            raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the time limit "
+                                f"was reached before the motion from {_state_text(y0)} settled; allow more time or "
+                                "give a start state near the orbit")
         t0, y = result.t[-1], end
         length *= 2.0
 
@@ -707,9 +748,9 @@ def _forced_guess(model, y0, p, u, T, transient):
 
 
 def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None, amplitude: float | None = None,
-               segments: int | None = None, integrator: str = "rk4", step: float | None = None, rtol=None, atol=None,
-               tol: float = 1e-9, max_iter: int = 50, jit: bool = False, throw: bool = True,
-               verbose: int = 0) -> PeriodicSolution:
+               segments: int | None = None, integrator: str | None = None, step: float | None = None, rtol=None,
+               atol=None, tol: float = 1e-9, accuracy: float | None = None, max_iter: int = 50, jit: bool = False,
+               throw: bool = True, verbose: int = 0) -> PeriodicSolution:
     """The small periodic orbit born at a Hopf point, to start its branch.
 
     From the Hopf event of an equilibrium continuation (``y``, ``omega``, ``eigenvector`` and the
@@ -726,6 +767,8 @@ def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None
         The parameter that was continued.
     amplitude : float, optional
         ε, by default 1e-2·(1 + |y_H|).
+    accuracy, integrator, step
+        As in :func:`periodic`: the orbit's error is controlled to ``accuracy`` (default 1e-8).
     """
     from .solvers import solve
 
@@ -776,7 +819,8 @@ def hopf_orbit(model: Model, hopf: dict, param: str, *, params=None, inputs=None
     tau = np.linspace(0.0, 1.0, segments + 1)
     guess = y_h[:, None] + eps * (np.outer(v.real, np.cos(2 * math.pi * tau)) - np.outer(v.imag, np.sin(2 * math.pi * tau)))
     inner = solve(bvp, "newton", segments=segments, integrator=integrator, step=step_tau, rtol=rtol, atol=atol, tol=tol,
-                  max_iter=max_iter, guess=guess, jit=jit, throw=False, verbose=verbose, fallback=None)
+                  accuracy=accuracy, max_iter=max_iter, guess=guess, jit=jit, throw=False, verbose=verbose,
+                  fallback=None)
     solution = _finish(model, inner, name, True, f"phase: plane through the Hopf equilibrium orthogonal to Im v; "
                        f"amplitude ⟨y(0) - y_H, Re v⟩ = {eps:g}", started)
     if throw and not solution.success:

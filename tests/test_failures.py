@@ -8,11 +8,19 @@ from casbvp import Status
 from reference import TABLE10, manufactured, thesis_chain
 
 
+# One segment over divergence-2dof's 100 s carries modes growing by e^160: Newton's trial points lie
+# within rounding of the overflow, so whether a flow overflows (non_finite) or every trial step fails
+# the monotonicity test (not_converged) is decided at rounding level (it has flipped with the BLAS
+# kernel and with rounding-level changes of the RK step); either is a failure that says to use more
+# segments.  A flow that overflows for certain: test_a_flow_that_blows_up_over_a_segment_is_non_finite.
+ONE_SEGMENT_FAILURES = (Status.NON_FINITE, Status.NOT_CONVERGED)
+
+
 def test_long_horizon_one_segment_fails_and_enough_segments_solve():
     bvp = casbvp.load("divergence-2dof")
     one = casbvp.solve(bvp, segments=1, throw=False, fallback=None)
     assert not one.success
-    assert one.status is Status.NON_FINITE
+    assert one.status in ONE_SEGMENT_FAILURES
     assert "more segments" in one.message
     many = casbvp.solve(bvp, throw=False)
     assert many.success and many.max_residual <= 1e-9
@@ -31,8 +39,17 @@ def test_throw_raises_solve_error_that_carries_the_last_iterate():
     with pytest.raises(casbvp.SolveError) as err:
         casbvp.solve(bvp, segments=1, fallback=None)
     failed = err.value.solution
-    assert failed.status is Status.NON_FINITE and not failed.success
+    assert failed.status in ONE_SEGMENT_FAILURES and not failed.success
     assert failed.y_nodes.shape == (4, 2)
+
+
+def test_a_flow_that_blows_up_over_a_segment_is_non_finite():
+    # x' = x^2 from the guess x = 1 blows up at t = 1: the flow over the one segment of [0, 2] overflows.
+    model = casbvp.Model(["x"], {"x": "x^2"})
+    bvp = casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC([[1.0]], [[0.0]], [1.0]))
+    sol = casbvp.solve(bvp, segments=1, guess=1.0, throw=False, fallback=None)
+    assert sol.status is Status.NON_FINITE and sol.stats["iterations"] == 0
+    assert "more segments" in sol.message
 
 
 def test_iteration_limit():
@@ -89,40 +106,19 @@ def test_ipopt_bounds_that_hold_at_the_solution_do_not_change_it():
     assert np.max(np.abs(free.y_nodes - bounded.y_nodes)) < 1e-9
 
 
-def test_a_deadline_stops_newton_within_one_iteration():
-    import time
-
-    from casbvp.solvers.newton import newton
-    from casbvp.solvers.shooting import Transcription
-
-    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x - x^3"})
-    bvp = casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC.from_values(model, {"x": 0.0}, {"x": 0.5}))
-    tr = Transcription(bvp, segments=4, step=0.01)
-    z0 = tr.initial(None)
-    free = newton(tr, z0)
-    assert free.status is Status.SOLVED and free.iterations >= 3
-    stopped = newton(tr, z0, deadline=time.perf_counter())
-    assert stopped.status is Status.NOT_CONVERGED and stopped.iterations == 0
-    assert "time limit" in stopped.detail
-    np.testing.assert_array_equal(stopped.z, z0)  # the iterate it had
-    # An iterate within tol is no less solved after the deadline.
-    assert newton(tr, free.z, deadline=time.perf_counter()).status is Status.SOLVED
-
-
 def test_the_fallback_time_limit_reaches_into_its_newton_solves(monkeypatch):
     # van der Pol, mu = 1: direct Newton and the fallback's "more segments" and "simulated guess"
     # solves fail, the continuation in the conditions' values solves it.  Newton's clock is made to
-    # say that every deadline has passed: the direct solve has none and runs as before; the
-    # fallback's own solves get the fallback's deadline and stop at the first iterate that is not
-    # within tol, and the continuation (on the real clock, within its budget) still solves.
+    # say that every deadline has passed: the direct solve has none (no time limit) and runs as
+    # before; each of the fallback's own solves gets the fallback's deadline (`fallback_budget`)
+    # and stops before its first iteration, where it used to run all of max_iter.
     import math
-    import types
-
-    import casbvp.solvers
     import sys
 
-    newton_module = sys.modules["casbvp.solvers.newton"]  # the attribute `newton` of casbvp.solvers is the function
+    import casbvp.solvers
 
+    newton_module = sys.modules["casbvp.solvers.newton"]  # the attribute `newton` of casbvp.solvers is the function
+    limit_module = sys.modules["casbvp._time_limit"]
     calls = []
     plain = casbvp.solvers.METHODS["newton"]
 
@@ -131,13 +127,15 @@ def test_the_fallback_time_limit_reaches_into_its_newton_solves(monkeypatch):
         calls.append((options.get("deadline"), result))
         return result
 
+    def expired(deadline):
+        return deadline is not None and math.inf > deadline
+
     monkeypatch.setitem(casbvp.solvers.METHODS, "newton", spy)
-    monkeypatch.setattr(newton_module, "time", types.SimpleNamespace(perf_counter=lambda: math.inf))
+    monkeypatch.setattr(newton_module, "expired", expired)
+    assert limit_module.expired is not expired  # the fallback itself keeps the real clock
     sol = casbvp.solve(casbvp.load("table1-mu100"), throw=False, fallback_budget=1e6)
-    assert sol.success and "continuation" in sol.stats["fallback"][-1]["step"]
     assert calls[0][0] is None and calls[0][1].status is not Status.SOLVED  # the direct solve
     limited = [result for deadline, result in calls if deadline is not None]
-    assert len(limited) >= 3  # more segments, simulated guess, the continuation's final solve
-    for result in limited:
-        assert result.status is Status.SOLVED or (result.iterations == 0 and "time limit" in result.detail)
-    assert any(result.status is not Status.SOLVED for result in limited)
+    assert len(limited) >= 2  # more segments, simulated guess (and a continuation's final solve)
+    assert all(result.status is Status.TIME_LIMIT and result.iterations == 0 for result in limited)
+    assert not sol.success

@@ -137,7 +137,8 @@ def test_one_compiled_library_serves_every_step_and_segment_count(tmp_path, monk
     assert len(list((tmp_path / "jit").glob("*.so"))) == 2  # one library per integrator
 
 
-@pytest.mark.parametrize("flow, sens_index, masses", [("rk4", (), 2), ("rk8", (2, 5), 2), ("rk4", (3,), 7), ("rk8", (), 7)])
+@pytest.mark.parametrize("flow, sens_index, masses",
+                         [("rk4", (), 2), ("rk8", (2, 5), 2), ("rk4", (3,), 7), ("rk8", (), 7)])
 def test_compiled_sensitivities_equal_the_virtual_machine_s(flow, sens_index, masses):
     # 2 masses: the step's Jacobian inlined; 7 (14 states): the large chains' sparse form.
     from casbvp.integrators import RK4Flow, RK8Flow

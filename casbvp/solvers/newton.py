@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._time_limit import expired
 from ..solution import Status
 
 
@@ -53,11 +53,9 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     at an accepted iterate is the simplified Newton step that the monotonicity test has already
     computed, so a converged iterate costs no new Jacobian.  Where Jacobians are expensive (many
     states) and the iteration already contracts fast, further steps reuse the last factors with
-    Broyden updates (`_quasi_newton_steps`), each kept only while it contracts.
-
-    ``deadline`` (a ``time.perf_counter()`` value) stops the iteration once it has passed: an
-    iterate not yet within ``tol`` is then returned as not converged, so a time limit is kept to
-    within one iteration.
+    Broyden updates (`_quasi_newton_steps`), each kept only while it contracts.  Past
+    ``deadline`` (a ``time.perf_counter()`` value) no further iteration starts: the status is
+    ``TIME_LIMIT`` and the last iterate is kept.
     """
     from scipy.sparse.linalg import splu
 
@@ -79,9 +77,10 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
             return NewtonResult(z, Status.SOLVED, iteration, "residual within tol at the iteration limit", log, None, J)
         if iteration >= max_iter:
             return NewtonResult(z, Status.MAX_ITERATIONS, iteration, f"max scaled residual {res:.3e} after {iteration} iterations", log, lu, J)
-        if deadline is not None and res > tol and time.perf_counter() > deadline:
-            return NewtonResult(z, Status.NOT_CONVERGED, iteration, f"stopped at the time limit after {iteration} "
-                                f"iterations; max scaled residual {res:.3e}", log, lu, J)
+        if expired(deadline):  # even within tol: a run its limit stopped is not one that finished
+            return NewtonResult(z, Status.TIME_LIMIT, iteration,
+                                f"stopped after {iteration} iterations",
+                                log, lu, J)
         try:
             lu = splu(J.tocsc())
         except RuntimeError as err:
@@ -201,7 +200,7 @@ def _quasi_newton_steps(tr, z, r, newton_step, dz_bar, lu, scale, *, tol, step_t
     v = dz_bar
     s_next = v / (1.0 - dot(steps_taken[0], v) / dot(steps_taken[0], steps_taken[0]))
     accepted = 0
-    while accepted < budget and not (deadline is not None and time.perf_counter() > deadline):
+    while accepted < budget and not expired(deadline):
         steps_taken.append(s_next)
         step = s_next
         step_norm = _norm(step, scale)
