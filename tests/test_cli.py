@@ -155,11 +155,18 @@ def test_continue_command_with_hopf(tmp_path, capsys):
 def test_continue_command_bvp_and_exit_codes(capsys):
     assert main(["continue", "table10-set1-comb3-a", "--param", "homotopy:bc", "--to", "1", "--natural", "-q"]) == 1
     assert "natural continuation cannot pass a fold" in capsys.readouterr().out
+    assert main(["continue", "van-der-pol", "--param", "mu", "--to", "2", "--of", "bvp"]) == 2
+    assert "needs [interval] and [bc]" in capsys.readouterr().err
+
+
+# Slow (~60 s: 107 points over 100 s, each to the accuracy).  By default arclength passes the folds of
+# the same problem over 40 s in test_continuation.py::test_arclength_passes_the_folds_and_the_bvp_is_then_solved.
+@pytest.mark.slow
+def test_continue_command_bvp_passes_the_folds(capsys):
     assert main(["continue", "table10-set1-comb3-a", "--param", "homotopy:bc", "--to", "1", "--json", "-q"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["stop"] == ["target reached"]
-    assert main(["continue", "van-der-pol", "--param", "mu", "--to", "2", "--of", "bvp"]) == 2
-    assert "needs [interval] and [bc]" in capsys.readouterr().err
+    assert sum(1 for e in summary["events"][0] if e["kind"] == "fold") >= 2
 
 
 def test_continue_command_curve_over_a_sweep_map_and_labels(tmp_path, capsys):
