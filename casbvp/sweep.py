@@ -15,11 +15,20 @@ Classes (column ``stability``):
 * ``what="simulate"``: the IVP from the problem's y(a) over its interval -- ``decays`` (the
   envelope of the last tenth is below a tenth of the first tenth's), ``grows`` (above ten times, or
   not finite), ``bounded`` otherwise; figure of merit ``log10_growth`` of the envelope;
-* ``what="periodic"``: the limit cycle from a simulated guess -- ``stable_cycle`` /
-  ``unstable_cycle`` / ``inconclusive_cycle`` (Floquet verdict), ``no_cycle`` (the motion decays,
-  grows or never settles); figures of merit ``amplitude_<state>``, ``period``, ``max_multiplier``;
-* ``what="bvp"``: ``solved`` / ``unsolved`` by casbvp's own residual check; ``max_residual`` and
-  the states at a.
+* ``what="periodic"``: the limit cycle from a simulated guess, to ``accuracy`` like
+  :func:`casbvp.periodic` -- ``stable_cycle`` / ``unstable_cycle`` / ``inconclusive_cycle`` (Floquet
+  verdict), ``no_cycle`` (the motion decays, grows or never settles), ``accuracy_not_reached`` (an
+  orbit of the discrete equations whose error is not shown within the accuracy); figures of merit
+  ``amplitude_<state>``, ``period``, ``max_multiplier``, with ``error_estimate``, ``period_error``
+  and ``worst_amplitude_error``;
+* ``what="bvp"``: ``solved`` (casbvp's residual check *and* the estimated global error within
+  ``accuracy``, as :func:`casbvp.solve` decides), ``accuracy_not_reached`` (the discrete equations
+  hold, the accuracy is not shown; the message says what limits it), ``unsolved``;
+  ``error_estimate``, ``max_residual`` and the states at a.
+
+Solved points warm-start the next point of their chunk: first at the step the previous point ended
+on (usually enough, and it skips the refinement from the default step), then at the step that try's
+estimate asks for, then from its solution with the step free, then cold (``start``, ``solves``).
 
 A point whose evaluation fails gets class ``failed`` with its status and message; the sweep goes on.
 """
@@ -32,13 +41,13 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ._time_limit import deadline_of, expired, local, wall
 from .errors import CasbvpError, InputError
 
 WHATS = ("stability", "simulate", "periodic", "bvp")
@@ -281,22 +290,30 @@ def check_params(system, names, what):
 # -- evaluating a chunk (runs on the workers) ---------------------------------------------------------
 def run_chunk(spec: dict, what: str, names: list, points: list, options: dict) -> list[dict]:
     """Rows for ``points`` = [(point id, [values in the order of names]), ...], every row with every
-    column of ``what`` (NaN where a point has no value), so that all chunks share one schema."""
+    column of ``what`` (NaN where a point has no value), so that all chunks share one schema; None,
+    and nothing evaluated, when the sweep's time limit (``options["deadline"]``, wall clock) has passed."""
+    if expired(local(options.get("deadline"))):
+        return None
     system = _system(spec)
     evaluate = {"stability": _stability_rows, "simulate": _simulate_rows, "periodic": _periodic_rows,
                 "bvp": _bvp_rows}[what]
     columns = result_columns(system, names, what)
     rows = evaluate(system, names, points, options)
-    text = {"stability", "status", "message"}
-    return [{c: row.get(c, "" if c in text else math.nan) for c in columns} for row in rows]
+    return [{c: row.get(c, "" if c in _TEXT else math.nan) for c in columns} for row in rows]
+
+
+_TEXT = {"stability", "status", "message", "start"}
+# How a bvp or periodic point was solved (column ``start``, counted in ``solves``).
+_ERROR_COLUMNS = ["error_estimate", "step", "solves", "start", "seconds"]
 
 
 def result_columns(system, names, what) -> list[str]:
     states = system.model.states
     merit = {"stability": ["max_real_eig", "frequency"],
              "simulate": ["log10_growth", "final_amplitude"],
-             "periodic": ["period", *(f"amplitude_{s}" for s in states), "max_multiplier"],
-             "bvp": ["max_residual", "iterations", *(f"{s}(a)" for s in states)]}[what]
+             "periodic": ["period", *(f"amplitude_{s}" for s in states), "max_multiplier", "period_error",
+                          "worst_amplitude_error", *_ERROR_COLUMNS],
+             "bvp": ["max_residual", "iterations", *(f"{s}(a)" for s in states), *_ERROR_COLUMNS]}[what]
     return ["point", *names, "stability", *merit, "status", "message"]
 
 
@@ -405,24 +422,114 @@ def _simulate_rows(system, names, points, options):
     return rows
 
 
+def _discretization(solution, settings: dict | None = None) -> dict:
+    """Segments and integrator of a solution with ``settings`` (a step, or CVODES tolerances; by
+    default the ones it ended on), for a warm try at the next point; a step in seconds (an orbit's
+    solve has it in time scaled by the period)."""
+    stats = solution.stats
+    if settings is None:
+        keys = ("rtol", "atol") if stats["integrator"] == "cvodes" else ("step",)
+        settings = {key: stats[key] for key in keys}
+    settings = dict(settings)
+    if "step" in settings:
+        settings["step"] *= getattr(solution, "period", 1.0)
+    return {"integrator": stats["integrator"], "segments": len(solution.t_nodes) - 1, **settings}
+
+
+def _finer(solution, accuracy: float) -> dict | None:
+    """The discretization that a trusted estimate short of the accuracy asks for, by the
+    refinement's own rule; None where the estimate is not trusted (no solution, rounding) and only
+    solve's whole refinement can say what limits it."""
+    from .solvers.accuracy import refined_settings
+
+    error = solution.stats.get("error_estimate")
+    if not (solution.discretely_solved and solution.stats.get("error_trusted") and error is not None
+            and math.isfinite(error)):
+        return None
+    settings = refined_settings(solution._flow, error, accuracy)
+    return None if settings is None else _discretization(solution, settings)
+
+
+def _fixes_discretization(options) -> bool:
+    """Whether the problem's own settings fix the step or tolerances: then every try uses them."""
+    return any(options.get(key) is not None for key in ("step", "rtol", "atol"))
+
+
+def _solve_point(warm, cold, previous, reuse: bool, accuracy: float):
+    """A point's solution from the chunk's previous one, by the cheapest route that is solved.
+
+    1. ``warm(previous, settings)`` at the discretization the previous point ended on: a step that
+       met the accuracy there usually meets it here, and the refinement from the default step (a
+       solve whose answer the estimate discards) is skipped.  A step passed this way is fixed, so
+       this try is kept only when it is solved;
+    2. when its estimate is trusted but short of the accuracy, at the step that estimate asks for;
+    3. ``warm(guess, {})``, the step free: solve's own refinement from the default step, whose
+       verdict stands when its discrete equations hold (what limits it is then solve's to say; a
+       cold solve would refine the same way, at twice the cost where the accuracy is out of reach);
+    4. ``cold()``, as a single solve of the point would be (the problem's guess, the fallback),
+       when the warm start does not even solve the discrete equations.
+
+    Returns the first solved one, else the verdict of 3 or 4 (never of a fixed-step try: its
+    limit would be a step the caller did not fix), and how: ``start`` (the route), ``solves`` (of
+    every try's refinement) and ``seconds``.
+    """
+    started = time.perf_counter()
+    tried = []
+
+    def attempt(how, solution) -> bool:
+        tried.append((how, solution))
+        return solution.success
+
+    done = False
+    if previous is not None:
+        guess = previous
+        if reuse:
+            first = warm(previous, _discretization(previous))
+            done = attempt("previous_step", first)
+            finer = None if done else _finer(first, accuracy)
+            if finer is not None:
+                done = attempt("refined_step", warm(first, finer))
+            # Discrete equations that do not hold from the warm start: the cold solve is next.
+            guess = first if first.discretely_solved else None
+        if not done and guess is not None:
+            done = attempt("previous_solution", warm(guess, {}))
+    if not done and not (tried and tried[-1][1].discretely_solved):
+        attempt("cold", cold())
+    solves = sum(len(sol.stats.get("refinements") or (None,)) for _, sol in tried)
+    start, solution = tried[-1]
+    return solution, {"start": start, "solves": float(solves), "seconds": time.perf_counter() - started}
+
+
+def _error_columns(solution, route: dict, period: float = 1.0) -> dict:
+    step = solution.stats.get("step")
+    estimate = solution.stats.get("error_estimate")
+    return {"error_estimate": math.nan if estimate is None else float(estimate),
+            "step": math.nan if step is None else float(step) * period, **route}
+
+
 def _periodic_rows(system, names, points, options):
     from .errors import NotFoundError
     from .periodic import periodic
 
-    settings = {k: v for k, v in system.periodic.items() if k not in ("guess",)}
+    settings = {k: v for k, v in system.periodic.items() if k not in ("guess", "accuracy")}
+    accuracy = options["accuracy"]
+    reuse = not _fixes_discretization(settings)
     start = system.periodic.get("guess")
     rows, previous = [], None
     for point, values in points:
         row = {"point": int(point), **dict(zip(names, map(float, values)))}
         params = _params(system, names, values)
+
+        def warm(guess, discretization, params=params):
+            return periodic(system.model, guess=guess, params=params, inputs=system.inputs, throw=False,
+                            accuracy=accuracy, **{**settings, **discretization})
+
+        def cold(params=params):
+            return periodic(system.model, guess=start, params=params, inputs=system.inputs, throw=False,
+                            accuracy=accuracy, **settings)
+
         try:
-            orbit = None
-            if previous is not None:  # warm start inside the chunk only: results do not depend on scheduling
-                orbit = periodic(system.model, guess=previous, params=params, inputs=system.inputs, throw=False,
-                                 estimate_error=False, **settings)
-            if orbit is None or not orbit.success:
-                orbit = periodic(system.model, guess=start, params=params, inputs=system.inputs, throw=False,
-                                 estimate_error=False, **settings)
+            orbit, route = _solve_point(warm, cold, previous, reuse, accuracy)
         except NotFoundError as err:
             rows.append({**row, "stability": "no_cycle", "period": math.nan, "max_multiplier": math.nan,
                          "status": "no_cycle", "message": str(err)})
@@ -432,13 +539,19 @@ def _periodic_rows(system, names, points, options):
             rows.append({**row, **_failed(point, names, values, err)})
             previous = None
             continue
+        errors = {**_error_columns(orbit, route, orbit.period),
+                  "period_error": math.nan if orbit.period_error is None else float(orbit.period_error),
+                  "worst_amplitude_error": max((v for v in orbit.amplitude_error.values() if v is not None),
+                                         default=math.nan)}
         if not orbit.success:
-            rows.append({**row, "stability": "failed", "period": math.nan, "max_multiplier": math.nan,
+            # Period, amplitude and multipliers of an orbit whose accuracy is not shown are not reported.
+            kind = "accuracy_not_reached" if orbit.discretely_solved else "failed"
+            rows.append({**row, **errors, "stability": kind, "period": math.nan, "max_multiplier": math.nan,
                          "status": orbit.status.value, "message": orbit.message})
             previous = None
             continue
         others = [abs(v) for v in orbit.multipliers if v != orbit.trivial_multiplier]
-        rows.append({**row, "stability": f"{orbit.stability}_cycle", "period": orbit.period,
+        rows.append({**row, **errors, "stability": f"{orbit.stability}_cycle", "period": orbit.period,
                      **{f"amplitude_{k}": v for k, v in orbit.amplitude.items()},
                      "max_multiplier": float(max(others)) if others else math.nan,
                      "status": "ok", "message": ""})
@@ -446,30 +559,45 @@ def _periodic_rows(system, names, points, options):
     return rows
 
 
+def _bvp_class(solution) -> str:
+    if solution.success:
+        return "solved"
+    return "accuracy_not_reached" if solution.discretely_solved else "unsolved"
+
+
 def _bvp_rows(system, names, points, options):
     from .solvers import solve
 
     bvp = system.bvp
+    accuracy = options["accuracy"]
+    fallback, budget = options.get("fallback", "auto"), options.get("fallback_budget")
+    reuse = not _fixes_discretization(bvp.solver_options)
     rows, previous = [], None
-    fallback = options.get("fallback", "auto")
     for point, values in points:
         row = {"point": int(point), **dict(zip(names, map(float, values)))}
         try:
             problem = bvp.replace(params={k: float(v) for k, v in zip(names, values)})
-            sol = None
-            if previous is not None:  # warm start from the chunk's previous point
-                sol = solve(problem, guess=previous, throw=False, fallback=None, estimate_error=False)
-            if sol is None or not sol.success:
-                sol = solve(problem, throw=False, fallback=fallback, fallback_budget=float(options.get("fallback_budget", 60.0)),
-                            estimate_error=False)
+
+            def warm(guess, discretization, problem=problem):
+                if discretization and not problem.unknowns:
+                    guess = guess.y_nodes  # the same nodes: no re-integration of the previous trajectory
+                return solve(problem, guess=guess, throw=False, fallback=None, accuracy=accuracy, **discretization)
+
+            def cold(problem=problem):
+                return solve(problem, throw=False, fallback=fallback, fallback_budget=budget, accuracy=accuracy)
+
+            sol, route = _solve_point(warm, cold, previous, reuse, accuracy)
         except CasbvpError as err:
             rows.append({**row, **_failed(point, names, values, err)})
             previous = None
             continue
-        rows.append({**row, "stability": "solved" if sol.success else "unsolved", "max_residual": sol.max_residual,
+        rows.append({**row, "stability": _bvp_class(sol), "max_residual": sol.max_residual,
                      "iterations": float(sol.stats.get("iterations", 0)),
                      **{f"{s}(a)": float(v) for s, v in zip(bvp.model.states, sol.y_a)},
+                     **_error_columns(sol, route),
                      "status": sol.status.value, "message": "" if sol.success else sol.message})
+        # Only a solution shown to the accuracy is a start for the next point: the discrete solution
+        # of a problem without one (RK4's v(a) ~ 1e5) would lead the warm start astray.
         previous = sol if sol.success else None
     return rows
 
@@ -477,8 +605,8 @@ def _bvp_rows(system, names, points, options):
 # -- running a sweep ------------------------------------------------------------------------------
 def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, seed: int = 0, out=None,
           resume: bool = False, workers: int | None = None, scheduler: str | None = None,
-          chunk_size: int | None = None, progress: bool = True, fallback: str | None = "auto",
-          fallback_budget: float = 60.0):
+          chunk_size: int | None = None, progress: bool = True, accuracy: float | None = None,
+          fallback: str | None = "auto", fallback_budget: float | None = None, time_limit: float | None = None):
     """Evaluate a problem over a parameter grid; one row per point.
 
     Parameters
@@ -499,17 +627,35 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         a Dask scheduler (``tcp://host:8786``).
     chunk_size : int, optional
         Points per task (default by ``what``); fixed by the grid, never by the scheduling.
+    accuracy : float, optional
+        ``bvp`` and ``periodic``: every point is solved to this estimated global error, as
+        :func:`casbvp.solve` and :func:`casbvp.periodic` decide it (default: the problem file's
+        ``[solver]`` or ``[periodic]`` accuracy, else 1e-8); a point is ``solved`` (or a classified
+        cycle) only when it is met.  Equilibria's eigenvalues and simulations take none.
+    fallback, fallback_budget
+        ``bvp``: :func:`casbvp.solve`'s fallback for a point the warm starts do not solve, bounded
+        by work like solve's; ``fallback_budget`` adds a time limit in seconds per point.
+    time_limit : float, optional
+        A wall-clock limit in seconds: no chunk starts after it (the chunks running finish), and
+        the sweep returns the points evaluated (``attrs["time_limit_reached"]``, ``attrs["points_left"]``);
+        with ``out``, ``resume`` evaluates the rest.
 
     Returns
     -------
     pandas.DataFrame
         ``point``, one column per swept parameter, ``stability`` (the class), the figures of
-        merit, ``status``, ``message``; sorted by point.  ``attrs``: ``what``, ``params``, ``seconds``,
-        ``points_per_second``.
+        merit, ``status``, ``message``; for ``bvp`` and ``periodic`` also ``error_estimate``,
+        ``step`` (s), ``solves``, ``seconds`` (the point's wall time) and ``start``
+        (``previous_step``: solved at once at the step the previous point ended on;
+        ``refined_step``: at the step that try's error estimate asked for; ``previous_solution``:
+        from its solution, the step refined from the default; ``cold``: as a single solve would).
+        Sorted by point.  ``attrs``: ``what``, ``params``, ``seconds``, ``points_per_second``,
+        ``accuracy``, ``starts`` (points per start) and ``solves`` (in all).
     """
     import pandas as pd
 
     started = time.perf_counter()
+    deadline = deadline_of(time_limit, None, started)
     if what not in WHATS:
         raise InputError(f"unknown --what {what!r}; expected one of: {', '.join(WHATS)}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
@@ -530,40 +676,99 @@ def sweep(problem, grid, what: str = "stability", *, lhs: int | None = None, see
         raise InputError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
     if resume and out is None:
         raise InputError("`resume` needs `out`, the dataset to resume")
-    options = {"fallback": fallback, "fallback_budget": fallback_budget}
+    options = _options(system, what, accuracy, fallback, fallback_budget)
     identity = _identity(spec, what, names, points, chunk_size, options)
     out = Path(out) if out is not None else None
-    done = _prepare_out(out, identity, resume)
+    try:
+        done = _prepare_out(out, identity, resume)
+    except OSError as err:
+        raise SweepWriteError(f"cannot write the sweep's description to {str(out)!r} ({err.strerror or err}); "
+                              "nothing was evaluated") from err
     chunks = [(c, points.iloc[i:i + chunk_size]) for c, i in enumerate(range(0, len(points), chunk_size))]
     todo = [(c, [(int(i), [float(v) for v in row]) for i, row in zip(frame["point"], frame[names].to_numpy(float))])
             for c, frame in chunks if c not in done]
     results = {}
+    # The limit is no part of what the sweep is (a resumed sweep may have another).
+    tasks = options if deadline is None else {**options, "deadline": wall(deadline)}
+    not_run = []
 
     def finished(chunk_id, rows):
+        if rows is None:
+            not_run.append(chunk_id)
+            return
         frame = pd.DataFrame(rows)
         if out is not None:
-            _write_part(out, chunk_id, frame)
+            try:
+                _write_part(out, chunk_id, frame)
+            except OSError as err:
+                complete = len(list(out.glob("part-*.parquet")))
+                raise SweepWriteError(f"cannot write the results of chunk {chunk_id} to {str(out)!r} "
+                                      f"({err.strerror or err}); the {complete} chunks in it are complete: make room "
+                                      "and run the same sweep with --resume for the rest") from err
         else:
             results[chunk_id] = frame
 
     bar = _bar(progress, total=len(points), initial=sum(len(f) for c, f in chunks if c in done), what=what)
     try:
         if scheduler is not None:
-            _run_dask(scheduler, spec, what, names, todo, options, finished, bar)
+            _run_dask(scheduler, spec, what, names, todo, tasks, finished, bar)
         else:
-            _run_local(workers, spec, what, names, todo, options, finished, bar)
+            _run_local(workers, spec, what, names, todo, tasks, finished, bar)
     finally:
         if bar is not None:
             bar.close()
-    if out is not None:
+    if out is not None and any(out.glob("part-*.parquet")):
         frame = pd.read_parquet(out)
-    else:
-        frame = pd.concat([results[c] for c in sorted(results)], ignore_index=True) if results else pd.DataFrame()
+    elif results:
+        frame = pd.concat([results[c] for c in sorted(results)], ignore_index=True)
+    else:  # nothing evaluated (the time limit passed before the first chunk)
+        frame = pd.DataFrame(columns=result_columns(system, names, what))
     frame = frame.sort_values("point", kind="stable").reset_index(drop=True)
     seconds = time.perf_counter() - started
-    frame.attrs.update(what=what, params=names, seconds=seconds, units=_units(system),
-                       points_per_second=(len(points) - sum(len(f) for c, f in chunks if c in done)) / max(seconds, 1e-9))
+    left = sum(len(f) for c, f in chunks if c in not_run)
+    frame.attrs.update(what=what, params=names, seconds=seconds, units=_units(system), time_limit=time_limit,
+                       time_limit_reached=bool(not_run), points_left=left,
+                       points_per_second=(len(points) - left - sum(len(f) for c, f in chunks if c in done))
+                       / max(seconds, 1e-9),
+                       accuracy=options.get("accuracy"))
+    if "start" in frame:  # counted over the whole dataset, resumed chunks included
+        frame.attrs.update(starts={k: int(v) for k, v in frame["start"].value_counts().items() if k},
+                           solves=int(np.nansum(frame["solves"].to_numpy(float))))
     return frame
+
+
+def _options(system, what, accuracy, fallback, fallback_budget) -> dict:
+    """What the evaluation of a point depends on beyond the problem and the grid (and what a resumed
+    sweep must share): the accuracy actually used, and the bvp fallback."""
+    from .solvers import check_accuracy
+    from .solvers.accuracy import DEFAULT_ACCURACY
+
+    if what in ("stability", "simulate"):
+        if accuracy is not None:
+            why = ("the eigenvalues of an equilibrium have no discretization to refine" if what == "stability" else
+                   "a simulation is classified by a factor of ten in its growth")
+            raise InputError(f"`accuracy` applies to sweeps of bvp and periodic points; --what {what} takes none "
+                             f"({why})")
+        return {}
+    if accuracy is None:
+        own = system.bvp.solver_options if what == "bvp" else system.periodic
+        accuracy = own.get("accuracy", DEFAULT_ACCURACY)
+    options = {"accuracy": check_accuracy(accuracy)}
+    if what == "bvp":
+        if fallback not in ("auto", None):
+            raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
+        if fallback_budget is not None and (isinstance(fallback_budget, bool)
+                                            or not isinstance(fallback_budget, (int, float))
+                                            or not math.isfinite(fallback_budget) or fallback_budget < 0):
+            raise InputError(f"`fallback_budget` must be None or a non-negative number of seconds, got "
+                             f"{fallback_budget!r}")
+        options.update(fallback=fallback, fallback_budget=None if fallback_budget is None else float(fallback_budget))
+    return options
+
+
+class SweepWriteError(CasbvpError):
+    """The results could not be written (a full disk): what is in ``out`` is complete, and the same
+    sweep with ``resume`` goes on from it."""
 
 
 def _axes(grid, lhs):
@@ -605,32 +810,69 @@ def _prepare_out(out: Path | None, identity: dict, resume: bool) -> set:
         if not meta.exists():
             raise InputError(f"{str(out)!r} has result files but no _sweep.json: not a casbvp sweep to resume")
         saved = json.loads(meta.read_text())
-        different = [k for k in identity if saved.get(k) != identity[k]]
+        different = [k for k in identity if k != "options" and saved.get(k) != identity[k]]
+        # Options by what this kind of sweep depends on: a stability map saved with the bvp
+        # fallback's settings (which never applied to it) is the same sweep; a bvp sweep saved
+        # without an accuracy (its points verified on the discrete equations only) is not.
+        saved_options = saved.get("options") or {}
+        different += [k for k, v in identity["options"].items() if saved_options.get(k) != v]
         if different:
             raise InputError(f"{str(out)!r} holds another sweep (different {', '.join(different)}): cannot resume it "
                              "with these settings")
         return {int(p.stem.split("-")[1]) for p in out.glob("part-*.parquet")}
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(meta, json.dumps(identity, indent=2) + "\n")
+    try:
+        _atomic_write(meta, json.dumps(identity, indent=2) + "\n")
+    except OSError:
+        if created:  # nothing evaluated, nothing left behind
+            out.rmdir()
+        raise
     return set()
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as handle:
-        handle.write(text)
-    os.replace(tmp, path)
+    write_atomically({path: lambda partial: Path(partial).write_text(text)})
+
+
+def write_atomically(writers: dict) -> None:
+    """``write(partial)`` for each ``path: write``, each into a temporary file beside its path (same
+    suffix, so a figure keeps its format; a leading dot, which Parquet readers skip), and all renamed
+    into place only once every one is written.  A failure while writing (a full disk) leaves every
+    old file as it was and removes the temporaries; no file in place is ever half-written, not even
+    after a kill (which may leave a hidden temporary)."""
+    partials = {}
+    try:
+        for path, write in writers.items():
+            path = Path(path)
+            partial = _new_file(path.parent, f".{path.stem}.", path.suffix)
+            partials[path] = partial
+            write(partial)
+        for path, partial in partials.items():
+            os.replace(partial, path)
+    finally:
+        for partial in partials.values():
+            if os.path.exists(partial):
+                os.unlink(partial)
+
+
+def _new_file(folder: Path, prefix: str, suffix: str) -> str:
+    """A new empty file of a name nobody else has, with the permissions the umask gives a file
+    (mkstemp's are 0600: the results would be readable by their owner alone)."""
+    import secrets
+
+    while True:
+        name = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return name
+        except FileExistsError:
+            continue
 
 
 def _write_part(out: Path, chunk_id: int, frame) -> None:
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".part-{chunk_id:06d}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        frame.to_parquet(tmp, engine="pyarrow", index=False)
-        os.replace(tmp, out / f"part-{chunk_id:06d}.parquet")
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_atomically({out / f"part-{chunk_id:06d}.parquet":
+                      lambda partial: frame.to_parquet(partial, engine="pyarrow", index=False)})
 
 
 def _bar(progress, total, initial, what):
@@ -653,7 +895,8 @@ def _run_local(workers, spec, what, names, todo, options, finished, bar):
         return
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(run_chunk, spec, what, names, points, options): (chunk_id, len(points))
                    for chunk_id, points in todo}
         try:
@@ -668,6 +911,54 @@ def _run_local(workers, spec, what, names, todo, options, finished, bar):
             for future in pending:
                 future.cancel()
             raise
+
+
+# prctl(2) option: the signal this process gets when its parent dies.
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(sweep_pid: int) -> None:
+    """Pool worker initializer: end this worker when the process that started it dies.
+
+    A SIGKILLed sweep runs no cleanup, and its workers would finish their chunks and then wait for
+    more for ever: each inherited the queues' ends too (fork), so none sees an end of file.  On Linux
+    the kernel itself kills the worker when its parent dies (``PR_SET_PDEATHSIG``): nothing polls,
+    and it acts at once even while the worker computes inside CasADi, where a watching thread would
+    wait for the GIL.  The signal follows the thread that forked the worker, and the pool's workers
+    are forked by the thread running the sweep, which shuts the pool down before it returns.
+    Elsewhere a daemon thread polls the parent's pid.  The parent is the sweep itself (fork, spawn)
+    or a fork server that exits with it; a sweep that died before this ran is caught by its pid.
+    """
+    parent = os.getppid()
+    if parent != sweep_pid and not _alive(sweep_pid):
+        os._exit(1)
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+            if os.getppid() != parent:  # it died before the call: no signal will come
+                os._exit(1)
+            return
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="casbvp-parent-watch", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process has the pid now: ours is gone
+        return False
+    return True
 
 
 def _run_dask(scheduler, spec, what, names, todo, options, finished, bar):
@@ -720,7 +1011,7 @@ def sweep_summary(frame):
 
 
 def _merit_column(frame):
-    for name in ("max_real_eig", "max_multiplier", "log10_growth", "max_residual"):
+    for name in ("max_real_eig", "max_multiplier", "log10_growth", "error_estimate", "max_residual"):
         if name in frame:
             return name
     return None
@@ -753,18 +1044,31 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     x = x or params[0]
     value = value or _merit_column(frame)
     failed = frame["status"].astype(str).isin(["failed", "no_equilibrium", "non_finite"]) | \
-        (frame["stability"] == "failed")
+        frame["stability"].isin(["failed", "unsolved"])
+    marked = "failed or unsolved" if (frame["stability"] == "unsolved").any() else "failed"
+    short = frame["stability"] == "accuracy_not_reached"
+    accuracy = frame.attrs.get("accuracy")
     if len(params) < 2 or y is None and len(params) < 2:
         fig, ax = plt.subplots(figsize=(8, 4))
         order = frame.sort_values(x)
-        columns = [c for c in frame.columns if c.startswith("amplitude_")][:2] or [value]
+        columns = [c for c in frame.columns if c.startswith("amplitude_") and c not in _RESERVED][:2] or [value]
         for column in columns:
             ax.plot(order[x], order[column], "o-", ms=3, label=column)
+        if columns == [value] and value in _ERROR_VALUES:  # errors span decades: against the accuracy
+            ax.set_yscale("log")
+            if accuracy:
+                ax.axhline(accuracy, color="tab:red", ls="--", lw=1, label=f"accuracy {accuracy:g}")
         if "period" in frame:
             twin = ax.twinx()
             twin.plot(order[x], order["period"], "s--", ms=3, color="tab:gray", label="period")
             twin.set_ylabel("period (s)")
-        ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", label="failed")
+        # At the bottom of the axes, whatever their scale: a failed point has no value to place it at.
+        if failed.any():
+            ax.plot(frame.loc[failed, x], np.zeros(int(failed.sum())), "kx", clip_on=False,
+                    transform=ax.get_xaxis_transform(), label=marked)
+        if short.any():
+            ax.plot(frame.loc[short, x], np.zeros(int(short.sum())), "ko", mfc="none", clip_on=False,
+                    transform=ax.get_xaxis_transform(), label="accuracy not reached")
         ax.set_xlabel(_label(frame, x))
         if len(columns) == 1:
             ax.set_ylabel(_label(frame, columns[0]))
@@ -777,6 +1081,15 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
     level = {"max_real_eig": 0.0, "max_multiplier": 1.0, "log10_growth": 0.0}.get(value)
     data = frame[[x, y, value]].astype(float)
+    label, boundary = _label(frame, value), "stability boundary"
+    if value in _ERROR_VALUES:  # decades, centred on the accuracy: the solved region's boundary
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logs = np.log10(data[value].to_numpy())
+        data[value] = np.where(np.isfinite(logs), logs, np.nan)
+        label, boundary = f"log10 {value}", f"accuracy {accuracy:g}" if accuracy else ""
+        level = math.log10(accuracy) if accuracy else None
+        if level is not None:
+            label += f" (white: the accuracy {accuracy:g})"
     xs, ys = np.unique(data[x]), np.unique(data[y])
     regular = len(xs) * len(ys) == len(data)
     values = data[value].to_numpy()
@@ -786,20 +1099,28 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     norm = None
     if level is not None and finite.any() and values[finite].min() < level < values[finite].max():
         norm = TwoSlopeNorm(vcenter=level, vmin=values[finite].min(), vmax=values[finite].max())
+    elif value in _ERROR_VALUES and level is not None and finite.any():
+        # All within the accuracy (or all above): still blue below it and red above, never the
+        # other way round.
+        norm = TwoSlopeNorm(vcenter=level, vmin=min(values[finite].min(), level - 1.0),
+                            vmax=max(values[finite].max(), level + 1.0))
     cmap = "coolwarm" if level is not None else "viridis"
     if regular:
         Z = data.pivot_table(index=y, columns=x, values=value).reindex(index=ys, columns=xs).to_numpy()
         mesh = ax.pcolormesh(xs, ys, Z, shading="nearest", cmap=cmap, norm=norm)
         if level is not None and np.isfinite(Z).any() and np.nanmin(Z) < level < np.nanmax(Z):
             contour = ax.contour(xs, ys, Z, levels=[level], colors="k", linewidths=1.6)
-            ax.clabel(contour, fmt={level: "stability boundary"}, fontsize=8)
+            ax.clabel(contour, fmt={level: boundary}, fontsize=8)
     else:
         mesh = ax.scatter(data[x], data[y], c=values, cmap=cmap, norm=norm, s=18)
         if level is not None and finite.sum() >= 3 and values[finite].min() < level < values[finite].max():
             ax.tricontour(data[x][finite], data[y][finite], values[finite], levels=[level], colors="k", linewidths=1.6)
-    fig.colorbar(mesh, ax=ax, label=_label(frame, value))
+    fig.colorbar(mesh, ax=ax, label=label)
     if failed.any():
-        ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label="failed")
+        ax.plot(frame.loc[failed, x], frame.loc[failed, y], "kx", ms=6, label=marked)
+    if short.any():
+        ax.plot(frame.loc[short, x], frame.loc[short, y], "ko", mfc="none", ms=7, label="accuracy not reached")
+    if failed.any() or short.any():
         ax.legend(fontsize=8, loc="upper right")
     ax.set_xlabel(_label(frame, x))
     ax.set_ylabel(_label(frame, y))
@@ -808,5 +1129,7 @@ def plot_map(frame, path=None, *, x=None, y=None, value=None, title=None):
     return _finish(fig, path)
 
 
+_ERROR_VALUES = ("error_estimate", "period_error", "worst_amplitude_error")
 _RESERVED = {"point", "stability", "status", "message", "max_real_eig", "frequency", "period", "max_multiplier",
-             "log10_growth", "final_amplitude", "max_residual", "iterations"}
+             "log10_growth", "final_amplitude", "max_residual", "iterations", "period_error", "worst_amplitude_error",
+             *_ERROR_COLUMNS}

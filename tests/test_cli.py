@@ -30,7 +30,8 @@ def test_solve_json(capsys):
 def test_not_solved_exits_1(capsys):
     code = main(["solve", "divergence-2dof", "--segments", "1", "--json", "--no-fallback"])
     summary = json.loads(capsys.readouterr().out)
-    assert code == 1 and summary["success"] is False and summary["status"] == "non_finite"
+    # non_finite or not_converged: decided at rounding level (tests/test_failures.py, ONE_SEGMENT_FAILURES)
+    assert code == 1 and summary["success"] is False and summary["status"] in ("non_finite", "not_converged")
 
 
 def test_flags_override_the_file(capsys):
@@ -154,11 +155,18 @@ def test_continue_command_with_hopf(tmp_path, capsys):
 def test_continue_command_bvp_and_exit_codes(capsys):
     assert main(["continue", "table10-set1-comb3-a", "--param", "homotopy:bc", "--to", "1", "--natural", "-q"]) == 1
     assert "natural continuation cannot pass a fold" in capsys.readouterr().out
+    assert main(["continue", "van-der-pol", "--param", "mu", "--to", "2", "--of", "bvp"]) == 2
+    assert "needs [interval] and [bc]" in capsys.readouterr().err
+
+
+# Slow (~60 s: 107 points over 100 s, each to the accuracy).  By default arclength passes the folds of
+# the same problem over 40 s in test_continuation.py::test_arclength_passes_the_folds_and_the_bvp_is_then_solved.
+@pytest.mark.slow
+def test_continue_command_bvp_passes_the_folds(capsys):
     assert main(["continue", "table10-set1-comb3-a", "--param", "homotopy:bc", "--to", "1", "--json", "-q"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["stop"] == ["target reached"]
-    assert main(["continue", "van-der-pol", "--param", "mu", "--to", "2", "--of", "bvp"]) == 2
-    assert "needs [interval] and [bc]" in capsys.readouterr().err
+    assert sum(1 for e in summary["events"][0] if e["kind"] == "fold") >= 2
 
 
 def test_continue_command_curve_over_a_sweep_map_and_labels(tmp_path, capsys):
@@ -188,6 +196,22 @@ def test_continue_command_curve_over_a_sweep_map_and_labels(tmp_path, capsys):
         assert main(["continue", "brusselator", "--param", "B", "--to", "3", "-q", *flags]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_continue_command_forced_response(tmp_path, capsys):
+    # The forced Duffing response keeps the forcing period 2π/ω and passes both folds.
+    out = tmp_path / "response"
+    code = main(["continue", "duffing-forced", "--of", "periodic", "--param", "omega", "--to", "2.5", "--out", str(out),
+                 "--json", "-q"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["stop"] == ["target reached"]
+    folds = [e["omega"] for e in summary["events"][0] if e["kind"] == "fold"]
+    assert folds == [pytest.approx(2.2119353, abs=1e-6), pytest.approx(1.4386701, abs=1e-6)]
+    branch = pd.read_csv(out / "branch.csv")
+    np.testing.assert_allclose(branch["period"], 2 * np.pi / branch["omega"], rtol=1e-13)
+    assert (out / "bifurcation.png").exists()
+    assert main(["periodic", "duffing-forced", "--phase", "integral"]) == 2
+    assert "--phase does not apply" in capsys.readouterr().err
 
 
 def test_bundled_problem_names_are_unique_by_file_name():

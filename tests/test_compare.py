@@ -111,7 +111,8 @@ def test_a_failed_reference_gives_nan_errors_and_says_why():
     failed = casbvp.solve(bvp, segments=1, throw=False, fallback=None)
     frame = casbvp.compare(bvp, ("kalnins-lestingi",), isolate=False, reference=failed)
     assert frame["success"].all() and frame["error"].isna().all()
-    assert not frame.attrs["reference"]["success"] and "non_finite" in frame.attrs["reference"]["message"]
+    # non_finite or not_converged: decided at rounding level (tests/test_failures.py, ONE_SEGMENT_FAILURES)
+    assert not frame.attrs["reference"]["success"] and f"({failed.status.value})" in frame.attrs["reference"]["message"]
     assert "NOT available" in comparison.format_table(frame)
 
 

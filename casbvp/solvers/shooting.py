@@ -15,6 +15,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from .._time_limit import expired
 from ..errors import InputError
 from ..integrators import make_flow
 
@@ -103,7 +104,8 @@ def jacobian_layout(n: int, M: int, q: int, r: int) -> tuple[np.ndarray, ...]:
 class Transcription:
     """The multiple-shooting system of one BVP for one integrator and segment count."""
 
-    def __init__(self, bvp, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None, jit=False):
+    def __init__(self, bvp, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None, jit=False,
+                 h_omega=None):
         started = time.perf_counter()
         self.bvp = bvp
         model = bvp.model
@@ -128,10 +130,11 @@ class Transcription:
                 omega, _ = bvp.horizon_rates()
             except InputError:
                 omega = 0.0
-        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit))
+        h_omega = None if step is not None else h_omega  # a given step wins
+        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit), h_omega)
         self.flow, self.step_note, self.jit_note, self.compile_report = _flow_for(
             model, key, lambda: make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
-                                          sens_index=self.unknown_index, omega_max=omega), jit)
+                                          sens_index=self.unknown_index, omega_max=omega, h_omega=h_omega), jit)
         self._bc = bvp.bc_derivatives()
         self._bc_values = bvp.bc_numeric()
         self.n_rows_bc = self._bc.size1_out(0)
@@ -236,7 +239,13 @@ class Transcription:
         elif isinstance(guess, str):
             raise InputError(f"unknown guess {guess!r}; expected 'zeros', 'simulate', a number, an array, a callable or a Solution")
         elif hasattr(guess, "y_nodes") and callable(guess):
-            Y = np.asarray(guess(t), dtype=float)
+            nodes = getattr(guess, "t_nodes", None)
+            if nodes is not None and np.shape(nodes) == t.shape and np.array_equal(nodes, t):
+                # A solution on these very nodes (a refined step starts from the last one): its node
+                # states, not a re-integration of every segment from them.
+                Y = np.array(guess.y_nodes, dtype=float)
+            else:
+                Y = np.asarray(guess(t), dtype=float)
             known = getattr(guess, "params", {})
             p_unknown = np.array([known.get(name, bvp.unknowns[name]) for name in bvp.unknowns], dtype=float)
         elif callable(guess):
@@ -281,15 +290,25 @@ def _simulated(guess) -> bool:
 
 def simulate_nodes(flow, y0: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Node states of the IVP from ``y0`` with the flow map, segment after segment."""
+    return simulate_nodes_until(flow, y0, q, None)[0]
+
+
+def simulate_nodes_until(flow, y0: np.ndarray, q: np.ndarray, deadline: float | None) -> tuple[np.ndarray, int | None]:
+    """:func:`simulate_nodes` that starts no segment past ``deadline`` (a ``time.perf_counter()``
+    value): the node states (NaN from where it stopped) and the index of the first node not
+    computed for the deadline (None when it was not reached)."""
     M, n = flow.n_segments, flow.n
     Y = np.empty((n, M + 1))
     Y[:, 0] = y0
     for i in range(M):
+        if expired(deadline):
+            Y[:, i + 1:] = np.nan
+            return Y, i + 1
         Y[:, i + 1] = flow.propagate_one(Y[:, i], i, q)
         if not np.all(np.isfinite(Y[:, i + 1])):
             Y[:, i + 1:] = np.nan
             break
-    return Y
+    return Y, None
 
 
 def _vector(value, n: int, what: str) -> np.ndarray:
