@@ -282,6 +282,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--out", help="directory for trajectory.csv, residuals.csv, fit.png and summary.json")
     fit.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     fit.add_argument("-v", "--verbose", action="count", default=0, help="print the iteration log on stderr")
+    _add_time_limit(fit, "no iteration or refinement starts after it, and the last iterate is kept (status time_limit)")
 
     rep = sub.add_parser("reproduce", help="solve every case of the thesis and write trajectories, figures and a summary",
                          epilog="Exit codes: 0 every selected case solved and verified, 1 some not, 2 bad input.")
@@ -1090,7 +1091,7 @@ def _fit(args) -> int:
     options = {"integrator": args.integrator, "step": args.step, "max_iter": args.max_iter, "method": args.method}
     result = fit(system.model, args.data, estimate_from_text(args.estimate), initial=initial_from_text(args.initial),
                  weights=weights_from_text(args.weight), params=_overrides(args.param, system), inputs=system.inputs,
-                 interval=interval, title=f"{system.title}: fit", verbose=args.verbose,
+                 interval=interval, title=f"{system.title}: fit", verbose=args.verbose, time_limit=args.time_limit,
                  **{k: v for k, v in options.items() if v is not None})
     summary = result.summary()
     summary["wall_time"] = time.perf_counter() - started

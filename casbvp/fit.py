@@ -72,6 +72,7 @@ class FitStatus(Enum):
     ACCURACY_NOT_REACHED = "accuracy_not_reached"
     MAX_ITER = "max_iter"
     NOT_CONVERGED = "not_converged"
+    TIME_LIMIT = "time_limit"
     NO_PROGRESS = "no_progress"
     NON_FINITE = "non_finite"
 
@@ -87,6 +88,8 @@ class FitStatus(Enum):
                         "tighten the bounds",
             "not_converged": "IPOPT's point does not meet casbvp's optimality and continuity conditions: raise "
                              "max_iter, or use method='gauss-newton' from it",
+            "time_limit": "the time limit was reached first: what is kept is the last iterate, not an estimate; "
+                          "allow more time, or start nearer",
             "no_progress": "no step decreased the merit function: start nearer, try method='ipopt' (its filter "
                            "line search), or check that the model can describe the data",
             "non_finite": "the trajectory is not finite at the start: start nearer or use a smaller step",
@@ -292,7 +295,7 @@ def _weights(weights, data: _Data, model: Model) -> np.ndarray:
 def fit(model: Model, data, estimate, *, initial="free", weights=None, params=None, inputs=None, interval=None,
         integrator: str = "rk4", step: float | None = None, tol: float = 1e-9, integration_error: float = 0.01,
         max_iter: int = 50, method: str = "gauss-newton", guess: str | None = None, title: str | None = None,
-        verbose: int = 0) -> FitResult:
+        time_limit: float | None = None, verbose: int = 0) -> FitResult:
     """Estimate model parameters (and the initial state) from measurements.
 
     Parameters
@@ -341,6 +344,10 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
         simulation at the start values); ``"simulate"``: every state from a simulation from the
         data's first point -- what single shooting starts from.
     title : str, optional
+    time_limit : float, optional
+        A wall-clock limit in seconds: no Gauss-Newton iteration or refinement starts after it (IPOPT
+        gets what is left as its ``max_wall_time``); the last iterate is kept, with the status
+        ``time_limit``.
     verbose : int
         > 0 prints one line per iteration on stderr.
 
@@ -348,7 +355,10 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
     -------
     FitResult
     """
+    from ._time_limit import deadline_of, expired
+
     started = time.perf_counter()
+    deadline = deadline_of(time_limit, start=started)
     if not isinstance(model, Model):
         raise InputError(f"`model` must be a casbvp Model, got {type(model).__name__}")
     if integrator not in FIT_INTEGRATORS:
@@ -405,14 +415,14 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
     while True:
         flow, note = problem.flow(step, omega, steps)
         if method == "ipopt":
-            Y, p, backend = _ipopt(problem, flow, Y, p, tol, max_iter, verbose)
+            Y, p, backend = _ipopt(problem, flow, Y, p, tol, max_iter, verbose, deadline)
             backends.append(backend)
             # casbvp's own check of IPOPT's point: the Gauss-Newton conditions, and no step taken.
-            outcome = _gauss_newton(problem, flow, Y, p, tol, 0, log, verbose)
+            outcome = _gauss_newton(problem, flow, Y, p, tol, 0, log, verbose, None)
             if outcome["status"] is FitStatus.MAX_ITER:
-                outcome["status"] = FitStatus.NOT_CONVERGED
+                outcome["status"] = FitStatus.TIME_LIMIT if expired(deadline) else FitStatus.NOT_CONVERGED
         else:
-            outcome = _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose)
+            outcome = _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose, deadline)
         total_iterations += outcome["iterations"]
         Y, p = outcome["Y"], outcome["p"]
         if outcome["status"] not in (FitStatus.CONVERGED, FitStatus.NOT_IDENTIFIABLE):
@@ -423,6 +433,8 @@ def fit(model: Model, data, estimate, *, initial="free", weights=None, params=No
                             "iterations": outcome["iterations"], "error_ratio": check["ratio"],
                             "trusted": check["trusted"]})
         if check["ok"] or step is not None or len(refinements) > _MAX_REFINEMENTS:
+            break
+        if expired(deadline):  # the integration error is reported as not reached
             break
         from .solvers.accuracy import TARGET
 
@@ -714,9 +726,11 @@ def _converged_step(z: np.ndarray, se: np.ndarray, values: np.ndarray) -> bool:
     return bool(np.all(np.abs(z) <= limit))
 
 
-def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose) -> dict:
+def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose, deadline) -> dict:
     """Generalized Gauss-Newton from (Y, p) on this flow; the outcome at the last accepted point."""
     import sys
+
+    from ._time_limit import expired
 
     Y, p = Y.copy(), p.copy()
     n0 = len(problem.free0)
@@ -747,6 +761,9 @@ def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose) -> dict:
             status = FitStatus.NOT_IDENTIFIABLE if np.any(stats["undetermined"][n0:]) else FitStatus.CONVERGED
             break
         if iteration == max_iter:
+            break
+        if expired(deadline):
+            status = FitStatus.TIME_LIMIT
             break
         h = float(np.sum(np.abs(lin.c)))
         accepted = False
@@ -790,7 +807,7 @@ def _gauss_newton(problem, flow, Y, p, tol, max_iter, log, verbose) -> dict:
             "active": active, "z": z}
 
 
-def _ipopt(problem, flow, Y, p, tol, max_iter, verbose):
+def _ipopt(problem, flow, Y, p, tol, max_iter, verbose, deadline):
     """IPOPT on the multiple-shooting problem: the node states and the parameters are the variables,
     continuity the equality constraints, 1/2·|r|² the objective; warm-started from (Y, p)."""
     import casadi as ca
@@ -808,6 +825,10 @@ def _ipopt(problem, flow, Y, p, tol, max_iter, verbose):
     options = {"ipopt.print_level": 5 if verbose else 0, "print_time": False, "ipopt.sb": "yes",
                "ipopt.max_iter": int(max_iter), "ipopt.tol": 1e-10, "ipopt.constr_viol_tol": tol * 1e-2,
                "error_on_fail": False, "show_eval_warnings": False}
+    if deadline is not None:
+        from ._time_limit import left
+
+        options["ipopt.max_wall_time"] = left(deadline)
     solver = ca.nlpsol("casbvp_fit_ipopt", "ipopt", {"x": w, "f": 0.5 * ca.sumsqr(r), "g": ca.vec(end - Y_sym[:, 1:])},
                        options)
     lbx, ubx = np.full(w.numel(), -np.inf), np.full(w.numel(), np.inf)

@@ -286,6 +286,15 @@ def test_iterations_run_out(chain):
     assert ipopt.status is FitStatus.NOT_CONVERGED and "Maximum_Iterations_Exceeded" in ipopt.message
 
 
+def test_a_time_limit_keeps_the_last_iterate(chain):
+    result = fit(chain["model"], chain["noisy"], BOUNDS, params=START, time_limit=1e-9)
+    assert result.status is FitStatus.TIME_LIMIT and not result.success
+    assert result.stats["iterations"] == 0  # stopped before the first step, at the start
+    assert result.estimates == START
+    with pytest.raises(casbvp.InputError, match="`time_limit` must be a positive number of seconds"):
+        fit(chain["model"], chain["noisy"], BOUNDS, time_limit=0)
+
+
 def test_a_trajectory_through_a_singularity_is_non_finite():
     model = casbvp.Model(["x"], {"x": "p/(x - 1)"}, {"p": 1.0})
     t = np.linspace(0.0, 2.0, 21)  # the data pass through x = 1, where the right-hand side is infinite
