@@ -1108,7 +1108,7 @@ def _fit(args) -> int:
         lo, hi = result.ci[k]
         interval_text = "n/a" if math.isnan(lo) else f"[{lo:.8g}, {hi:.8g}]"
         print(f"  {k:{width}s} {result.estimates[k]:13.8g} {_fmt(result.std_errors[k]):>11s}   {interval_text}")
-    print("  y(a): " + ", ".join(f"{s} {v:.6g}" + ("" if result.initial_std_errors[s] == 0 else
+    print("  y(a): " + ", ".join(f"{s} {v:.6g}" + ("" if not result.initial_std_errors[s] > 0 else  # held, or none
                                                     f" ± {_fmt(result.initial_std_errors[s])}")
                                  for s, v in result.initial_state.items()))
     print("  residuals: " + ", ".join(f"{s} rms {v['rms']:.3g}" for s, v in summary["residuals"].items()))

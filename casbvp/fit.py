@@ -912,6 +912,9 @@ def _result(problem, flow, outcome, check, note, refinements, log, iterations, s
         lin_ok = True
         cov, dof, rss, variance = stats["cov"], stats["dof"], stats["rss"], stats["variance"]
         ratio, nulls, undetermined, active = stats["ratio"], stats["null"], stats["undetermined"], outcome["active"]
+    if status not in (FitStatus.CONVERGED, FitStatus.NOT_IDENTIFIABLE, FitStatus.ACCURACY_NOT_REACHED):
+        # Not an optimum: the linearization there is no covariance of an estimate.
+        cov = np.full_like(cov, np.nan)
     known_sigma = data.sigma is not None
     quantile = float(special.ndtri(0.975) if known_sigma else special.stdtrit(max(dof, 1), 0.975))
     values = np.concatenate([Y[problem.free0, 0], p])
@@ -1012,7 +1015,8 @@ class FitResult:
         What a reader of the estimates must know: parameters not identifiable, strong correlations,
         bounds that hold a parameter, residuals inconsistent with the given sigmas or correlated in time.
     estimates, std_errors : dict
-        Estimated parameters and their standard errors (NaN where undetermined or at a bound).
+        Estimated parameters and their standard errors (NaN where undetermined or at a bound, and
+        all NaN when the iteration stopped short of an optimum: the estimates are then its last iterate).
     ci : dict of (float, float)
         95 % confidence intervals (Student t with the residual's degrees of freedom; normal when the
         data give standard deviations).

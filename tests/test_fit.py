@@ -282,6 +282,7 @@ def test_iterations_run_out(chain):
     result = fit(chain["model"], chain["noisy"], BOUNDS, params=START, max_iter=1)
     assert result.status is FitStatus.MAX_ITER and not result.success
     assert "raise max_iter" in result.message
+    assert all(math.isnan(v) for v in result.std_errors.values())
     ipopt = fit(chain["model"], chain["noisy"].iloc[::5], BOUNDS, params=START, method="ipopt", max_iter=1)
     assert ipopt.status is FitStatus.NOT_CONVERGED and "Maximum_Iterations_Exceeded" in ipopt.message
 
@@ -291,6 +292,8 @@ def test_a_time_limit_keeps_the_last_iterate(chain):
     assert result.status is FitStatus.TIME_LIMIT and not result.success
     assert result.stats["iterations"] == 0  # stopped before the first step, at the start
     assert result.estimates == START
+    # The last iterate is not an estimate: no standard errors, no intervals.
+    assert all(math.isnan(v) for v in result.std_errors.values())
     with pytest.raises(casbvp.InputError, match="`time_limit` must be a positive number of seconds"):
         fit(chain["model"], chain["noisy"], BOUNDS, time_limit=0)
 
