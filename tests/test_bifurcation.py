@@ -359,6 +359,10 @@ def rossler_branch():
     return orbit, casbvp.continuation(orbit, "c", to=3.5)
 
 
+# Slow (~12 s idle: the Rössler branch and scipy's monodromy at 1e-12 in a brentq).  By default
+# docs/bifurcation.md's examples run the Duffing folds and the pitchfork switch; this and the next
+# test show the period doubling against an independent computation.
+@pytest.mark.slow
 def test_period_doubling_of_the_rossler_orbit_against_its_monodromy(rossler_branch):
     from scipy.optimize import brentq
 
@@ -380,6 +384,8 @@ def test_period_doubling_of_the_rossler_orbit_against_its_monodromy(rossler_bran
     assert (before["stability"] == "stable").all() and (after["stability"] == "unstable").all()
 
 
+# Slow (~14 s idle: the doubled branch and scipy's second return map).
+@pytest.mark.slow
 def test_switch_at_the_period_doubling_onto_the_doubled_orbit(rossler_branch):
     orbit, branch = rossler_branch
     doubling = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"][0]
@@ -411,13 +417,10 @@ def test_switch_at_a_pitchfork_onto_the_other_branch():
         casbvp.continuation(model, "lam", to=1.0, switch={"kind": "fold", "lam": 0.0}, params={"lam": -1.0})
 
 
-def test_special_points_carry_the_eigenvalue_or_multiplier_that_crossed(duffing_response, rossler_branch):
+def test_special_points_carry_the_eigenvalue_or_multiplier_that_crossed(duffing_response):
     fold_model = casbvp.Model(["x"], lambda t, y, p: [p["mu"] - y["x"] ** 2], {"mu": 1.0})
     branch = casbvp.continuation(fold_model, "mu", to=-1.0, guess=[1.0])
     fold = [e for e in branch.attrs["events"] if e["kind"] == "fold"][0]
     assert abs(fold["eigenvalue"][0]) < 1e-4 and fold["eigenvalue"][1] == 0.0  # -2x at x ≈ 0
     for fold in [e for e in duffing_response.attrs["events"] if e["kind"] == "fold"]:
         assert fold["multiplier"] == [pytest.approx(1.0, abs=1e-6), 0.0]  # a cyclic fold: a multiplier through +1
-    _, rossler = rossler_branch
-    doubling = [e for e in rossler.attrs["events"] if e["kind"] == "period_doubling"][0]
-    assert doubling["multiplier"][0] == pytest.approx(-1.0, abs=1e-9)

@@ -81,6 +81,9 @@ def test_a_failing_method_keeps_its_row_next_to_a_solved_one():
     assert frame.attrs["reference"]["success"] and frame.attrs["reference"]["segments"] >= 80
 
 
+# Slow (~10 s idle: a whole comparison for one failing run).  By default every row of a comparison
+# is judged in test_scipy_is_compared_like_the_others_and_each_row_judged_by_its_error.
+@pytest.mark.slow
 def test_an_exception_inside_a_run_is_a_row():
     # A guess is user code, whose exceptions pass through solve unchanged; math.factorial can be
     # sent to the child (by name) and raises TypeError there on the array of node times.
@@ -195,6 +198,9 @@ def test_the_reference_is_solved_the_way_solve_would():
     assert row["reason"] in (f"no trajectory to measure ({status})", f"its trajectory is not finite ({status})")
 
 
+# Slow (~8 s idle: a full comparison from a stored guess).  By default the guess path of solve is
+# tested in test_cli.py and the comparison itself in test_cli_writes_the_three_files.
+@pytest.mark.slow
 def test_a_stored_guess_serves_the_rows_and_the_reference(tmp_path):
     # The guess a problem file stores (guess_file) is where `solve` starts, for the rows and for the
     # reference alike: newton then converges directly, without the fallback.

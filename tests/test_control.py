@@ -188,6 +188,9 @@ def test_optimal_control_beats_saturated_lqr_on_vdp(vdp_problem):
     assert result["lqr_cost"] / result["optimal_cost"] > 1.05  # saturation and the nonlinearity matter here
 
 
+# Slow (~14 s idle: two 4-DOF problems).  By default the LQR baseline is beaten on van der Pol in
+# test_optimal_control_beats_saturated_lqr_on_vdp.
+@pytest.mark.slow
 def test_optimal_control_beats_saturated_lqr_on_the_table16_chain():
     control = load_system("control/table16-set3-2dof").control
     result = lqr_comparison(control["problem"], **control["options"])
@@ -195,6 +198,9 @@ def test_optimal_control_beats_saturated_lqr_on_the_table16_chain():
     assert result["optimal_cost"] <= result["lqr_cost"]
 
 
+# Slow (~11 s idle: the 4-DOF chain on 400 intervals).  By default control to rest is checked on van
+# der Pol in test_vdp_brought_to_rest_with_unit_bound and its neighbours.
+@pytest.mark.slow
 def test_table16_chain_brought_to_rest():
     control = load_system("control/table16-set3-2dof").control
     sol = optimal_control(control["problem"], **control["options"])
@@ -421,6 +427,8 @@ def test_design_gradient_includes_the_equilibrium_shift(offset_oscillator):
     assert result.abscissa == pytest.approx(-math.sqrt(12), abs=1e-3)
 
 
+# Slow (~7 s idle).  By default the amplitude design runs in test_amplitude_design_matches_the_scaling_law.
+@pytest.mark.slow
 def test_amplitude_design_uses_the_given_parameters(damped_vdp):
     result = passive_design(damped_vdp, {"c": (0.0, 0.5)}, params={"mu": 2.0}, objective="amplitude",
                             max_evaluations=2, verify=SHORT_CHECK)
@@ -472,6 +480,9 @@ def test_guess_of_another_model_is_refused():
         optimal_control(ControlProblem(one, (0.0, 5.0), initial=start, umax=1.0), intervals=20, guess=first)
 
 
+# Slow (~10 s idle).  By default the control command's JSON contract is tested in
+# test_cli_json_contract_solved_and_infeasible.
+@pytest.mark.slow
 def test_cli_failed_resimulation_is_not_solved_and_json_survives_verbose(tmp_path):
     blowing = tmp_path / "blow.toml"
     blowing.write_text('[model]\nkind = "ode"\nstates = ["x", "v"]\ninputs = ["u"]\n[model.rhs]\nx = "v"\n'

@@ -237,6 +237,9 @@ def test_singular_linear_system(elimination):
     assert sol.stats["iterations"] == 0
 
 
+# Slow (~8 s idle).  By default the Kalnins-Lestingi loop is checked against exact and manufactured
+# solutions in the tests above.
+@pytest.mark.slow
 def test_no_globalization_needs_a_good_guess():
     # The thesis's damped case with cubic springs (Table 10 set 1, combination 4, case d, Table 9
     # conditions), one segment, h = 0.02 as in its problem file. Its solution starts at

@@ -46,6 +46,10 @@ def test_cvodes_and_rk4_multipliers_agree(vdp1):
     np.testing.assert_allclose(tight.log_multipliers, vdp1.log_multipliers, atol=1e-6)
 
 
+# Slow (~8 s idle: a CVODES orbit at tight tolerances).  By default multipliers are checked against
+# Liouville's formula on every orbit, and a complex pair's modulus against the Poincaré map's in
+# test_bifurcation.py::test_forced_response_at_a_labelled_frequency_against_the_poincare_map.
+@pytest.mark.slow
 def test_cvodes_and_rk4_complex_multipliers_agree():
     # A 2-DOF orbit has a complex pair of multipliers: the periodic iteration's 2x2 blocks.
     model = casbvp.load_system("hopf-2dof").model

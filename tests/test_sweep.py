@@ -72,6 +72,9 @@ def test_stability_boundary_matches_the_eigenvalue_crossing(problem, x, y):
     assert set(frame["stability"]) <= {"stable", "unstable", "marginal"}
 
 
+# Slow (~14 s idle: a Dask LocalCluster's start).  By default Dask's local workers run in
+# test_sweep_robustness.py::test_workers_end_when_the_sweep_is_killed, and the local pool here.
+@pytest.mark.slow
 def test_local_and_dask_give_the_same_results():
     grid = ["c[1]=0:1:30", "beta[1]=0:1:30"]
     local = sweep("table16-set3-comb1", grid, progress=False, workers=1, chunk_size=100)
@@ -89,6 +92,9 @@ def test_local_and_dask_give_the_same_results():
     np.testing.assert_allclose(bvp_dask["v1(a)"], bvp_local["v1(a)"], rtol=1e-9, atol=1e-12)
 
 
+# Slow (~12 s idle: a sweep killed midway and resumed).  By default --resume finishes a sweep a full
+# disk stopped in test_sweep_robustness.py::test_a_full_disk_while_writing_results_keeps_the_complete_chunks.
+@pytest.mark.slow
 def test_a_killed_sweep_resumes_with_every_point_once(tmp_path):
     out = tmp_path / "killed.parquet"
     command = [sys.executable, "-m", "casbvp.cli", "sweep", "table4-set1-fdv", "--what", "bvp", "--param",

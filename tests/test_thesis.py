@@ -152,6 +152,9 @@ def test_reproduce_a_selection(tmp_path, capsys):
     assert "selects no case" in capsys.readouterr().err
 
 
+# Slow (~8 s idle).  By default a reproduction's cases are kept as done or not in
+# test_hardening.py::test_a_reproduced_case_the_time_limit_cut_is_not_kept_as_done.
+@pytest.mark.slow
 def test_reproduce_resumes_finished_cases(tmp_path, capsys):
     out = tmp_path / "thesis"
     assert main(["reproduce", "thesis", "--only", "table6-set3-ivp", "--out", str(out), "--workers", "1", "-q"]) == 0
