@@ -543,14 +543,15 @@ def _amplitudes(solution, evaluate=None) -> dict:
                               max(4001, 40 * (len(solution.t_nodes) - 1) + 1))
 
 
-def refined_amplitudes(evaluate, T: float, states, samples: int) -> dict:
+def refined_amplitudes(evaluate, T: float, states, samples: int, values=None) -> dict:
     """Largest |state| over one period of ``evaluate(t) -> (n, len(t))``: the largest sample of a
     uniform grid, refined by Brent's method on the trajectory itself (the maximum of a smooth
-    function: the sampling error, quadratic in the spacing, is removed)."""
+    function: the sampling error, quadratic in the spacing, is removed).  ``values``: the grid's
+    samples when the caller has them already."""
     from scipy.optimize import minimize_scalar
 
     t = np.linspace(0.0, T, samples)
-    values = np.abs(evaluate(t))
+    values = np.abs(evaluate(t) if values is None else values)
     out = {}
     dt = t[1] - t[0]
     for k, state in enumerate(states):

@@ -374,10 +374,19 @@ class PeriodicFamily(_ShootingFamily):
     def _rebuilt(self, x):
         return self.accept(x)  # the reference orbit's conditions rebuilt with the new flow
 
-    def _multipliers(self, x):
-
+    def _floquet(self, x):
+        """The multipliers at x, kept for the point: its test functions, its row and its event read them."""
+        cached = getattr(self, "_floquet_of", None)
+        key = x.tobytes()
+        if cached is not None and cached[0] is self.tr and cached[1] == key:
+            return cached[2]
         Y, pu = self.tr.unpack(x)
-        return floquet_multipliers(self._blocks(x, Y, self.tr.q_of(pu))).values
+        multipliers = floquet_multipliers(self._blocks(x, Y, self.tr.q_of(pu)))
+        self._floquet_of = (self.tr, key, multipliers)
+        return multipliers
+
+    def _multipliers(self, x):
+        return self._floquet(x).values
 
     def tests(self, x):
         """Period doubling: det(M + I) = Π(1 + μ) changes sign when a real multiplier passes -1
@@ -485,14 +494,15 @@ class PeriodicFamily(_ShootingFamily):
             return self.tr.flow.dense(Y, q, np.mod(tau, 1.0))[:n]
 
         period = self.period_of(x)
-        amplitude = refined_amplitudes(orbit, 1.0, self.model.states, 20 * self.tr.M + 1)
+        samples = orbit(np.linspace(0.0, 1.0, 20 * self.tr.M + 1))
+        amplitude = refined_amplitudes(orbit, 1.0, self.model.states, samples.shape[1], values=samples)
         row = {self.name: float(x[-1]), "period": period}
         row.update({f"{s}(0)": float(v) for s, v in zip(self.model.states, Y[:n, 0])})
         row.update({f"amplitude_{s}": v for s, v in amplitude.items()})
         # The half peak-to-peak about the orbit's mean: what a gauge on an oscillating mass shows
         # when the rest position is offset (a mass on a belt, the Brusselator).
-        row.update({f"half_range_{s}": v for s, v in _half_ranges(orbit, self.model.states, 20 * self.tr.M + 1).items()})
-        multipliers = floquet_multipliers(self._blocks(x, Y, q))
+        row.update({f"half_range_{s}": float(0.5 * np.ptp(samples[k])) for k, s in enumerate(self.model.states)})
+        multipliers = self._floquet(x)
         if self.forced:
             # The forcing fixes the phase: no multiplier is 1 by construction, every one counts.
             trivial, verdict = None, _forced_verdict(multipliers.values)
@@ -549,9 +559,6 @@ class ForcedFamily(PeriodicFamily):
         return self.forcing_period(float(x[-1]))
 
     def _set_reference(self, Y, T, lam, shape):
-
-        n = self.model.n_states
-        eye = np.eye(n)
         lam_name = self.name
         periodicity = _conditions(self.model, None, T, None, None, None, autonomous=False)[0]
         states, names = self.scaled.states, self.scaled.param_names
@@ -559,7 +566,6 @@ class ForcedFamily(PeriodicFamily):
         def g(ya, yb, p_):
             return ca.vertcat(periodicity.residual(ya.vector, yb.vector, p_.vector, (states, names)), p_[lam_name] - lam)
 
-        del eye
         bvp = BVP(self.scaled, (0.0, 1.0), NonlinearBC(g), params={**self.params, self._constant_name: self.constant},
                   unknowns={self.name: lam}, inputs=self.inputs,
                   title=f"{self.model.name}: forced responses in {self.name}")
@@ -632,12 +638,6 @@ def forcing_period_rule(model: Model, param: str, params: dict, inputs, period: 
             return rule
     raise InputError(f"the forcing period changes with {param!r} in a way casbvp cannot infer (it is neither fixed, "
                      f"nor proportional to 1/{param} or to {param}): continue the forced response in another parameter")
-
-
-def _half_ranges(orbit, states, samples: int) -> dict:
-    """Half the peak-to-peak range of each state over one period, from a dense sampling."""
-    values = orbit(np.linspace(0.0, 1.0, samples))
-    return {state: float(0.5 * (values[k].max() - values[k].min())) for k, state in enumerate(states)}
 
 
 def _node_shape(Y):

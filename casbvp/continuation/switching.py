@@ -12,7 +12,7 @@ from ..periodic import PeriodicSolution
 from .families import EquilibriumFamily, PeriodicFamily
 
 
-def _kernel(J, size: int) -> np.ndarray:
+def _kernel(J) -> np.ndarray:
     """An orthonormal basis (columns) of the two right singular vectors of least singular value of
     the (N-1) x N Jacobian: its null space at a branch point."""
     dense = J.toarray() if hasattr(J, "toarray") else np.asarray(J)
@@ -82,12 +82,12 @@ def _switched(problem, param, event, *, params, inputs, segments, integrator, st
             # the flip direction; the former, from the period-1 family's own tangent, is the one to
             # leave (a projection of the flip vector alone would mix it in: the phase row).
             _, J1 = single.jacobian(x1)
-            tangent1 = _kernel(J1, x1.size)[:, -1]
+            tangent1 = _kernel(J1)[:, -1]
             tY, tpu = single.tr.unpack(tangent1)
             known = family.tr.pack(np.hstack([tY[:, :M], tY[:, :M], tY[:, M:]]), np.array([2 * tpu[0], tpu[1]]))
             flip = family.tr.pack(D2, np.zeros(2))
             _, J = family.jacobian(x)
-            K = _kernel(J, x.size)
+            K = _kernel(J)
             along = K.T @ known
             other = K @ np.array([-along[1], along[0]])
             other *= 1.0 if float(other @ flip) >= 0 else -1.0
@@ -101,7 +101,7 @@ def _switched(problem, param, event, *, params, inputs, segments, integrator, st
     else:
         raise InputError("`switch` needs the Model (equilibria) or a PeriodicSolution (orbits) the branch came from")
     _, J = family.jacobian(x)
-    K = _kernel(J, x.size)
+    K = _kernel(J)
     if known.shape != (x.size,):
         raise InputError("the branch point's tangent does not fit this problem: switch with the problem it came from")
     # The null-space direction orthogonal to the branch that was followed.
