@@ -5,6 +5,7 @@ globalized Newton method or IPOPT, and solutions checked by casbvp's own recompu
 """
 
 from .bc import LinearBC, NonlinearBC
+from .multipoint import MultipointBC
 from .comparison import compare
 from .errors import CasbvpError, ExpressionError, InputError, NotFoundError, ProblemFileError, SolveError
 from .fit import FitResult, FitStatus, fit
@@ -34,6 +35,7 @@ __all__ = [
     "InputError",
     "LQRBaseline",
     "LinearBC",
+    "MultipointBC",
     "METHODS",
     "Model",
     "NonlinearBC",

@@ -42,6 +42,23 @@ class BVP:
                  "source", "_p", "_u", "_unknown_index", "_bc_function", "_bc_scale", "_bc_derivatives",
                  "_bc_numeric", "_horizon_rates", "_affine")
 
+    def __new__(cls, model=None, interval=None, bc=None, **options):
+        from .multipoint import MultipointBC, MultipointBVP
+
+        # Conditions at interior times make a multipoint problem, solved as its pieces stacked;
+        # conditions at a and b only stay an ordinary BVP (converted in __init__).
+        if cls is BVP and isinstance(bc, MultipointBC) and isinstance(model, Model):
+            try:
+                a, b = interval
+                times, _ = bc.resolved(model, _finite_float(a, "interval start `a`"), _finite_float(b, "interval end `b`"))
+            except (TypeError, ValueError) as err:
+                if isinstance(err, InputError):
+                    raise
+                raise InputError(f"`interval` must be a pair (a, b), got {interval!r}") from None
+            if len(times) > 2:
+                return MultipointBVP(model, interval, bc, **options)
+        return super().__new__(cls)
+
     def __init__(self, model: Model, interval, bc, *, params: Mapping[str, float] | None = None,
                  unknowns: Mapping[str, float] | None = None, inputs: Mapping[str, float] | None = None,
                  title: str | None = None, solver_options: Mapping | None = None, source: str | None = None):
@@ -55,8 +72,12 @@ class BVP:
         b = _finite_float(b, "interval end `b`")
         if not a < b:
             raise InputError(f"interval must have a < b, got a = {a}, b = {b}")
+        from .multipoint import MultipointBC
+
+        if isinstance(bc, MultipointBC):
+            bc = bc.two_point(model, a, b)
         if not isinstance(bc, (LinearBC, NonlinearBC)):
-            raise InputError(f"`bc` must be a LinearBC or NonlinearBC, got {type(bc).__name__}")
+            raise InputError(f"`bc` must be a LinearBC, NonlinearBC or MultipointBC, got {type(bc).__name__}")
         bc.check_states(model.n_states)
 
         p = model.param_values(params)

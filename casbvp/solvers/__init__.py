@@ -129,6 +129,15 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     """
     started = time.perf_counter()
     if not isinstance(bvp, BVP):
+        from ..multipoint import MultipointBVP, solve_multipoint
+
+        if isinstance(bvp, MultipointBVP):  # its pieces stacked are a two-point problem solved here
+            return solve_multipoint(bvp, method=method, segments=segments, integrator=integrator, step=step,
+                                    rtol=rtol, atol=atol, tol=tol, accuracy=accuracy, max_iter=max_iter, guess=guess,
+                                    jit=jit, throw=throw, verbose=verbose, estimate_error=estimate_error,
+                                    fallback=fallback, fallback_budget=fallback_budget,
+                                    fallback_max_steps=fallback_max_steps, time_limit=time_limit, deadline=deadline,
+                                    **method_options)
         raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
     given = {"method": method, "segments": segments, "integrator": integrator, "step": step, "rtol": rtol,
              "atol": atol, "tol": tol, "accuracy": accuracy, "max_iter": max_iter, "guess": guess, "jit": jit}
