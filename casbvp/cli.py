@@ -1215,9 +1215,14 @@ def _report(solution, args, started) -> int:
         ends = ("y(a)", "y(b)")
         if solution.method == "simulate":  # the start and the end of the trajectory, at their times
             ends = tuple(f"y({t:g} s)" for t in (solution.t_nodes[0], solution.t_nodes[-1]))
-        print(f"  {'state':{width}s} {ends[0]:>14s} {ends[1]:>14s}")
-        for name, ya, yb in zip(solution.states, solution.y_a, solution.y_b):
-            print(f"  {name:{width}s} {ya:14.6g} {yb:14.6g}")
+        columns = [solution.y_a, solution.y_b]
+        interior = getattr(solution.bvp, "times", ())[1:-1]
+        if interior:  # a multipoint problem: the states at every time a condition is given
+            ends = (ends[0], *(f"y({t:g} s)" for t in interior), ends[1])
+            columns = list(solution.at_condition_times().T)
+        print(f"  {'state':{width}s} " + " ".join(f"{end:>14s}" for end in ends))
+        for i, name in enumerate(solution.states):
+            print(f"  {name:{width}s} " + " ".join(f"{column[i]:14.6g}" for column in columns))
         if args.out:
             print(f"  wrote {', '.join(summary['files'].values())}")
     return 0 if solution.success else 1

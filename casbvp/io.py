@@ -14,6 +14,7 @@ from pathlib import Path
 from .bc import LinearBC, NonlinearBC
 from .errors import InputError, ProblemFileError
 from .models import Model, chain, duffing, rayleigh, van_der_pol
+from .multipoint import MultipointBC
 from .problem import BVP
 
 MODEL_KINDS = ("chain", "ode", "van_der_pol", "rayleigh", "duffing")
@@ -409,23 +410,50 @@ def _model(section: dict, ode_params: dict) -> Model:
 
 def _conditions(section: dict, model: Model, n_unknowns: int):
     keys = set(section)
-    if keys & {"a", "b"}:
-        extra = keys - {"a", "b"}
+    if keys & {"a", "b", "at"}:
+        extra = keys - {"a", "b", "at"}
         if extra:
-            raise ProblemFileError(f"[bc] mixes named values [bc.a]/[bc.b] with {sorted(extra)}; use one form")
+            raise ProblemFileError(f"[bc] mixes named values [bc.a]/[bc.b]/[bc.at] with {sorted(extra)}; use one form")
         at_a = _section(section, "a", {}, prefix="bc.")
         at_b = _section(section, "b", {}, prefix="bc.")
-        return LinearBC.from_values(model, at_a, at_b, extra_rows=n_unknowns)
+        if "at" not in keys:
+            return LinearBC.from_values(model, at_a, at_b, extra_rows=n_unknowns)
+        # [bc.at."12.5"]: named values at interior (or end) times, a multipoint problem.
+        at = _section(section, "at", None, prefix="bc.")
+        values = {}
+        for when, table in at.items():
+            if not isinstance(table, dict):
+                raise ProblemFileError(f"[bc.at.\"{when}\"] must be a table of state = value, got {table!r}")
+            values[when] = {state: _number(value, f"bc.at.\"{when}\".{state}") for state, value in table.items()}
+        for end, table in (("a", at_a), ("b", at_b)):
+            if table:
+                values.setdefault(end, {}).update(table)
+        return MultipointBC(values)
     if "g" in keys:
         _check_keys(section, {"g"}, "[bc]")
         g = section["g"]
         if not isinstance(g, list) or not all(isinstance(item, str) for item in g):
             raise ProblemFileError("[bc] `g` must be a list of string expressions")
+        if any(_names_state_at_time(text, model) for text in g):
+            return MultipointBC(g=g)  # x1(12.5), v1(b): states at named times
         return NonlinearBC(g)
+    if "times" in keys:
+        _check_keys(section, {"times", "A", "C"}, "[bc]")
+        if not {"A", "C"} <= keys:
+            raise ProblemFileError("[bc] rows at several times need `times`, `A` (one matrix per time) and `C`")
+        return MultipointBC(times=section["times"] if isinstance(section["times"], list) else [section["times"]],
+                            A=section["A"], C=section["C"])
     if keys >= {"A", "B", "C"}:
         _check_keys(section, {"A", "B", "C"}, "[bc]")
         return LinearBC(section["A"], section["B"], section["C"])
-    raise ProblemFileError("[bc] must have [bc.a]/[bc.b] named values, A/B/C matrices, or g expressions")
+    raise ProblemFileError("[bc] must have [bc.a]/[bc.b] (and [bc.at.\"t\"]) named values, A/B/C matrices, "
+                           "times/A/C rows, or g expressions")
+
+
+def _names_state_at_time(text: str, model: Model) -> bool:
+    from .multipoint import _state_at_time
+
+    return bool(_state_at_time(model.states).search(text))
 
 
 def _solver(section: dict, source: str | None = None, model: Model | None = None) -> dict:

@@ -155,6 +155,9 @@ def plot_xt(solution, path=None, *, t=None):
         ax.set_ylabel(model.state_label(x_name))
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="k", lw=0.5)
+        for j, when in enumerate(getattr(solution.bvp, "times", ())[1:-1]):
+            # A multipoint problem's interior condition times, where its pieces meet.
+            ax.axvline(when, color="tab:green", lw=0.8, ls=":", label="condition time" if j == 0 else None)
     axes[-1, 0].set_xlabel("t (s)")
     # Outside the axes, so it never hides the end of a curve.
     axes[0, 0].legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, fontsize=8, frameon=False)

@@ -270,6 +270,7 @@ class Solution:
             "method": self.method,
             "y_a": dict(zip(self.states, map(_json_float, self.y_a))),
             "y_b": dict(zip(self.states, map(_json_float, self.y_b))),
+            **self._states_at_condition_times(),
             "unknowns": {k: _json_float(v) for k, v in self.unknowns.items()},
             "max_residual": _json_float(self.max_residual),
             "tol": self.tol,
@@ -283,6 +284,26 @@ class Solution:
             "segments": len(self.t_nodes) - 1,
             "stats": _jsonable(stats),
         }
+
+    def at_condition_times(self) -> np.ndarray:
+        """States at the times of a multipoint problem's conditions, shape (n_states, len(times)):
+        the node states there, which the conditions were checked on (each such time is a node)."""
+        times = np.asarray(getattr(self.bvp, "times", (self.a, self.b)), dtype=float)
+        index = np.clip(np.searchsorted(self.t_nodes, times), 0, self.t_nodes.size - 1)
+        values = self.y_nodes[:, index].copy()
+        off = self.t_nodes[index] != times
+        if off.any():
+            values[:, off] = self(times[off])
+        return values
+
+    def _states_at_condition_times(self) -> dict:
+        """``y_at``: the states at every time of a multipoint problem's conditions (none else)."""
+        times = getattr(self.bvp, "times", ())
+        if len(times) <= 2:
+            return {}
+        values = self.at_condition_times()
+        return {"y_at": [{"t": float(t), **dict(zip(self.states, map(_json_float, values[:, j])))}
+                         for j, t in enumerate(times)]}
 
     def plot(self, path=None, *, t=None):
         """x-t curves, one panel per mass (or per state for a generic model)."""
