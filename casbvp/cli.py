@@ -454,7 +454,8 @@ def _simulate(args) -> int:
         except ValueError:
             raise InputError(f"--y0 must be {n} comma-separated numbers, got {args.y0!r}") from None
     else:
-        y0 = bvp.bc.state_at_a(np.zeros(n)) if isinstance(bvp.bc, LinearBC) else np.zeros(n)
+        start = bvp.bc if isinstance(bvp.bc, LinearBC) else bvp if hasattr(bvp, "state_at_a") else None  # multipoint
+        y0 = start.state_at_a(np.zeros(n)) if start is not None else np.zeros(n)
     # The file's [solver] integrator settings apply to its IVP too; flags override them.
     options = {k: v for k, v in bvp.solver_options.items() if k in ("integrator", "step", "segments", "rtol", "atol")}
     options.update({k: v for k, v in (("integrator", args.integrator), ("step", args.step), ("segments", args.segments))

@@ -194,8 +194,10 @@ def compare(bvp, methods=DEFAULT_METHODS, *, segments=None, integrator="rk4", st
     from .problem import BVP
     from .solvers import METHODS
 
+    from .multipoint import MultipointBVP
+
     started = time.perf_counter()
-    if not isinstance(bvp, BVP):
+    if not isinstance(bvp, (BVP, MultipointBVP)):
         raise InputError(f"`bvp` must be a casbvp BVP, got {type(bvp).__name__}")
     methods = _check_methods(methods, METHODS)
     common = _check_settings(segments=segments, integrator=integrator, step=step, tol=tol)
@@ -426,6 +428,11 @@ def _same_model_and_conditions(bvp, fresh) -> bool:
     values (interval, parameters, unknowns, inputs) are sent to the child anyway."""
     from .bc import LinearBC, NonlinearBC
 
+    stacked, fresh_stacked = getattr(bvp, "stacked", None), getattr(fresh, "stacked", None)
+    if (stacked is None) != (fresh_stacked is None):
+        return False
+    if stacked is not None:  # multipoint: the same times and the same stacked conditions
+        return bvp.times == fresh.times and _same_model_and_conditions(stacked, fresh_stacked)
     m, f = bvp.model, fresh.model
     if (m.states, m.param_names, m.inputs) != (f.states, f.param_names, f.inputs) or str(m.f) != str(f.f):
         return False
@@ -634,7 +641,8 @@ def _reference(bvp, source, results, segments, times, notes, accuracy=None, dead
     default = bvp.solver_options.get("segments")
     if default is None:
         try:
-            default = default_segments(bvp)
+            # A multipoint problem's count is over all its pieces, as its Solution's is.
+            default = default_segments(getattr(bvp, "stacked", bvp)) * getattr(bvp, "n_pieces", 1)
         except InputError:
             default = 1
     count = int(max([default, segments or 1, *counts]))

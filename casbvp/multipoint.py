@@ -68,7 +68,8 @@ class MultipointBC:
       (indexable by name) and ``p`` the parameters.
 
     Used with ``casbvp.BVP(model, (a, b), bc)``: every time must lie in [a, b]; interior times
-    become shooting nodes.  With conditions only at a and b it is an ordinary two-point problem.
+    become shooting nodes.  ``segments`` then counts the segments over [a, b], shared equally by
+    the pieces between the times (rounded up).  With conditions only at a and b it is an ordinary two-point problem.
     """
 
     kind = "multipoint"
@@ -364,6 +365,32 @@ class MultipointBVP:
         return MultipointBVP(fields.pop("model"), fields.pop("interval"), fields.pop("bc"), **fields)
 
     # -- between the pieces and [a, b] ---------------------------------------------------------
+    def stacked_parameter(self, param):
+        """A continuation parameter in the stack's names: a condition value ``x2(12.5)`` is the
+        start value of its piece (``x2_piece2(a)``), ``v1(b)`` the last piece's end value; model
+        parameters keep their names."""
+        if not isinstance(param, str):
+            return param
+        match = re.fullmatch(r"\s*(?P<state>[A-Za-z_][A-Za-z0-9_]*(\[[0-9]+\])?)\s*\((?P<when>[^()]*)\)\s*", param)
+        if not match or match.group("state") not in self.model.states:
+            return param
+        key = _time_key(match.group("when"), f"time of {param!r}")
+        t = self.a if key == "a" else self.b if key == "b" else float(key)
+        if t not in self.times:
+            listed = ", ".join(f"{when:g}" for when in self.times)
+            raise InputError(f"no condition is given at t = {t:g} for {param!r}; condition times are {listed}")
+        k = self.times.index(t)
+        piece, end = (k, "a") if k < self.n_pieces else (k - 1, "b")
+        return f"{_stacked_name(match.group('state'), piece)}({end})"
+
+    def states_at_times(self, Z: np.ndarray):
+        """(label, states) at every condition time, read off the stack's node states ``Z``: a
+        piece's start node, and the last piece's end for b."""
+        n, K = self.n_states, self.n_pieces
+        for k, t in enumerate(self.times):
+            label = "a" if k == 0 else "b" if k == K else f"{t:g}"
+            yield label, (Z[k * n:(k + 1) * n, 0] if k < K else Z[(K - 1) * n:, -1])
+
     def piece_of(self, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, self.n_pieces - 1)
 
@@ -387,6 +414,19 @@ class MultipointBVP:
         raise InputError(f"a multipoint problem's guess must be 'zeros', 'simulate', a number, a state vector of "
                          f"{self.n_states} entries, a callable of t or a Solution, got {guess!r}")
 
+    def state_at_a(self, free: np.ndarray) -> np.ndarray:
+        """The state closest to ``free`` that meets the linear conditions on y(a) alone (the start
+        of the IVP through them)."""
+        y0 = np.asarray(free, dtype=float).copy()
+        conditions = self.bc.resolved(self.model, self.a, self.b)[1]
+        if conditions.linear:
+            at_a = conditions.A[0]
+            later = np.any(np.any(conditions.A[1:] != 0, axis=2), axis=0)
+            rows = np.flatnonzero(np.any(at_a != 0, axis=1) & ~later)
+            if rows.size:
+                y0 = y0 + np.linalg.pinv(at_a[rows]) @ (conditions.C[rows] - at_a[rows] @ y0)
+        return y0
+
     def _read_on_pieces(self, function):
         starts, ratios = np.asarray(self.times[:-1]), self.lengths / self.span
 
@@ -408,13 +448,7 @@ class MultipointBVP:
             free = np.asarray(guess[1], dtype=float).reshape(-1)
             if free.shape != (self.n_states,) or not np.all(np.isfinite(free)):
                 raise InputError(f"free values of the simulated guess must be {self.n_states} finite numbers")
-        y0 = free.copy()
-        conditions = self.bc.resolved(self.model, self.a, self.b)[1]
-        if conditions.linear:
-            at_a = conditions.A[0]
-            rows = np.flatnonzero(np.any(at_a != 0, axis=1) & ~np.any(np.any(conditions.A[1:] != 0, axis=2), axis=0))
-            if rows.size:
-                y0 = y0 + np.linalg.pinv(at_a[rows]) @ (conditions.C[rows] - at_a[rows] @ y0)
+        y0 = self.state_at_a(free)
         run = simulate(self.model, y0, (self.a, self.b), params=dict(self.params), inputs=dict(self.inputs))
         if not run.success:
             return np.tile(y0, self.n_pieces)
@@ -528,6 +562,10 @@ def solve_multipoint(problem: MultipointBVP, *, guess=None, throw: bool = True, 
         guess = problem.solver_options.get("guess")
         if guess is None and problem.solver_options.get("guess_file") is not None:
             guess = StoredGuess(problem.solver_options["guess_file"], problem.model)
+    segments = options.get("segments")
+    if isinstance(segments, (int, np.integer)) and not isinstance(segments, bool) and segments > 0:
+        # The count is over [a, b], as the returned Solution's is: each piece gets its share.
+        options["segments"] = -(-int(segments) // problem.n_pieces)
     stacked = solve(problem.stacked, guess=problem.stacked_guess(guess), throw=False, **options)
     solution = problem.unstacked(stacked)
     if throw and not solution.success:

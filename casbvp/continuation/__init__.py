@@ -258,6 +258,18 @@ def _fixed_settings(integrator, step, rtol, atol) -> frozenset:
 def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None,
             accuracy=None, start=None):
 
+    from ..multipoint import MultipointBVP
+
+    if isinstance(problem, MultipointBVP):
+        # Its stack is the two-point problem followed; a condition value x2(12.5) is one of the
+        # stack's boundary values, and the rows are read back at the problem's own times.
+        if isinstance(segments, (int, np.integer)) and not isinstance(segments, bool) and segments > 0:
+            segments = -(-int(segments) // problem.n_pieces)
+        family, x0 = _family(problem.stacked, problem.stacked_parameter(param), guess=problem.stacked_guess(guess),
+                             segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, tol=tol,
+                             params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy, start=start)
+        family.multipoint, family.name = problem, param
+        return family, x0
     if isinstance(problem, PeriodicSolution):
         if param not in problem.params:
             raise InputError(f"unknown parameter {param!r} to continue in; expected one of: {', '.join(problem.params)}")

@@ -327,9 +327,14 @@ class BVPFamily(_ShootingFamily):
     def describe(self, x):
         Y, pu = self.tr.unpack(x)
         row = {self.name: float(x[-1])}
-        states = self.bvp.model.states
-        row.update({f"{s}(a)": float(v) for s, v in zip(states, Y[:, 0])})
-        row.update({f"{s}(b)": float(v) for s, v in zip(states, Y[:, -1])})
+        multipoint = getattr(self, "multipoint", None)
+        if multipoint is None:
+            states = self.bvp.model.states
+            row.update({f"{s}(a)": float(v) for s, v in zip(states, Y[:, 0])})
+            row.update({f"{s}(b)": float(v) for s, v in zip(states, Y[:, -1])})
+        else:
+            for label, values in multipoint.states_at_times(Y):
+                row.update({f"{s}({label})": float(v) for s, v in zip(multipoint.model.states, values)})
         row.update({name: float(v) for name, v in zip(self.bvp.unknowns, pu[:-1])})
         row["max_abs_state"] = float(np.max(np.abs(Y)))
         row["residual"] = float(np.max(np.abs(self.residual(x) * self.row_weights(x))))
