@@ -408,11 +408,23 @@ class MultipointBVP:
             return self._simulated(guess)
         if callable(guess) or isinstance(guess, StoredGuess):
             return self._read_on_pieces(guess)
-        array = np.asarray(guess, dtype=float) if not isinstance(guess, (dict, set, str)) else None
-        if array is not None and array.shape == (self.n_states,):
-            return np.tile(array, self.n_pieces)
+        try:
+            array = np.asarray(guess, dtype=float) if not isinstance(guess, (dict, set, str)) else None
+        except (TypeError, ValueError):
+            array = None
+        n, K = self.n_states, self.n_pieces
+        if array is not None and array.shape == (n,):
+            return np.tile(array, K)
+        if array is not None and array.ndim == 2 and array.shape[0] == n and (array.shape[1] - 1) % K == 0 \
+                and array.shape[1] > 1:
+            # Node states as a Solution of this problem holds them (y_nodes): piece k's nodes are
+            # k·M … (k+1)·M, the stack's own nodes, read back without re-integration.
+            M = (array.shape[1] - 1) // K
+            return np.vstack([array[:, k * M:(k + 1) * M + 1] for k in range(K)])
+        what = f"an array of shape {array.shape}" if array is not None else repr(guess)[:80]
         raise InputError(f"a multipoint problem's guess must be 'zeros', 'simulate', a number, a state vector of "
-                         f"{self.n_states} entries, a callable of t or a Solution, got {guess!r}")
+                         f"{n} entries, node states of shape ({n}, K·M + 1) for K = {K} pieces, a callable of t "
+                         f"or a Solution, got {what}")
 
     def state_at_a(self, free: np.ndarray) -> np.ndarray:
         """The state closest to ``free`` that meets the linear conditions on y(a) alone (the start
