@@ -516,6 +516,18 @@ def _stacked_name(state: str, piece: int) -> str:
 
 
 def _stacked_model(model: Model, times: Sequence[float], span: float) -> Model:
+    """The stack's model, one per model and times: a sweep or continuation that changes only
+    values reuses it, and with it the flow maps built and compiled for it (cached on the model)."""
+    cache = model.__dict__.setdefault("_stacked_models", {})
+    key = tuple(float(t) for t in times)
+    if key not in cache:
+        if len(cache) >= 8:
+            cache.pop(next(iter(cache)))
+        cache[key] = _build_stacked_model(model, times, span)
+    return cache[key]
+
+
+def _build_stacked_model(model: Model, times: Sequence[float], span: float) -> Model:
     n, K = model.n_states, len(times) - 1
     starts = np.asarray(times[:-1], dtype=float)
     ratios = np.diff(times) / span
