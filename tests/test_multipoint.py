@@ -209,3 +209,22 @@ def test_problem_file_with_a_time_outside_the_interval_exits_2_and_writes_nothin
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "condition time 52.5 is outside the interval [0, 40]" in err[0]
     assert not out.exists()
+
+
+def test_compare_judges_every_method_against_the_reference():
+    bvp = casbvp.BVP(linear_chain(), (0.0, 40.0), casbvp.MultipointBC({0: {"x1": 0.01, "x2": 0.02}, 12.5: {"x2": 0.0},
+                                                                        40: {"v1": 0.07}}))
+    frame = casbvp.compare(bvp, ("newton", "kalnins-lestingi"), isolate=False, accuracy=1e-6)
+    assert frame.attrs["reference"]["success"]
+    assert frame["meets_accuracy"].all() and (frame["error"] <= 1e-6).all()
+
+
+def test_sweep_warm_starts_agree_with_direct_solves():
+    frame = casbvp.sweep("multipoint-2dof", {"beta[1]": [0.2, 0.25, 0.3]}, what="bvp", workers=1, progress=False)
+    assert list(frame["stability"]) == ["solved"] * 3
+    assert "previous_step" in set(frame["start"])  # started from the previous point's nodes
+    bvp = casbvp.load("multipoint-2dof")
+    for beta, v1 in zip(frame["beta[1]"], frame["v1(a)"]):
+        direct = casbvp.solve(bvp.replace(params={"beta[1]": float(beta)}))
+        # Two answers each within 1e-8 (relative to v1's largest value, about 0.25) of the truth.
+        assert abs(direct.y_a[1] - v1) <= 2e-8 * np.max(np.abs(direct.y_nodes[1]))
