@@ -255,6 +255,49 @@ def _fixed_settings(integrator, step, rtol, atol) -> frozenset:
     return frozenset(name for name, value in given.items() if value is not None)
 
 
+def _orbit_curve(orbit, param, start, *, segments, integrator, step, rtol, atol, jit, phase):
+    """The curve of cyclic folds or period doublings through ``start``, an event of a branch of
+    ``orbit``'s family in one of the two parameters; the family and its first point."""
+    from .curves import ForcedCurveFamily, OrbitCurveFamily
+
+    vary, free = param
+    kinds = ("fold", "period_doubling")
+    if not (isinstance(start, dict) and start.get("kind") in kinds and "nodes" in start):
+        raise InputError("a two-parameter curve of orbits starts at a fold or period-doubling event of an orbit "
+                         "branch (from continuation of this PeriodicSolution): give it as `start`")
+    for name in (vary, free):
+        if name not in orbit.params:
+            raise InputError(f"unknown parameter {name!r}; expected one of: {', '.join(orbit.params)}")
+    found_in = [name for name in (vary, free) if name in start]
+    if len(found_in) != 1:
+        raise InputError(f"the {start['kind']} event must come from a branch in {vary!r} or {free!r}")
+    values = dict(orbit.params)
+    values[found_in[0]] = float(start[found_in[0]])
+    nodes = np.asarray(start["nodes"], dtype=float)
+    flow = orbit._flow
+    integ = integrator or flow.name
+    # The event's own discretization: its node count, and the orbit's step (the error control refines it).
+    step_tau = flow.h if step is None and integ == flow.name and hasattr(flow, "steps_per_segment") else (
+        None if step is None else float(step) / orbit.period)
+    options = dict(segments=nodes.shape[1] - 1 if segments is None else segments, integrator=integ, step=step_tau,
+                   rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit)
+    inputs = dict(orbit.bvp.inputs) if orbit.bvp is not None else None
+    curve_of = start["kind"]
+    if not is_autonomous(orbit.model):
+        rule = forcing_period_rule(orbit.model, vary, values, inputs, float(start["period"]))
+        family = ForcedCurveFamily(orbit.model, vary, free, values[free], nodes, float(start["period"]), values, inputs,
+                                   curve_of=curve_of, rule=rule, **options)
+        unknowns = [values[free], values[vary]]
+    else:
+        if phase is None:
+            phase = "integral" if str(orbit.stats.get("phase", "")).startswith("phase: integral") else "poincare"
+        family = OrbitCurveFamily(orbit.model, vary, free, values[free], nodes, float(start["period"]), values, inputs,
+                                  curve_of=curve_of, phase=phase, **options)
+        unknowns = [float(start["period"]), values[free], values[vary]]
+    family.fixed = _fixed_settings(integ, step, rtol, atol)
+    return family, family.polish(family.tr.pack(family.start_nodes, np.array(unknowns)))
+
+
 def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None,
             accuracy=None, start=None):
 
@@ -270,6 +313,9 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
                              params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy, start=start)
         family.multipoint, family.name = problem, param
         return family, x0
+    if isinstance(problem, PeriodicSolution) and isinstance(param, tuple):
+        return _orbit_curve(problem, param, start, segments=segments, integrator=integrator, step=step, rtol=rtol,
+                            atol=atol, jit=jit, phase=phase)
     if isinstance(problem, PeriodicSolution):
         if param not in problem.params:
             raise InputError(f"unknown parameter {param!r} to continue in; expected one of: {', '.join(problem.params)}")

@@ -1,5 +1,6 @@
-"""Curves of equilibria's special points in two parameters: Hopf points and folds, with their
-codimension-two points (Bautin, Bogdanov-Takens, zero-Hopf, cusp) as events.
+"""Curves of special points in two parameters: Hopf points and folds of equilibria, with their
+codimension-two points (Bautin, Bogdanov-Takens, zero-Hopf, cusp) as events; cyclic folds and
+period doublings of periodic orbits.
 """
 
 from __future__ import annotations
@@ -11,9 +12,10 @@ import numpy as np
 
 from ..errors import InputError
 from ..models.ode import Model
+from ..solvers.accuracy import estimate, state_scales
 from ..stability import first_lyapunov_coefficient, hopf_criticality, _multilinear_forms
 from .engine import _augmented
-from .families import _param_index
+from .families import ForcedFamily, PeriodicFamily, _param_index
 
 
 class _CurveFamily:
@@ -95,6 +97,9 @@ class _CurveFamily:
 
     def accept(self, x):
         return x
+
+    def event_state(self, x) -> dict:
+        return {}  # the state is in the event's row
 
 
 class HopfCurveFamily(_CurveFamily):
@@ -210,3 +215,223 @@ class FoldCurveFamily(_CurveFamily):
         row.update({state: float(v) for state, v in zip(self.model.states, x[:n])})
         row.update(residual=float(np.max(np.abs(self.residual(x)))))
         return row
+
+
+class _OrbitCurve:
+    """Cyclic folds or period doublings of periodic orbits in two parameters: the orbit's shooting
+    system with the second parameter μ free, x = (nodes, T, μ, λ), and one more equation g(x) = 0,
+    the minimally augmented test of the discrete Jacobian (Govaerts, *Numerical Methods for
+    Bifurcations of Dynamical Equilibria*, 2000; MATCONT's LPC and PD curves): g from
+
+        [A  b] [v]   [0]
+        [cᵀ 0] [g] = [1],
+
+    with A the Jacobian of the orbit's equations in (nodes, T) (a fold: A singular) or of the
+    nodes' continuity with y_M + y_0 in place of periodicity (a period doubling: a multiplier
+    -1), and b, c the last point's null vectors.  Its gradient -wᵀA_x v (w from the transposed
+    system) is the derivative of the shooting Jacobian along v, by central differences: one more
+    pair of sensitivity sweeps per Newton step, and g itself exact.  The point's error estimate
+    includes how a finer flow moves g (so the curve, not only the orbit, meets the accuracy)."""
+
+    def _check_curve(self, model, vary: str, free: str, curve_of: str, phase=None):
+        if free == vary:
+            raise InputError(f"a two-parameter curve needs two different parameters, got {free!r} twice")
+        _param_index(model, free)
+        if curve_of not in ("fold", "period_doubling"):
+            raise InputError(f"a curve of orbits follows a 'fold' or a 'period_doubling', got {curve_of!r}")
+        if curve_of == "period_doubling" and phase == "integral":
+            raise InputError("a curve of period doublings follows orbits with the Poincaré phase condition "
+                             "(phase='poincare')")
+
+    def _build(self, bvp):
+        """The orbit's problem with μ an unknown too, its placeholder row before λ's."""
+        from ..bc import NonlinearBC
+        from ..problem import BVP
+
+        free, value = self.free, self.free_value
+        base = bvp.bc
+        states, names = bvp.model.states, bvp.model.param_names
+
+        def g(ya, yb, p_):
+            rows = base.residual(ya.vector, yb.vector, p_.vector, (states, names))
+            return ca.vertcat(rows[: rows.numel() - 1], p_[free] - value, rows[rows.numel() - 1])
+
+        unknowns = dict(bvp.unknowns)
+        lam = unknowns.pop(self.name)
+        unknowns.update({free: value, self.name: lam})
+        params = {k: v for k, v in bvp.params.items() if k not in unknowns}
+        super()._build(BVP(bvp.model, bvp.interval, NonlinearBC(g), params=params, unknowns=unknowns,
+                           inputs=dict(bvp.inputs), title=bvp.title))
+
+    # -- the test function and its gradient -------------------------------------------------------
+    def _matrix(self, J):
+        """A (square, sparse) from the shooting Jacobian: its first rows and columns (_matrix_size)."""
+        n, M = self.tr.n, self.tr.M
+        size = self._matrix_size()
+        if self.curve_of == "fold":
+            return J[:size, :size].tocsc()
+        A = J[:size, :size].tolil()
+        A[n * M:, n * M:] = -A[n * M:, n * M:]  # periodicity y_0 - y_M becomes y_0 + y_M
+        return A.tocsc()
+
+    def _bordered(self, A):
+        from scipy.sparse import bmat, csc_matrix
+
+        b, c = self._border
+        return bmat([[A, csc_matrix(b[:, None])], [csc_matrix(c[None, :]), None]]).tocsc()
+
+    def _initial_border(self, A):
+        """Approximate right and left null vectors of A by two steps of inverse iteration."""
+        from scipy.sparse.linalg import splu
+
+        size = A.shape[0]
+        rng = np.random.default_rng(7)  # fixed: the result must not depend on chance
+        v, w = rng.standard_normal(size), rng.standard_normal(size)
+        shift = 1e-10 * max(1.0, float(abs(A).max()))
+        from scipy.sparse import identity
+
+        lu = splu((A + shift * identity(size, format="csc")).tocsc())
+        for _ in range(2):
+            v = lu.solve(v)
+            v /= np.linalg.norm(v)
+            w = lu.solve(w, trans="T")
+            w /= np.linalg.norm(w)
+        self._border = (w, v)
+
+    def _test(self, J):
+        """(g, v, w) at the Jacobian J."""
+        from scipy.sparse.linalg import splu
+
+        A = self._matrix(J)
+        if self._border is None:
+            self._initial_border(A)
+        B = self._bordered(A)
+        lu = splu(B)
+        rhs = np.zeros(B.shape[0])
+        rhs[-1] = 1.0
+        vg = lu.solve(rhs)
+        wh = lu.solve(rhs, trans="T")
+        return float(vg[-1]), vg[:-1], wh[:-1]
+
+    def _gradient(self, x, v, w):
+        """∇_x g = -wᵀ(∂A/∂x)v, from the Jacobian's derivative along v (central differences)."""
+        size = self._matrix_size()
+        direction = np.zeros(x.size)
+        direction[:size] = v
+        eps = 1e-5 * (1.0 + float(np.max(np.abs(x)))) / max(float(np.max(np.abs(v))), 1e-300)
+        _, J_plus = self.tr.residual_and_jacobian(x + eps * direction, flow=self.tr.flow)
+        _, J_minus = self.tr.residual_and_jacobian(x - eps * direction, flow=self.tr.flow)
+        weights = np.zeros(J_plus.shape[0])
+        weights[:size] = w
+        return -((J_plus - J_minus).T @ weights) / (2.0 * eps)
+
+    def _matrix_size(self) -> int:
+        """A fold: the orbit's equations in (nodes, T) -- all but the two placeholders; a period
+        doubling: the nodes' continuity and periodicity alone."""
+        n, M = self.tr.n, self.tr.M
+        return self.tr.size - 2 if self.curve_of == "fold" else n * (M + 1)
+
+    # -- the family's system ----------------------------------------------------------------------
+    def residual(self, x):
+        _, J = self.tr.residual_and_jacobian(x)
+        r = self.tr.residual(x)
+        return np.append(r[:-2], self._test(J)[0])
+
+    def jacobian(self, x):
+        from scipy.sparse import csr_matrix, vstack
+
+        r, J = self.tr.residual_and_jacobian(x)
+        self._last_jacobian = (x.tobytes(), J)
+        g, v, w = self._test(J)
+        gradient = self._gradient(x, v, w)
+        return np.append(r[:-2], g), vstack([J[:-2, :], csr_matrix(gradient[None, :])]).tocsc()
+
+    def row_weights(self, x):
+        return np.append(self.tr.weights(x)[:-2], 1.0)
+
+    def tests(self, x):
+        return {}
+
+    def accept(self, x):
+        self.free_value = float(x[-2])
+        self.params[self.free] = self.free_value  # the phase condition is renewed at this μ
+        x = super().accept(x)
+        _, J = self.tr.residual_and_jacobian(x)
+        _, v, w = self._test(J)
+        self._border = (w / np.linalg.norm(w), v / np.linalg.norm(v))
+        return x
+
+    def error(self, x, lu, accuracy):
+        Y, pu = self.tr.unpack(x)
+        scale = state_scales(self.tr, Y, self.tr.q_of(pu))
+        scale[self.answer_states:] = np.inf
+        g_here = self._test(self.tr.residual_and_jacobian(x)[1])[0]
+        n_rows = self.tr.n_rows_bc
+
+        def extra_rows(flow):
+            rows = np.zeros(n_rows)
+            with np.errstate(all="ignore"):
+                rows[-2] = self._test(self.tr.residual_and_jacobian(x, flow=self._with_sensitivities(flow))[1])[0] \
+                    - g_here
+            return rows
+
+        return estimate(self.tr, x, lu, accuracy, scale, extra_rows=extra_rows)
+
+    def _with_sensitivities(self, flow):
+        """``flow``, or its twin with the unknowns' sensitivities (g reads the period's column too;
+        the error estimate's finer flow is built without them)."""
+        if tuple(flow.sens_index) == tuple(self.tr.unknown_index):
+            return flow
+        own = self.tr.flow.__dict__.get("_refined_with_sensitivities")
+        if own is None:
+            from ..integrators import refined
+
+            own = refined(self.tr.flow, self.tr.unknown_index)
+            self.tr.flow.__dict__["_refined_with_sensitivities"] = own
+        return own
+
+    def describe(self, x):
+        row = super().describe(x)
+        return {self.name: row.pop(self.name), self.free: float(x[-2]), **row}
+
+    def event_state(self, x) -> dict:
+        return {}
+
+    def polish(self, x, max_iter: int = 30):
+        """Newton with λ fixed from the event's point onto the discrete curve; the point, or InputError."""
+        from scipy.sparse.linalg import splu
+
+        from .engine import _augmented
+
+        for _ in range(max_iter):
+            r, J = self.jacobian(x)
+            if np.max(np.abs(r * self.row_weights(x))) <= 1e-12:
+                return self.accept(x)
+            row = np.zeros(x.size)
+            row[-1] = 1.0
+            x = x - splu(_augmented(J, row)).solve(np.append(r, 0.0))
+        if not np.max(np.abs(self.residual(x) * self.row_weights(x))) <= 1e-9:
+            raise InputError(f"the {self.kind.replace('_', ' ')} does not start at the given point: its extended "
+                             "system is not solved there (give a fold or period-doubling event of this orbit's branch)")
+        return self.accept(x)
+
+
+class OrbitCurveFamily(_OrbitCurve, PeriodicFamily):
+    """A curve of cyclic folds or period doublings of autonomous orbits (see _OrbitCurve)."""
+
+    def __init__(self, model, vary, free, free_value, y_nodes, period, params, inputs=None, *, curve_of,
+                 phase="poincare", **options):
+        self._check_curve(model, vary, free, curve_of, phase)
+        self.free, self.free_value, self.curve_of, self._border = free, float(free_value), curve_of, None
+        super().__init__(model, vary, y_nodes, period, params, inputs, phase=phase, **options)
+        self.kind = f"{'cyclic_fold' if curve_of == 'fold' else 'period_doubling'}_curve"
+
+
+class ForcedCurveFamily(_OrbitCurve, ForcedFamily):
+    """A curve of cyclic folds or period doublings of forced responses (see _OrbitCurve)."""
+
+    def __init__(self, model, vary, free, free_value, y_nodes, period, params, inputs=None, *, curve_of, **options):
+        self._check_curve(model, vary, free, curve_of)
+        self.free, self.free_value, self.curve_of, self._border = free, float(free_value), curve_of, None
+        super().__init__(model, vary, y_nodes, period, params, inputs, **options)
+        self.kind = f"{'cyclic_fold' if curve_of == 'fold' else 'period_doubling'}_curve"

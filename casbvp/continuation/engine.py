@@ -460,6 +460,7 @@ class Engine:
             x, located, accuracy = self._located(old, new, lambda: (old.tangent[-1], new.tangent[-1],
                                                                      self._fold_test(old)))
             events.append({"kind": "fold", "index": index, name: float(x[-1]), "located": located, **accuracy,
+                           **self.family.event_state(x),
                            "detail": f"fold (turning point) at {name} = {x[-1]:.10g}"
                                      f"{'' if located else ' (not refined: between the two points)'}: "
                                      "the branch turns back"})

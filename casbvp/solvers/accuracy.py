@@ -145,13 +145,15 @@ def _norm(per_state, per_unknown) -> float:
     return float(values.max(initial=0.0)) if np.all(np.isfinite(values)) else math.inf
 
 
-def estimate(tr, z: np.ndarray, lu, accuracy: float, scale: np.ndarray | None = None) -> dict:
+def estimate(tr, z: np.ndarray, lu, accuracy: float, scale: np.ndarray | None = None, extra_rows=None) -> dict:
     """The estimated global error of the discrete solution ``z`` and whether it is trusted.
 
     Returns a dict with ``max`` (the estimate: per state relative to its largest value, unknowns
     relative to 1 + |p|; the corrected estimate when trusted), ``per_state``, ``per_unknown``,
     ``trusted``, ``observed_order`` and ``order`` (None for CVODES), ``ratio`` (coarse over fine
     correction, 2^p expected), ``reason`` (why not trusted) and ``reference`` (the finer flow).
+    ``extra_rows(flow)``, where given, is what the other flow changes in the rows after the
+    continuity defects (a curve's test function of the discrete Jacobian); by default nothing.
     """
     from ..integrators import refined
 
@@ -165,7 +167,8 @@ def estimate(tr, z: np.ndarray, lu, accuracy: float, scale: np.ndarray | None = 
             continue
         with np.errstate(all="ignore"):
             defects = flow.propagate(Y[:, :-1], q) - Y[:, 1:]
-        r = np.concatenate([defects.T.reshape(-1), np.zeros(tr.n_rows_bc)])
+        rest = np.zeros(tr.n_rows_bc) if extra_rows is None else np.asarray(extra_rows(flow), dtype=float)
+        r = np.concatenate([defects.T.reshape(-1), rest])
         dz = lu.solve(r) if np.all(np.isfinite(r)) else np.full(tr.size, np.inf)
         corrections[label] = _relative(tr, dz, scale, pu)
     per_state, per_unknown = corrections["fine"]
