@@ -124,7 +124,9 @@ def _parser() -> argparse.ArgumentParser:
     periodic = sub.add_parser("periodic", help="find a periodic orbit (limit cycle), its period and Floquet multipliers")
     periodic.add_argument("file", help="problem file (its model and parameters; [periodic] options), or a bundled name")
     periodic.add_argument("--guess", help="comma-separated start state of the simulated guess (default: the file's, "
-                                          "else 0.1 in every state)")
+                                          "else 0.1 in every state), or a trajectory CSV over one period (t and one "
+                                          "column per state, as --out writes): Newton from it, no simulation, so "
+                                          "an unstable orbit too; its time span is the period guess")
     periodic.add_argument("--period", type=float, help="first guess of the period (s); for a forced model the forcing period")
     periodic.add_argument("--phase", help="poincare (default), integral, or STATE=VALUE (e.g. v1=0)")
     periodic.add_argument("--segments", type=int, help="shooting segments around the orbit (default ≥ 20)")
@@ -177,7 +179,8 @@ def _parser() -> argparse.ArgumentParser:
     cont.add_argument("--at", type=float, nargs="+", metavar="VALUE",
                       help="parameter values to land on exactly on the way (the rows with a `label`)")
     cont.add_argument("--guess", help="comma-separated state: where the equilibrium search starts (--of equilibrium) or "
-                                      "where the simulated orbit guess starts (--of periodic); default: the file's")
+                                      "where the simulated orbit guess starts (--of periodic); with --of periodic also "
+                                      "a trajectory CSV over one period (no simulation); default: the file's")
     cont.add_argument("--switch", choices=["branch_point", "period_doubling"],
                       help="then follow the other branch through the first such point of the branch, to --to")
     cont.add_argument("--curve", choices=["hopf", "fold"],
@@ -386,6 +389,25 @@ def _guess(text, model):
                      f"per state, as `solve --out` writes), got {text!r}: not a number, and no such file") from None
 
 
+def _orbit_guess(text, model):
+    """--guess of an orbit: a trajectory when the value names a CSV file (or any existing file),
+    else a start state of comma-separated numbers."""
+    from pathlib import Path
+
+    if text.lower().endswith(".csv") or Path(text).exists():  # StoredGuess says what is wrong with the file
+        from .solvers.stored import StoredGuess
+
+        return StoredGuess(text, model, label="--guess")
+    try:
+        [float(x) for x in text.split(",")]
+    except ValueError:
+        from .errors import InputError
+
+        raise InputError(f"--guess must be {model.n_states} comma-separated numbers (a start state) or a trajectory "
+                         f"CSV file (t and one column per state), got {text!r}: not numbers, and no such file") from None
+    return _vector(text, model.n_states, "--guess")
+
+
 def _check_out(path):
     """Refuse an --out that cannot become a writable directory, before any work and without
     creating anything."""
@@ -552,7 +574,7 @@ def _periodic(args) -> int:
     options = dict(system.periodic)
     guess = options.pop("guess", None)
     if args.guess is not None:
-        guess = _vector(args.guess, system.model.n_states, "--guess")
+        guess = _orbit_guess(args.guess, system.model)
     for key in ("period", "segments", "integrator", "step", "rtol", "atol", "accuracy"):
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
@@ -651,7 +673,15 @@ def _continue(args) -> int:
         raise InputError("--switch period_doubling goes with --of periodic (a period doubling is an event of orbits)")
     if args.switch is not None and what == "bvp":
         raise InputError("--switch goes with --of equilibrium or --of periodic")
-    guess = None if args.guess is None else _vector(args.guess, system.model.n_states, "--guess")
+    if args.guess is None:
+        guess = None
+    elif what == "periodic":
+        guess = _orbit_guess(args.guess, system.model)
+    elif args.guess.lower().endswith(".csv"):
+        raise InputError(f"--guess {args.guess!r}: a trajectory guess goes with --of periodic; an equilibrium's search "
+                         f"starts from a state ({system.model.n_states} comma-separated numbers)")
+    else:
+        guess = _vector(args.guess, system.model.n_states, "--guess")
     if what != "bvp" and args.param not in system.model.param_names:
         raise InputError(f"unknown parameter {args.param!r} to continue in; expected one of: "
                          f"{', '.join(system.model.param_names)}")

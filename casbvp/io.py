@@ -22,7 +22,7 @@ _TOP_KEYS = {"title", "description", "model", "params", "inputs", "interval", "b
 CONTROL_KEYS = {"start", "horizon", "umax", "bounds", "objective", "Q", "R", "terminal_cost", "intervals", "substeps",
                 "control", "initial", "terminal", "state_bounds", "A", "B", "C", "bisect_low"}
 DESIGN_KEYS = {"params", "margin", "objective", "verify", "starts", "orbit_start", "amplitude_state", "max_evaluations"}
-PERIODIC_KEYS = {"guess": list, "period": float, "phase": (str, dict), "segments": int, "step": float,
+PERIODIC_KEYS = {"guess": (list, str), "period": float, "phase": (str, dict), "segments": int, "step": float,
                  "integrator": str, "rtol": float, "atol": float, "transient": float, "method": str,
                  "accuracy": float}
 _CHAIN_KEYS = {"kind", "m", "k", "k3", "c", "c3", "alpha", "beta", "gamma", "inputs"}
@@ -145,7 +145,7 @@ def system_from_dict(data: dict, *, source: str | None = None) -> System:
     if "model" not in data:
         raise ProblemFileError("missing section [model]")
     model, params, inputs, title = _model_part(data)
-    periodic = _periodic(_section(data, "periodic", {}), model)
+    periodic = _periodic(_section(data, "periodic", {}), model, source)
     bvp = from_dict(data, source=source) if ("interval" in data or "bc" in data) else None
     values = dict(zip(model.param_names, model.param_values(params).tolist()))
     title = title or (bvp.title if bvp else model.name)
@@ -291,11 +291,21 @@ def _weight_value(value, what: str):
     return _number_list(value, what)
 
 
-def _periodic(section: dict, model: Model) -> dict:
+def _periodic(section: dict, model: Model, source: str | None = None) -> dict:
     _check_keys(section, set(PERIODIC_KEYS), "[periodic]")
     out = {}
     for key, value in section.items():
-        if key == "guess":
+        if key == "guess" and isinstance(value, str):
+            # A trajectory over one period, relative to the problem file; read now, so a missing or
+            # wrong file is said at load time, and the orbit then starts from it without simulating.
+            from .solvers.stored import StoredGuess
+
+            out[key] = StoredGuess(_beside(value, source), model, label="[periodic] guess")
+        elif key == "guess":
+            if not isinstance(value, list):
+                raise ProblemFileError(f"[periodic] `guess` must be a start state (a list of {model.n_states} "
+                                       f"numbers) or a trajectory CSV file's name, got {type(value).__name__} "
+                                       f"{value!r}")
             out[key] = _number_list(value, "periodic.guess")
             if len(out[key]) != model.n_states:
                 raise ProblemFileError(f"[periodic] `guess` must have {model.n_states} entries (one per state), "
@@ -436,9 +446,7 @@ def _solver(section: dict, source: str | None = None, model: Model | None = None
         if key == "guess_file":
             # A trajectory saved from an earlier verified run (t and one column per state), relative
             # to the problem file; read now, so a missing or wrong file is said at load time.
-            path = Path(_typed(value, str, "solver.guess_file"))
-            if not path.is_absolute() and source is not None:
-                path = Path(source).resolve().parent / path
+            path = _beside(_typed(value, str, "solver.guess_file"), source)
             from .solvers.stored import StoredGuess
 
             StoredGuess(path, model)
@@ -457,6 +465,14 @@ def _solver(section: dict, source: str | None = None, model: Model | None = None
             out[key] = _typed(value, expected, f"solver.{key}")
     _check_solver_values(out)
     return out
+
+
+def _beside(name: str, source: str | None) -> Path:
+    """A file named in a problem file: relative to that file's folder."""
+    path = Path(name)
+    if not path.is_absolute() and source is not None:
+        path = Path(source).resolve().parent / path
+    return path
 
 
 def _check_solver_values(options: dict) -> None:

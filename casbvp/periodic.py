@@ -10,6 +10,7 @@ shift.  Floquet multipliers come from the segments' sensitivity matrices at the 
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import casadi as ca
@@ -208,10 +209,14 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     Parameters
     ----------
     model : Model
-    guess : None, state vector, PeriodicSolution, or (callable of t, period)
+    guess : None, state vector, PeriodicSolution, (callable of t, period), DataFrame or path
         None or a state vector: simulate from it (default: 0.1 in every state), drop the transient
-        and take the period from successive crossings; a previous orbit; or a function of time over
-        one period with its period.
+        and take the period from successive crossings; a previous orbit; a function of time over
+        one period with its period; or a trajectory over one period, a DataFrame or a CSV file
+        with a ``t`` column and one column per state (the ``trajectory.csv`` that
+        :meth:`Solution.save` writes), whose time span is the period guess unless ``period`` is
+        given.  Only a start state is simulated: from the others Newton starts at once, which is
+        how an unstable orbit is reached.
     period : float, optional
         First guess of T for an autonomous model; the (fixed) forcing period for a model that
         depends on t, whose periodic response then needs no phase condition.
@@ -574,8 +579,24 @@ def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
     n = model.n_states
     if isinstance(guess, PeriodicSolution):
         T = float(period or guess.period)
-        start = _phase_start(guess, guess.period, phase)
+        start = _phase_start(guess, model, guess.period, phase)
         return (lambda tau: guess(start + np.asarray(tau) * guess.period)), T
+    from .solvers.stored import StoredGuess, is_dataframe
+
+    if isinstance(guess, (str, os.PathLike)) or is_dataframe(guess):
+        guess = StoredGuess(guess, model, label="`guess`")
+    if isinstance(guess, StoredGuess):
+        # A trajectory over one period (an orbit's saved trajectory.csv): its span is the period
+        # guess, and Newton starts from its states, with no simulation (so an unstable orbit too).
+        T = float(period) if period is not None else guess.span
+        trajectory, span = guess, guess.span
+        offset = _phase_start(lambda t: trajectory(trajectory.t[0] + t), model, min(T, span), phase)
+
+        def along(tau):
+            s = offset + np.asarray(tau) * T
+            # Past the trajectory's end (a point phase condition starts inside it): round the orbit again.
+            return trajectory(trajectory.t[0] + np.where(s > span, s - span, s))
+        return along, T
     if isinstance(guess, tuple) and len(guess) == 2 and callable(guess[0]):
         function, T = guess
         if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
@@ -593,8 +614,8 @@ def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
         try:
             y0 = np.asarray(guess, dtype=float).reshape(-1)
         except (TypeError, ValueError):
-            raise InputError("`guess` must be None, a state vector, a PeriodicSolution or (function, period), "
-                             f"got {type(guess).__name__}") from None
+            raise InputError("`guess` must be None, a state vector, a PeriodicSolution, (function, period) or a "
+                             f"trajectory (a DataFrame or CSV file), got {type(guess).__name__}") from None
         if y0.shape != (n,) or not np.all(np.isfinite(y0)):
             raise InputError(f"a start state for the simulated guess must have {n} finite entries, got {np.size(y0)}")
     if period is not None and not is_autonomous(model):
@@ -603,12 +624,13 @@ def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
     return (lambda tau: dense(t_start + np.asarray(tau) * T)), float(period or T)
 
 
-def _phase_start(orbit, T, phase):
-    """Time on a known orbit where the point phase condition holds (0 for the Poincaré plane)."""
+def _phase_start(orbit, model, T, phase):
+    """Time in [0, T] on a known orbit (``orbit(t)`` -> states) where the point phase condition
+    holds (0 for the Poincaré plane)."""
     if not isinstance(phase, dict):
         return 0.0
     (state, value), = phase.items()
-    k = orbit.model.state_index(state)
+    k = model.state_index(state)
     t = np.linspace(0.0, T, 4001)
     x = orbit(t)[k] - value
     up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
@@ -673,13 +695,16 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
         if float(np.max(np.abs(end))) > 1e8 * (1.0 + float(np.max(np.abs(y0)))):
             raise NotFoundError(f"no periodic orbit found by simulation: the motion from {_state_text(y0)} grows "
                              f"without bound (|y| = {np.max(np.abs(end)):.3g} at t = {result.t[-1]:.4g} s); an "
-                             f"unstable orbit needs guess=(function of t, period) or a PeriodicSolution")
+                             f"unstable orbit needs a guess that is not simulated: a trajectory over one period "
+                             f"(a CSV file or DataFrame with t and the states), (function of t, period) or a "
+                             f"PeriodicSolution")
         if t0 + length >= limit:
             spread = float(np.ptp(result.y[:, result.t >= result.t[-1] - length / 2], axis=1).max())
             what = "decays to an equilibrium" if spread < 1e-8 * (1.0 + float(np.max(np.abs(end)))) else "has not settled"
             raise NotFoundError(f"no periodic orbit found by simulation up to t = {result.t[-1]:.4g} s: the motion from "
                              f"{_state_text(y0)} {what}. A simulation finds stable orbits only: for an unstable one "
-                                f"give guess=(function of t, period) or a PeriodicSolution (Newton from there, no "
+                                f"give a trajectory over one period (a CSV file or DataFrame with t and the states), "
+                                f"(function of t, period) or a PeriodicSolution as the guess (Newton from there, no "
                                 f"simulation), or follow it by continuation from a Hopf point (hopf_orbit) or a "
                                 f"stable orbit")
         if expired(deadline):

@@ -384,11 +384,15 @@ def _stability_rows(system, names, points, options):
 
 def _initial_state(system):
     from .bc import LinearBC
+    from .solvers.stored import StoredGuess
 
     bvp = system.bvp
+    guess = system.periodic.get("guess")
+    if isinstance(guess, StoredGuess):  # a trajectory: the simulation starts where it does
+        guess = guess.values[:, 0]
     if isinstance(bvp.bc, LinearBC):
-        return bvp.bc.state_at_a(np.asarray(system.periodic.get("guess", np.zeros(bvp.n_states)), dtype=float))
-    return np.asarray(system.periodic.get("guess", np.full(bvp.n_states, 0.1)), dtype=float)
+        return bvp.bc.state_at_a(np.asarray(guess if guess is not None else np.zeros(bvp.n_states), dtype=float))
+    return np.asarray(guess if guess is not None else np.full(bvp.n_states, 0.1), dtype=float)
 
 
 def _simulate_rows(system, names, points, options):

@@ -307,3 +307,120 @@ def test_periodic_accuracy_in_problem_files_and_on_the_command_line(tmp_path, ca
     summary = json.loads(capsys.readouterr().out)
     assert summary["stats"]["accuracy"] == 1e-10 and summary["period_error"] <= 5e-11
     assert summary["period"] == pytest.approx(VDP1_PERIOD, rel=1e-9)
+
+
+# -- a trajectory as the guess: an unstable orbit with no simulation --------------------------------
+def _reversed_van_der_pol():
+    """Van der Pol in reverse time, dy/ds = -f(y): the same cycle, traversed backwards and unstable."""
+    return casbvp.Model(["x", "v"], lambda t, y, p: [-y["v"], -(p["mu"] * (1 - y["x"] ** 2) * y["v"] - y["x"])],
+                        {"mu": 1.0}, name="reversed_van_der_pol")
+
+
+def _reversed_trajectory(orbit):
+    """The stable cycle's trajectory in reverse time, s = T - t (the columns of trajectory.csv)."""
+    frame = orbit.to_dataframe().iloc[::-1].reset_index(drop=True)
+    frame["t"] = orbit.period - frame["t"]
+    return frame
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    import sys
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the orbit guess was simulated")
+    monkeypatch.setattr(sys.modules["casbvp.periodic"], "simulated_orbit", refuse)
+
+
+def test_an_unstable_orbit_from_a_trajectory_csv_without_simulation(vdp1, tmp_path, no_simulation):
+    path = tmp_path / "orbit.csv"
+    _reversed_trajectory(vdp1).to_csv(path, index=False)
+    orbit = casbvp.periodic(_reversed_van_der_pol(), guess=str(path))
+    assert orbit.success and orbit.stability == "unstable"
+    # The same cycle: the period (estimated error ≤ 1e-8 of 1 + T, the forward one's 1e-11).
+    assert abs(orbit.period - vdp1.period) <= 1e-8 and abs(orbit.period - VDP1_PERIOD) <= 1e-8
+    # Reversing time inverts the monodromy matrix: the non-trivial multiplier is the forward one's
+    # reciprocal (both checked by Liouville's formula to about 1e-10 in log |λ|).
+    assert abs(orbit.multipliers[0]) * abs(vdp1.multipliers[1]) == pytest.approx(1.0, rel=1e-6)
+    assert orbit.amplitude["x"] == pytest.approx(VDP1_AMPLITUDE, rel=1e-8)
+    # A DataFrame does the same, and a point phase condition starts inside it (rounding the orbit).
+    again = casbvp.periodic(_reversed_van_der_pol(), guess=_reversed_trajectory(vdp1), phase={"v": 1.0})
+    assert again.success and abs(again.period - VDP1_PERIOD) <= 1e-8 and again.y_a[1] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_a_trajectory_longer_than_the_orbit_with_its_period_given(vdp1, no_simulation):
+    import pandas as pd
+
+    # One and a half cycles starting at t = 100 s: the span (1.5 T) is not the period, so it is
+    # given (a rough value); the guess is the trajectory's first stretch of that length.
+    frame = vdp1.to_dataframe()
+    more = frame[frame["t"] > 0].head(len(frame) // 2).assign(t=lambda f: f["t"] + vdp1.period)
+    longer = pd.concat([frame, more]).assign(t=lambda f: f["t"] + 100.0)
+    orbit = casbvp.periodic(vdp1.model, guess=longer, period=6.5)
+    assert orbit.success and orbit.stability == "stable" and abs(orbit.period - VDP1_PERIOD) <= 1e-8
+
+
+def test_trajectory_guess_bad_input(vdp1, tmp_path):
+    model = casbvp.van_der_pol()
+    frame = vdp1.to_dataframe()
+    nan = frame.copy()
+    nan.loc[3, "v"] = math.nan
+    text = frame.astype(object)
+    text.loc[2, "x"] = "two"
+    backwards = frame.iloc[::-1]
+    for guess, message in ((tmp_path / "missing.csv", r"cannot read it \(No such file or directory\); expected a trajectory CSV"),
+                           (frame[["t", "x"]], r"lacks column\(s\) \['v'\]; expected t and x, v"),
+                           (nan, "row 4 of the data has a value that is not a finite number .* in column 'v'"),
+                           (text, "row 3 of the data has a value that is not a finite number .* in column 'x'"),
+                           (frame.iloc[:1], r"`t` must increase, with at least two rows \(got 1 row"),
+                           (backwards, r"`t` must increase, with at least two rows \(got 2001 row\(s\), not increasing")):
+        with pytest.raises(casbvp.InputError, match=message):
+            casbvp.periodic(model, guess=guess)
+
+
+def test_trajectory_guess_in_problem_files_and_on_the_command_line(vdp1, tmp_path, capsys, monkeypatch, no_simulation):
+    import json
+
+    from casbvp.cli import main
+
+    _reversed_trajectory(vdp1).to_csv(tmp_path / "orbit.csv", index=False)
+    problem = tmp_path / "reversed.toml"
+    body = ('[model]\nkind = "ode"\nstates = ["x", "v"]\n[model.rhs]\nx = "-v"\nv = "-(mu*(1 - x^2)*v - x)"\n'
+            "[params]\nmu = 1.0\n")
+    problem.write_text(body + '[periodic]\nguess = "orbit.csv"\n')  # relative to the problem file
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "orbit.csv").write_text("t,x\n0,1\n1,2\n")  # not the one meant: the file's folder counts
+    with monkeypatch.context() as m:
+        m.chdir(elsewhere)
+        assert main(["periodic", str(problem), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["success"] and summary["stability"] == "unstable"
+    assert abs(summary["period"] - VDP1_PERIOD) <= 1e-8
+    bare = tmp_path / "bare.toml"
+    bare.write_text(body)
+    assert main(["periodic", str(bare), "--guess", str(tmp_path / "orbit.csv"), "--json"]) == 0
+    assert abs(json.loads(capsys.readouterr().out)["period"] - VDP1_PERIOD) <= 1e-8
+    assert main(["continue", str(bare), "--of", "periodic", "--guess", str(tmp_path / "orbit.csv"), "--param", "mu",
+                 "--to", "1.1", "--max-steps", "1", "--quiet", "--json"]) == 1  # stopped at max_steps, as asked
+    branch = json.loads(capsys.readouterr().out)
+    assert branch["kind"] == ["periodic"] and branch["points"] == [2] and branch["stop"][0].endswith("(max_steps)")
+    # Bad input: one line naming what is wrong, exit 2, nothing written.
+    (tmp_path / "short.csv").write_text("t,x,v\n0,2,0\n")
+    for argv, message in (
+            (["periodic", str(bare), "--guess", str(tmp_path / "none.csv")], "cannot read it (No such file or directory)"),
+            (["periodic", str(bare), "--guess", str(elsewhere / "orbit.csv")], "lacks column(s) ['v']; expected t and x, v"),
+            (["periodic", str(bare), "--guess", str(tmp_path / "short.csv")], "`t` must increase, with at least two rows"),
+            (["periodic", str(bare), "--guess", "1,zz"], "must be 2 comma-separated numbers (a start state)"),
+            (["continue", str(bare), "--of", "periodic", "--guess", str(tmp_path / "none.csv"), "--param", "mu", "--to",
+              "2"], "cannot read it"),
+            (["continue", str(bare), "--of", "equilibrium", "--guess", str(tmp_path / "orbit.csv"), "--param", "mu",
+              "--to", "2"], "a trajectory guess goes with --of periodic")):
+        out = tmp_path / "out"
+        assert main([*argv, "--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err and not out.exists(), (argv, err)
+    problem.write_text(body + '[periodic]\nguess = "none.csv"\n')
+    assert main(["periodic", str(problem)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"casbvp: error: {problem}: [periodic] guess ") and "none.csv" in err and "cannot read" in err
