@@ -417,6 +417,68 @@ def test_switch_at_a_pitchfork_onto_the_other_branch():
         casbvp.continuation(model, "lam", to=1.0, switch={"kind": "fold", "lam": 0.0}, params={"lam": -1.0})
 
 
+# -- a torus bifurcation and a pitchfork of orbits, exactly -----------------------------------------
+# Plane 1 carries the orbit: r1' = r1(1 - r1²) in polar form, the unit circle of period 2π with the
+# multipliers 1 and e^{-4π}, whatever the other states do while they stay at rest.
+OMEGA_TORUS = 0.37 * math.sqrt(2)  # an irrational rotation: no resonance at the crossing
+
+
+def _plane1(y):
+    r2 = y["x1"] ** 2 + y["y1"] ** 2
+    return [-y["y1"] + y["x1"] * (1 - r2), y["x1"] + y["y1"] * (1 - r2)]
+
+
+def _unit_circle(extra):
+    def circle(t):
+        t = np.asarray(t)
+        return np.vstack([np.cos(t), np.sin(t), *([np.zeros_like(t)] * extra)])
+    return circle, 2 * math.pi
+
+
+def test_neimark_sacker_point_of_an_orbit_at_its_exact_value_and_multiplier():
+    # Plane 2 at rest linearizes to eigenvalues ν ± iω, so the orbit's other multipliers are
+    # e^{2π(ν ± iω)}: a complex pair through the unit circle at exactly ν = 0, at angle ±2πω.
+    def f(t, y, p):
+        s2 = y["x2"] ** 2 + y["y2"] ** 2
+        return [*_plane1(y), p["nu"] * y["x2"] - p["omega"] * y["y2"] - y["x2"] * s2,
+                p["omega"] * y["x2"] + p["nu"] * y["y2"] - y["y2"] * s2]
+    model = casbvp.Model(["x1", "y1", "x2", "y2"], f, {"nu": -0.3, "omega": OMEGA_TORUS})
+    orbit = casbvp.periodic(model, guess=_unit_circle(2))
+    branch = casbvp.continuation(orbit, "nu", to=0.3)
+    assert branch.attrs["stop"] == "target reached"
+    torus = [e for e in branch.attrs["events"] if e["kind"] == "neimark_sacker"]
+    assert len(torus) == 1 and abs(torus[0]["nu"]) <= 1e-8
+    assert not [e for e in branch.attrs["events"] if e["kind"] in ("fold", "branch_point", "period_doubling")]
+    crossing = complex(*torus[0]["multiplier"])
+    assert abs(crossing) == pytest.approx(1.0, abs=1e-8)
+    angle = math.atan2(crossing.imag, crossing.real)
+    # The pair is e^{±2πiω}: either sign of the angle, modulo 2π.
+    assert min(abs(math.remainder(angle - sign * 2 * math.pi * OMEGA_TORUS, 2 * math.pi)) for sign in (1, -1)) <= 1e-6
+    assert (branch.loc[branch["nu"] < 0, "stability"] == "stable").all()
+    assert (branch.loc[branch["nu"] > 0, "stability"] == "unstable").all()
+
+
+def test_switch_at_a_branch_point_of_orbits_onto_the_other_branch():
+    # z' = z(ν - z²) beside plane 1: the orbit with z = 0 has the multiplier e^{2πν}, through +1 at
+    # ν = 0, where the orbits with z = ±√ν (multiplier e^{-4πν}) branch off: a pitchfork of orbits.
+    model = casbvp.Model(["x1", "y1", "z"], lambda t, y, p: [*_plane1(y), y["z"] * (p["nu"] - y["z"] ** 2)],
+                         {"nu": -0.3})
+    orbit = casbvp.periodic(model, guess=_unit_circle(1))
+    branch = casbvp.continuation(orbit, "nu", to=0.3)
+    points = [e for e in branch.attrs["events"] if e["kind"] == "branch_point"]
+    assert len(points) == 1 and points[0]["located"] and abs(points[0]["nu"]) <= 1e-8
+    assert points[0]["multiplier"] == [pytest.approx(1.0, abs=1e-7), 0.0]
+    other = casbvp.continuation(orbit, "nu", to=0.3, switch=points[0], at=[0.1])
+    assert other.attrs["stop"] == "target reached"
+    z = other["z(0)"]
+    assert (np.sign(z) == np.sign(z.iloc[-1])).all() and (z != 0).all()  # one side of the pitchfork
+    for nu in (0.1, 0.3):
+        row = other[other["nu"] == nu].iloc[0]
+        assert abs(abs(row["z(0)"]) - math.sqrt(nu)) <= 1e-8
+        assert row["period"] == pytest.approx(2 * math.pi, abs=1e-8)
+    assert (other["stability"] == "stable").all()
+
+
 def test_special_points_carry_the_eigenvalue_or_multiplier_that_crossed(duffing_response):
     fold_model = casbvp.Model(["x"], lambda t, y, p: [p["mu"] - y["x"] ** 2], {"mu": 1.0})
     branch = casbvp.continuation(fold_model, "mu", to=-1.0, guess=[1.0])

@@ -190,7 +190,10 @@ class Engine:
         if tangent0 is None:
             tangent0, sign0 = self.tangent(x0, direction=direction)
         else:
-            _, sign0 = self.tangent(x0, previous=tangent0)
+            # The tangent at x0 itself, oriented along the one given and of unit length in the
+            # weighted norm that steps and turn checks measure in: a direction off a branch point
+            # is neither (the other branch's direction at the point, of unit Euclidean length).
+            tangent0, sign0 = self.tangent(x0, previous=tangent0)
         if tangent0 is None:
             return [], "the Jacobian at the starting point is singular: no tangent"
         if start_index == 0 and not keep_direction:
@@ -566,6 +569,13 @@ class Engine:
                 out["eigenvalue"] = [float(crossing.real), float(crossing.imag)]
         return out
 
+    # A zero bracketed this closely (in arclength, a fraction of the accuracy) is located, even where
+    # the test cannot be evaluated inside the bracket: a point's λ moves by at most (1 + |λ|)·ds.
+    BRACKET_SHARE = 0.1
+
+    def _bracket_tolerance(self) -> float:
+        return self.BRACKET_SHARE * (self.s.accuracy if self.s.accuracy is not None else self.s.tol)
+
     def locate_zero(self, old: _Point, new: _Point, value_old, value_new, test, tol=1e-13, max_iter=60):
         """Zero of ``test(x)`` between two points: the Illinois variant of regula falsi in the
         arclength c from ``old`` along its tangent, each trial corrected back onto the branch (on
@@ -578,10 +588,12 @@ class Engine:
         for _ in range(max_iter):
             c = (a * fb - b * fa) / (fb - fa)
             x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
-            if x_c is None:
-                break
-            fc = test(x_c)
+            fc = math.nan if x_c is None else test(x_c)
             if not math.isfinite(fc):
+                # Next to the special point the corrector's matrix may be singular (at a branch point
+                # [J; τᵀW] is, and regula falsi on an odd test aims right at it): the bracket, whose
+                # ends are points of the branch, is then how well the zero is located.
+                converged = abs(b - a) <= self._bracket_tolerance()
                 break
             best = x_c
             if abs(fc) <= tol or abs(b - a) <= 1e-15 * max(1.0, abs(b)):
