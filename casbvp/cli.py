@@ -183,9 +183,10 @@ def _parser() -> argparse.ArgumentParser:
                                       "a trajectory CSV over one period (no simulation); default: the file's")
     cont.add_argument("--switch", choices=["branch_point", "period_doubling"],
                       help="then follow the other branch through the first such point of the branch, to --to")
-    cont.add_argument("--curve", choices=["hopf", "fold"],
-                      help="then follow the first Hopf point (or fold) of the equilibrium branch in two parameters: "
-                           "--param free, --along varied to --along-to (the stability boundary itself)")
+    cont.add_argument("--curve", choices=["hopf", "fold", "period_doubling"],
+                      help="then follow the first Hopf point (or fold) of the equilibrium branch, or the first fold "
+                           "(cyclic fold) or period doubling of the orbit branch, in two parameters: --param free, "
+                           "--along varied to --along-to (the stability boundary itself)")
     cont.add_argument("--along", metavar="PARAM", help="the varied parameter of --curve")
     cont.add_argument("--along-to", type=float, dest="along_to", metavar="VALUE", help="where --along goes")
     cont.add_argument("--map", metavar="SWEEP", help="a `casbvp sweep` output (Parquet) of the same plane: "
@@ -665,8 +666,12 @@ def _continue(args) -> int:
         raise InputError(f"{args.file}: --of bvp needs [interval] and [bc] in the file")
     if args.follow_hopf and what != "equilibrium":
         raise InputError("--follow-hopf goes with --of equilibrium")
-    if args.curve is not None and what != "equilibrium":
-        raise InputError("--curve follows special points of equilibria: it goes with --of equilibrium")
+    if args.curve == "hopf" and what != "equilibrium":
+        raise InputError("--curve hopf follows Hopf points of equilibria: it goes with --of equilibrium")
+    if args.curve == "period_doubling" and what != "periodic":
+        raise InputError("--curve period_doubling follows period doublings of orbits: it goes with --of periodic")
+    if args.curve is not None and what == "bvp":
+        raise InputError("--curve goes with --of equilibrium or --of periodic")
     if args.curve is not None and args.along not in system.model.param_names:
         raise InputError(f"unknown parameter {args.along!r} for --along; expected one of: "
                          f"{', '.join(system.model.param_names)}")
@@ -734,8 +739,11 @@ def _continue(args) -> int:
         if not points:
             raise InputError(f"--curve {args.curve}: the branch has no {args.curve} point between {args.param} = "
                              f"{branch[args.param].iloc[0]:g} and {branch[args.param].iloc[-1]:g}")
-        curve = continuation(system.model, (args.along, args.param), to=args.along_to, start=points[0], params=params,
-                             inputs=system.inputs, ds=None, max_steps=args.max_steps, progress=not args.quiet,
+        # A curve of orbits starts from the orbit of its branch (its model, parameters, discretization).
+        curve = continuation(orbit if orbit is not None else system.model, (args.along, args.param), to=args.along_to,
+                             start=points[0], params=None if orbit is not None else params,
+                             inputs=None if orbit is not None else system.inputs, ds=None, max_steps=args.max_steps,
+                             progress=not args.quiet, accuracy=args.accuracy if orbit is not None else None,
                              out=None if args.out is None else f"{args.out}/curve", deadline=options["deadline"])
     hopf = [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
     if args.follow_hopf and not hopf and not args.json:
@@ -783,7 +791,8 @@ def _continue(args) -> int:
                 sweep_map.attrs["params"] = [c for c in (args.along, args.param) if c in sweep_map.columns]
             boundary = Path(args.out) / "boundary.png"
             plot_boundary(curve, boundary, sweep=sweep_map,
-                          title=f"{system.title}\n{args.curve} curve in ({args.along}, {args.param})")
+                          title=f"{system.title}\n{args.curve.replace('_', ' ')} curve in ({args.along}, "
+                                f"{args.param})")
             files.update(curve=f"{args.out}/curve/branch.csv", curve_events=f"{args.out}/curve/events.json",
                          boundary=str(boundary))
     if curve is not None:

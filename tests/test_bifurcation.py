@@ -486,3 +486,84 @@ def test_special_points_carry_the_eigenvalue_or_multiplier_that_crossed(duffing_
     assert abs(fold["eigenvalue"][0]) < 1e-4 and fold["eigenvalue"][1] == 0.0  # -2x at x ≈ 0
     for fold in [e for e in duffing_response.attrs["events"] if e["kind"] == "fold"]:
         assert fold["multiplier"] == [pytest.approx(1.0, abs=1e-6), 0.0]  # a cyclic fold: a multiplier through +1
+
+
+# -- curves of special points of orbits ----------------------------------------------------------------
+BAUTIN_FILE = """title = "Bautin normal form"
+[model]
+kind = "ode"
+states = ["x", "y"]
+[model.rhs]
+x = "x*(b1 + b2*(x^2 + y^2) - (x^2 + y^2)^2) - y"
+y = "y*(b1 + b2*(x^2 + y^2) - (x^2 + y^2)^2) + x"
+[params]
+b1 = -0.2
+b2 = 1.0
+[periodic]
+guess = [0.9, 0.0]
+period = 6.283185307179586
+"""
+
+
+def test_cyclic_fold_curve_of_the_bautin_normal_form_from_the_command_line(tmp_path, capsys):
+    # r' = r(b1 + b2 r² - r⁴), θ' = 1: cycles where b1 + b2 r² - r⁴ = 0, which fold where b1 = -b2²/4,
+    # at r² = b2/2, with period 2π.
+    import pandas as pd
+
+    from casbvp.cli import main
+
+    path = tmp_path / "bautin.toml"
+    path.write_text(BAUTIN_FILE)
+    out = tmp_path / "out"
+    main(["continue", str(path), "--of", "periodic", "--param", "b1", "--to", "-0.3", "--max-steps", "12",
+          "--curve", "fold", "--along", "b2", "--along-to", "2", "--out", str(out), "-q"])
+    curve = pd.read_csv(out / "curve" / "branch.csv")
+    assert curve["b2"].iloc[0] == pytest.approx(1.0, abs=1e-12) and curve["b2"].iloc[-1] == pytest.approx(2.0, abs=1e-12)
+    assert np.max(np.abs(curve["b1"] + curve["b2"] ** 2 / 4)) <= 1e-8
+    assert np.max(np.abs(curve["amplitude_x"] - np.sqrt(curve["b2"] / 2))) <= 1e-8
+    assert np.max(np.abs(curve["period"] - 2 * np.pi)) <= 1e-8 * 2 * np.pi
+    assert (curve["error_estimate"] <= 1e-8).all()
+    assert (out / "boundary.png").exists()
+
+
+def twisted_band_model():
+    """A unit circle (period 2π) whose transverse plane (r - 1, z) turns half a turn per period:
+    the monodromy is R(π)·diag(e^{2πa}, e^{-2π}), so a multiplier passes -1 exactly where
+    a = nu - mu² vanishes -- a curve of period doublings nu = mu²."""
+    xi, c, s = "(sqrt(x^2 + y^2) - 1)", "(x/sqrt(x^2 + y^2))", "(y/sqrt(x^2 + y^2))"
+    a = "(nu - mu^2)"
+    dxi = f"(-0.5*z + 0.5*({a} - 1)*{xi} + 0.5*({a} + 1)*({c}*{xi} + {s}*z))"
+    dz = f"(0.5*{xi} + 0.5*({a} - 1)*z + 0.5*({a} + 1)*({s}*{xi} - {c}*z))"
+    return casbvp.Model(["x", "y", "z"], {"x": f"{dxi}*{c} - y", "y": f"{dxi}*{s} + x", "z": dz},
+                        params={"nu": -0.05, "mu": 0.0})
+
+
+def test_period_doubling_curve_is_exact_on_the_twisted_band():
+    model = twisted_band_model()
+    # sqrt(x² + y²) has no finite Jacobian at the origin, where the default step is chosen: give it.
+    orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8", step=0.05)
+    branch = casbvp.continuation(orbit, "nu", to=0.05, max_steps=20)
+    (event,) = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
+    assert abs(event["nu"]) <= 1e-10
+    curve = casbvp.continuation(orbit, ("mu", "nu"), start=event, to=0.6, max_steps=40)
+    assert curve.attrs["stop"] == "target reached" and curve.attrs["kind"] == "period_doubling_curve"
+    assert np.max(np.abs(curve["nu"] - curve["mu"] ** 2)) <= 1e-8
+    assert np.max(np.abs(curve["period"] - 2 * np.pi)) <= 1e-8 * 2 * np.pi
+    assert (curve["error_estimate"] <= 1e-8).all()
+
+
+def test_orbit_curve_bad_input(capsys, tmp_path):
+    model = twisted_band_model()
+    orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8", step=0.05)
+    with pytest.raises(casbvp.InputError, match="starts at a fold or period-doubling event"):
+        casbvp.continuation(orbit, ("mu", "nu"), start={"kind": "hopf"}, to=1.0)
+    with pytest.raises(casbvp.InputError, match="unknown parameter 'eta'"):
+        casbvp.continuation(orbit, ("eta", "nu"), start={"kind": "period_doubling", "nodes": [], "nu": 0.0}, to=1.0)
+    from casbvp.cli import main
+
+    path = tmp_path / "bautin.toml"
+    path.write_text(BAUTIN_FILE)
+    code = main(["continue", str(path), "--of", "equilibrium", "--param", "b1", "--to", "0.1",
+                 "--curve", "period_doubling", "--along", "b2", "--along-to", "2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "goes with --of periodic" in err[0]

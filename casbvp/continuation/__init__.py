@@ -112,7 +112,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         With ``param`` two names ``(vary, free)``: a Hopf or fold event of an equilibrium
         continuation of ``problem`` (a Model), whose curve in the two parameters is followed as
         ``vary`` goes to ``to`` (the stability boundary itself).  Codimension-two points on it are
-        events: Bautin (l₁ changes sign), Bogdanov-Takens, zero-Hopf; cusp on a fold curve.
+        events: Bautin (l₁ changes sign), Bogdanov-Takens, zero-Hopf; cusp on a fold curve.  With
+        ``problem`` a PeriodicSolution: a fold (cyclic fold) or period-doubling event of its
+        branch, whose curve of orbits is followed the same way, every point to ``accuracy``.
     switch : dict, optional
         A ``branch_point`` event (of equilibria: ``problem`` the Model; of orbits: a
         PeriodicSolution of that branch) or a ``period_doubling`` event: follow the other branch

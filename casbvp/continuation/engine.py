@@ -594,7 +594,7 @@ class Engine:
                 # Next to the special point the corrector's matrix may be singular (at a branch point
                 # [J; τᵀW] is, and regula falsi on an odd test aims right at it): the bracket, whose
                 # ends are points of the branch, is then how well the zero is located.
-                converged = abs(b - a) <= self._bracket_tolerance()
+                converged = bool(abs(b - a) <= self._bracket_tolerance())
                 break
             best = x_c
             if abs(fc) <= tol or abs(b - a) <= 1e-15 * max(1.0, abs(b)):
