@@ -567,3 +567,21 @@ def test_orbit_curve_bad_input(capsys, tmp_path):
                  "--curve", "period_doubling", "--along", "b2", "--along-to", "2"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "goes with --of periodic" in err[0]
+
+
+def test_an_orbit_branch_that_runs_into_its_hopf_point_ends_there():
+    # The Bautin normal form's small unstable cycles shrink to the equilibrium as b1 -> 0-: the
+    # branch ends there and says so, where before it turned back through a fold that is none.
+    model = casbvp.Model(["x", "y"], {"x": "x*(b1 + b2*(x^2 + y^2) - (x^2 + y^2)^2) - y",
+                                      "y": "y*(b1 + b2*(x^2 + y^2) - (x^2 + y^2)^2) + x"},
+                         params={"b1": -0.2, "b2": 1.0})
+    r2 = (1 - math.sqrt(1 - 0.8)) / 2  # the small cycle: r⁴ - r² + 0.2 = 0
+    radius = math.sqrt(r2)
+    # Unstable: from the circle itself (a simulation would go to the large stable cycle).
+    orbit = casbvp.periodic(model, guess=(lambda t: np.array([radius * np.cos(t), radius * np.sin(t)]), 2 * math.pi))
+    assert orbit.success and np.max(np.abs(orbit.y_nodes)) == pytest.approx(radius, rel=1e-8)
+    branch = casbvp.continuation(orbit, "b1", to=0.1, max_steps=40)
+    assert branch.attrs["stop"].startswith("the orbits shrink onto an equilibrium")
+    hopf = float(branch.attrs["stop"].split("≈")[1].split(";")[0])
+    assert abs(hopf) <= 1e-3 and branch["b1"].iloc[-1] < 0
+    assert not [e for e in branch.attrs["events"] if e["kind"] == "fold"]

@@ -429,6 +429,30 @@ class PeriodicFamily(_ShootingFamily):
     def period_of(self, x) -> float:
         return float(self.tr.unpack(x)[1][0])
 
+    # An orbit branch that runs into a Hopf point shrinks onto the equilibrium; one step further the
+    # corrector finds the same small orbits again, half a period out of phase, and the branch turns
+    # back through a "fold" that is none.  It ends where its orbits have shrunk below this share of
+    # the widest on the branch and their squared size, linear in λ near a Hopf point, extrapolates
+    # to zero within the next step.
+    SHRUNK = 0.25
+
+    def branch_end(self, x):
+        """Why the branch ends at x (it shrinks to a Hopf point), or None."""
+        Y, _ = self.tr.unpack(x)
+        spread = float(np.max(np.ptp(Y[: self.answer_states], axis=1)))
+        history = self.__dict__.setdefault("_spreads", [])
+        history.append((float(x[-1]), spread))
+        widest = max(value for _, value in history)
+        if len(history) < 2 or not (spread < self.SHRUNK * widest and spread < history[-2][1]):
+            return None
+        (lam_1, s_1), (lam_2, s_2) = history[-2], history[-1]
+        hopf = lam_2 - s_2 ** 2 * (lam_2 - lam_1) / (s_2 ** 2 - s_1 ** 2)
+        if not abs(hopf - lam_2) <= abs(lam_2 - lam_1):
+            return None
+        return (f"the orbits shrink onto an equilibrium (half range {spread / 2:.2g}, down from {widest / 2:.2g}): the "
+                f"branch ends at a Hopf point near {self.name} ≈ {hopf:.6g}; continue the equilibria from there for "
+                "its location and criticality")
+
     def _set_reference(self, Y, T, lam, shape):
 
         n = self.model.n_states
@@ -537,6 +561,7 @@ class ForcedFamily(PeriodicFamily):
     The conditions are periodicity alone; the forcing fixes the phase, so no multiplier is trivial."""
 
     forced = True
+    branch_end = None  # a response that shrinks with its forcing is no Hopf point
 
     def __init__(self, model: Model, param: str, y_nodes, period, params, inputs=None, *, rule, segments,
                  integrator="rk4", step=None, rtol=None, atol=None, jit=False):
