@@ -545,17 +545,40 @@ class _CasadiIntegratorFlow(FlowMap):
             return np.full((self.n, self.n_segments), np.nan), np.full((self.n, self.n_sens, self.n_segments), np.nan)
 
     def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """States at t, each segment's points integrated in one chain from its node: from point to
+        point in time order, so a segment is integrated once, not once per point (a sample of
+        20 001 points over 200 segments was 100 times the work of the solve)."""
         t = np.asarray(t, dtype=float)
         segments = self.segment_of(t)
-        span = t - self.t_nodes[segments]
         out = Y_nodes[:, segments].astype(float).copy()
-        need = span > 0
-        if np.any(need):
-            partial = self._partial.map(int(need.sum()))
-            out[:, need] = _nan_on_failure(lambda: np.array(partial(
-                Y_nodes[:, segments[need]], self.t_nodes[segments[need]][None, :], span[need][None, :], q)),
-                (self.n, int(need.sum())))
+        need = np.flatnonzero(t - self.t_nodes[segments] > 0)
+        if not need.size:
+            return out
+        order = need[np.lexsort((t[need], segments[need]))]  # by segment, then in time
+        seg = segments[order]
+        used, first, counts = np.unique(seg, return_index=True, return_counts=True)
+        K = int(counts.max())
+        starts = np.repeat(self.t_nodes[used][:, None], K, axis=1)
+        times = np.repeat(self.t_nodes[used][:, None], K, axis=1)  # padded with the node time: zero spans
+        for row, (begin, count) in enumerate(zip(first, counts)):
+            times[row, :count] = t[order[begin:begin + count]]
+            times[row, count:] = times[row, count - 1]
+        starts[:, 1:] = times[:, :-1]
+        spans = times - starts
+        chain = self._chain(K).map(len(used))
+        values = _nan_on_failure(lambda: np.array(chain(Y_nodes[:, used], starts.reshape(1, -1), spans.reshape(1, -1), q)),
+                                 (self.n, len(used) * K))
+        values = values.reshape(self.n, len(used), K)
+        for row, (begin, count) in enumerate(zip(first, counts)):
+            out[:, order[begin:begin + count]] = values[:, row, :count]
         return out
+
+    def _chain(self, K: int) -> ca.Function:
+        """(y at the node, K start times, K spans, q) -> the K states, each from the one before."""
+        cache = self.__dict__.setdefault("_chains", {})
+        if K not in cache:
+            cache[K] = self._partial.mapaccum(f"{self.plugin}_chain_{K}", K)
+        return cache[K]
 
 
 

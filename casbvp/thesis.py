@@ -473,7 +473,11 @@ def _long_time(model, bvp, y0, positions, horizon) -> str:
     if not ivp.success:
         bad = int(np.argmax(~np.all(np.isfinite(ivp.y_nodes), axis=0)))
         return f"grows (blows up by t = {ivp.t_nodes[bad]:.4g} s)"
-    t = np.linspace(bvp.a, bvp.a + horizon, 20001)
+    # Eight samples per period of the fastest mode at most: the largest |x| over a tenth of the
+    # run (dozens of periods) within cos(π/8) of the envelope, for a verdict by factors of ten.
+    omega, _ = bvp.horizon_rates()
+    count = int(min(20001, max(2001, 8 * horizon * omega / (2 * math.pi) + 1)))
+    t = np.linspace(bvp.a, bvp.a + horizon, count)
     Y = ivp(t)[positions]
     first = float(np.max(np.abs(Y[:, t <= bvp.a + 0.1 * horizon])))
     last = float(np.max(np.abs(Y[:, t >= bvp.a + 0.9 * horizon])))
