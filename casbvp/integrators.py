@@ -544,10 +544,14 @@ class _CasadiIntegratorFlow(FlowMap):
         except RuntimeError:
             return np.full((self.n, self.n_segments), np.nan), np.full((self.n, self.n_sens, self.n_segments), np.nan)
 
+    # Points per chain: each chain starts at its segment's node, so a point's error is one
+    # integration from the node plus at most this many restarts, not one per point of a segment.
+    CHAIN = 16
+
     def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """States at t, each segment's points integrated in one chain from its node: from point to
-        point in time order, so a segment is integrated once, not once per point (a sample of
-        20 001 points over 200 segments was 100 times the work of the solve)."""
+        """States at t in chains of up to CHAIN points, each from its segment's node through its
+        points in time order: a segment is integrated about once per chain, not once per point
+        from the node (a sample of 20 001 points over 200 segments was 100 times the solve)."""
         t = np.asarray(t, dtype=float)
         segments = self.segment_of(t)
         out = Y_nodes[:, segments].astype(float).copy()
@@ -556,20 +560,24 @@ class _CasadiIntegratorFlow(FlowMap):
             return out
         order = need[np.lexsort((t[need], segments[need]))]  # by segment, then in time
         seg = segments[order]
-        used, first, counts = np.unique(seg, return_index=True, return_counts=True)
-        K = int(counts.max())
-        starts = np.repeat(self.t_nodes[used][:, None], K, axis=1)
-        times = np.repeat(self.t_nodes[used][:, None], K, axis=1)  # padded with the node time: zero spans
-        for row, (begin, count) in enumerate(zip(first, counts)):
+        # A new chain where the segment changes or every CHAIN points within one.
+        position = np.arange(order.size) - np.searchsorted(seg, seg, side="left")
+        begins = np.flatnonzero((position % self.CHAIN) == 0)
+        lengths = np.diff(np.append(begins, order.size))
+        K = int(lengths.max())
+        chain_segment = seg[begins]
+        times = np.empty((begins.size, K))
+        for row, (begin, count) in enumerate(zip(begins, lengths)):
             times[row, :count] = t[order[begin:begin + count]]
-            times[row, count:] = times[row, count - 1]
+            times[row, count:] = times[row, count - 1]  # padding: zero spans
+        starts = np.empty_like(times)
+        starts[:, 0] = self.t_nodes[chain_segment]
         starts[:, 1:] = times[:, :-1]
-        spans = times - starts
-        chain = self._chain(K).map(len(used))
-        values = _nan_on_failure(lambda: np.array(chain(Y_nodes[:, used], starts.reshape(1, -1), spans.reshape(1, -1), q)),
-                                 (self.n, len(used) * K))
-        values = values.reshape(self.n, len(used), K)
-        for row, (begin, count) in enumerate(zip(first, counts)):
+        chain = self._chain(K).map(begins.size)
+        values = _nan_on_failure(lambda: np.array(chain(Y_nodes[:, chain_segment], starts.reshape(1, -1),
+                                                        (times - starts).reshape(1, -1), q)),
+                                 (self.n, begins.size * K)).reshape(self.n, begins.size, K)
+        for row, (begin, count) in enumerate(zip(begins, lengths)):
             out[:, order[begin:begin + count]] = values[:, row, :count]
         return out
 
@@ -579,7 +587,6 @@ class _CasadiIntegratorFlow(FlowMap):
         if K not in cache:
             cache[K] = self._partial.mapaccum(f"{self.plugin}_chain_{K}", K)
         return cache[K]
-
 
 
 class CvodesFlow(_CasadiIntegratorFlow):

@@ -436,6 +436,10 @@ def _conditions(section: dict, model: Model, n_unknowns: int):
                 raise ProblemFileError(f"[bc.at.\"{when}\"] must be a table of state = value, got {table!r}")
             values[when] = {state: _number(value, f"bc.at.\"{when}\".{state}") for state, value in table.items()}
         for end, table in (("a", at_a), ("b", at_b)):
+            twice = sorted(set(table) & set(values.get(end, {})))
+            if twice:
+                raise ProblemFileError(f"[bc] gives {twice[0]!r} at t = {end} twice, in [bc.{end}] and in "
+                                       f"[bc.at.\"{end}\"]; give it once")
             if table:
                 values.setdefault(end, {}).update(table)
         return MultipointBC(values)

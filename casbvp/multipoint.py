@@ -243,7 +243,7 @@ class _Conditions:
                 listed = ", ".join(str(j + 1) for j in dependent)
                 raise InputError(f"the multipoint conditions are rank-deficient: condition(s) {listed} depend on the "
                                  f"ones before them (rank {flat.shape[0] - len(dependent)}, expected {flat.shape[0]}); "
-                                 "two conditions at the same time may contradict or repeat each other")
+                                 "remove or change the dependent rows")
 
     @property
     def n_rows(self) -> int:
@@ -289,6 +289,11 @@ def _nonlinear_function(g, model: Model, position: dict, n_times: int, raw) -> c
                 symbols[name] = Y[position[key]][i]
                 return name
 
+            bare = [state for state in model.states if re.search(rf"(?<![A-Za-z0-9_\]]){re.escape(state)}(?![A-Za-z0-9_\[(\s])",
+                                                                 pattern.sub("", text))]
+            if bare:
+                raise InputError(f"bc.g[{j}] {text!r} names the state {bare[0]!r} without a time; multipoint conditions "
+                                 f"name states at times, e.g. {bare[0]}(a), {bare[0]}(12.5) or {bare[0]}(b)")
             rows.append(parse_expression(pattern.sub(placeholder, text), symbols, where=f"bc.g[{j}]"))
         rows = ca.vertcat(*rows)
     return ca.Function("multipoint_g", [*Y, p], [rows])
@@ -333,6 +338,8 @@ class MultipointBVP:
         stacked_model = _stacked_model(model, times, self.span)
         stacked_bc = _stacked_conditions(conditions, model, len(times) - 1)
         options = {k: v for k, v in self.solver_options.items() if k not in ("guess", "guess_file")}
+        if "segments" in options:
+            options["segments"] = self.per_piece(options["segments"])
         self.stacked = BVP(stacked_model, (0.0, self.span), stacked_bc, params=params, unknowns=unknowns,
                            inputs=inputs, title=self.title, solver_options=options, source=source)
         self.params = self.stacked.params
@@ -351,6 +358,13 @@ class MultipointBVP:
     def n_unknowns(self) -> int:
         return self.stacked.n_unknowns
 
+    def per_piece(self, segments):
+        """A segment count over [a, b] as each piece's share (rounded up); anything else as given,
+        for the solve to judge."""
+        if isinstance(segments, (int, np.integer)) and not isinstance(segments, bool) and segments > 0:
+            return -(-int(segments) // (len(self.times) - 1))
+        return segments
+
     @property
     def n_pieces(self) -> int:
         return len(self.times) - 1
@@ -359,10 +373,14 @@ class MultipointBVP:
         fields = dict(model=self.model, interval=(self.a, self.b), bc=self.bc, params=dict(self.params),
                       unknowns=dict(self.unknowns), inputs=dict(self.inputs), title=self.title,
                       solver_options=dict(self.solver_options), source=self.source)
-        if "params" in changes:
-            fields["params"].update(changes.pop("params"))
+        given = dict(changes.pop("params", {}) or {})
         fields.update(changes)
-        return MultipointBVP(fields.pop("model"), fields.pop("interval"), fields.pop("bc"), **fields)
+        # An unknown's value is its first guess, not a parameter value (unless given as one now).
+        fields["params"] = {k: v for k, v in fields["params"].items() if k not in fields["unknowns"]}
+        fields["params"].update(given)
+        from .problem import BVP
+
+        return BVP(fields.pop("model"), fields.pop("interval"), fields.pop("bc"), **fields)
 
     # -- between the pieces and [a, b] ---------------------------------------------------------
     def stacked_parameter(self, param):
@@ -371,25 +389,42 @@ class MultipointBVP:
         parameters keep their names."""
         if not isinstance(param, str):
             return param
-        match = re.fullmatch(r"\s*(?P<state>[A-Za-z_][A-Za-z0-9_]*(\[[0-9]+\])?)\s*\((?P<when>[^()]*)\)\s*", param)
-        if not match or match.group("state") not in self.model.states:
+        match = _state_at_time(self.model.states).fullmatch(param.strip())
+        if not match:
             return param
-        key = _time_key(match.group("when"), f"time of {param!r}")
+        key = _time_key(match.group(2), f"time of {param!r}")
         t = self.a if key == "a" else self.b if key == "b" else float(key)
-        if t not in self.times:
-            listed = ", ".join(f"{when:g}" for when in self.times)
-            raise InputError(f"no condition is given at t = {t:g} for {param!r}; condition times are {listed}")
-        k = self.times.index(t)
+        fixed = self._values_fixed_alone()
+        i = self.model.states.index(match.group(1))
+        k = self.times.index(t) if t in self.times else None
+        if (k, i) not in fixed:
+            listed = ", ".join(f"{self.model.states[i_]}({self._label(k_)})" for k_, i_ in sorted(fixed)) or "(none)"
+            raise InputError(f"no condition fixes {param} alone; condition values that can be continued: {listed}")
         piece, end = (k, "a") if k < self.n_pieces else (k - 1, "b")
-        return f"{_stacked_name(match.group('state'), piece)}({end})"
+        return f"{self.stacked.model.states[piece * self.n_states + i]}({end})"
+
+    def _label(self, k: int) -> str:
+        return "a" if k == 0 else "b" if k == self.n_pieces else f"{self.times[k]:g}"
+
+    def _values_fixed_alone(self) -> set:
+        """(time index, state index) of every linear condition that fixes one state at one time."""
+        conditions = self.bc.resolved(self.model, self.a, self.b)[1]
+        if not conditions.linear:
+            return set()
+        A = conditions.A
+        out = set()
+        for j in range(A.shape[1]):
+            k, i = np.nonzero(A[:, j, :])
+            if k.size == 1:
+                out.add((int(k[0]), int(i[0])))
+        return out
 
     def states_at_times(self, Z: np.ndarray):
         """(label, states) at every condition time, read off the stack's node states ``Z``: a
         piece's start node, and the last piece's end for b."""
         n, K = self.n_states, self.n_pieces
-        for k, t in enumerate(self.times):
-            label = "a" if k == 0 else "b" if k == K else f"{t:g}"
-            yield label, (Z[k * n:(k + 1) * n, 0] if k < K else Z[(K - 1) * n:, -1])
+        for k in range(len(self.times)):
+            yield self._label(k), (Z[k * n:(k + 1) * n, 0] if k < K else Z[(K - 1) * n:, -1])
 
     def piece_of(self, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, self.n_pieces - 1)
@@ -406,6 +441,9 @@ class MultipointBVP:
             return guess
         if (isinstance(guess, str) and guess == "simulate") or (isinstance(guess, tuple) and guess and guess[0] == "simulate"):
             return self._simulated(guess)
+        stacked = getattr(guess, "stacked", None)
+        if stacked is not None and getattr(getattr(guess, "bvp", None), "times", None) == self.times:
+            return stacked  # this problem's own answer: the stack's nodes and unknowns as they are
         if callable(guess) or isinstance(guess, StoredGuess):
             return self._read_on_pieces(guess)
         try:
@@ -431,24 +469,17 @@ class MultipointBVP:
         of the IVP through them)."""
         y0 = np.asarray(free, dtype=float).copy()
         conditions = self.bc.resolved(self.model, self.a, self.b)[1]
-        if conditions.linear:
-            at_a = conditions.A[0]
-            later = np.any(np.any(conditions.A[1:] != 0, axis=2), axis=0)
-            rows = np.flatnonzero(np.any(at_a != 0, axis=1) & ~later)
-            if rows.size:
-                y0 = y0 + np.linalg.pinv(at_a[rows]) @ (conditions.C[rows] - at_a[rows] @ y0)
-        return y0
+        if not conditions.linear:
+            return y0
+        later = np.any(np.any(conditions.A[1:] != 0, axis=2), axis=0)
+        rows = np.flatnonzero(np.any(conditions.A[0] != 0, axis=1) & ~later)
+        if not rows.size:
+            return y0
+        at_a = conditions.A[0][rows]
+        return LinearBC(at_a, np.zeros_like(at_a), conditions.C[rows]).state_at_a(y0)
 
     def _read_on_pieces(self, function):
-        starts, ratios = np.asarray(self.times[:-1]), self.lengths / self.span
-
-        def on_stack(s):
-            s = np.atleast_1d(np.asarray(s, dtype=float))
-            values = [np.asarray(function(starts[k] + ratios[k] * s), dtype=float).reshape(self.n_states, s.size)
-                      for k in range(self.n_pieces)]
-            return np.vstack(values)
-
-        return on_stack
+        return _OnPieces(function, np.asarray(self.times[:-1]), self.lengths / self.span, self.n_states)
 
     def _simulated(self, guess):
         from .solvers import simulate
@@ -497,7 +528,9 @@ class MultipointBVP:
             return out
 
         stats = dict(solution.stats)
-        stats["multipoint"] = {"times": list(self.times), "pieces": K, "stacked_states": K * n}
+        stats["multipoint"] = {"times": list(self.times), "pieces": K, "stacked_states": K * n,
+                               "segments_per_piece": stats.get("segments")}
+        stats["segments"] = len(t_nodes) - 1
         result = Solution(model=self.model, flow=None, q=solution._q, t_nodes=t_nodes, y_nodes=y_nodes,
                           params=solution.params, unknowns=solution.unknowns, status=solution.status,
                           message=solution.message, method=solution.method, residuals=solution.residuals,
@@ -509,6 +542,22 @@ class MultipointBVP:
     def __repr__(self):
         return (f"BVP({self.title!r}, interval=({self.a}, {self.b}), bc={self.bc!r}, times={list(self.times)}, "
                 f"unknowns={dict(self.unknowns)})")
+
+
+class _OnPieces:
+    """A guess over [a, b] read on the stack's pieces; a Solution's unknowns go with it (the
+    transcription reads ``params`` from a guess with nodes)."""
+
+    y_nodes = t_nodes = None
+
+    def __init__(self, function, starts, ratios, n):
+        self.function, self.starts, self.ratios, self.n = function, starts, ratios, n
+        self.params = dict(getattr(function, "params", {}) or {})
+
+    def __call__(self, s):
+        s = np.atleast_1d(np.asarray(s, dtype=float))
+        return np.vstack([np.asarray(self.function(start + ratio * s), dtype=float).reshape(self.n, s.size)
+                          for start, ratio in zip(self.starts, self.ratios)])
 
 
 def _stacked_name(state: str, piece: int) -> str:
@@ -538,7 +587,9 @@ def _build_stacked_model(model: Model, times: Sequence[float], span: float) -> M
                             for k in range(K)])
 
     names = [_stacked_name(s, k) for k in range(K) for s in model.states]
-    units = {_stacked_name(s, k): model.units[s] for k in range(K) for s in model.states if s in model.units}
+    if len(set(names)) < len(names):  # x[1] beside x_1: numbered instead
+        names = [f"y{i + 1}_piece{k + 1}" for k in range(K) for i in range(n)]
+    units = {name: model.units[s] for name, s in zip(names, model.states * K) if s in model.units}
     units.update({key: value for key, value in model.units.items() if key in model.defaults})
     return Model(names, rhs, params=model.defaults, inputs=model.inputs, name=f"{model.name}_multipoint",
                  units=units, positive=model.positive)
@@ -586,10 +637,7 @@ def solve_multipoint(problem: MultipointBVP, *, guess=None, throw: bool = True, 
         guess = problem.solver_options.get("guess")
         if guess is None and problem.solver_options.get("guess_file") is not None:
             guess = StoredGuess(problem.solver_options["guess_file"], problem.model)
-    segments = options.get("segments")
-    if isinstance(segments, (int, np.integer)) and not isinstance(segments, bool) and segments > 0:
-        # The count is over [a, b], as the returned Solution's is: each piece gets its share.
-        options["segments"] = -(-int(segments) // problem.n_pieces)
+    options["segments"] = problem.per_piece(options.get("segments"))  # over [a, b], as the Solution counts
     stacked = solve(problem.stacked, guess=problem.stacked_guess(guess), throw=False, **options)
     solution = problem.unstacked(stacked)
     if throw and not solution.success:

@@ -170,9 +170,11 @@ class BVP:
         fields = dict(model=self.model, interval=(self.a, self.b), bc=self.bc, params=dict(self.params),
                       unknowns=dict(self.unknowns), inputs=dict(self.inputs), title=self.title,
                       solver_options=dict(self.solver_options), source=self.source)
-        if "params" in changes:
-            fields["params"].update(changes.pop("params"))
+        given = dict(changes.pop("params", {}) or {})
         fields.update(changes)
+        # An unknown's value is its first guess, not a parameter value (unless given as one now).
+        fields["params"] = {k: v for k, v in fields["params"].items() if k not in fields["unknowns"]}
+        fields["params"].update(given)
         model = fields.pop("model")
         interval = fields.pop("interval")
         bc = fields.pop("bc")

@@ -228,3 +228,26 @@ def test_sweep_warm_starts_agree_with_direct_solves():
         direct = casbvp.solve(bvp.replace(params={"beta[1]": float(beta)}))
         # Two answers each within 1e-8 (relative to v1's largest value, about 0.25) of the truth.
         assert abs(direct.y_a[1] - v1) <= 2e-8 * np.max(np.abs(direct.y_nodes[1]))
+
+
+def test_a_solution_as_guess_keeps_its_unknowns_and_a_file_s_segments_are_shared():
+    # x'' = -k x with x(0) = 0.1, v(0) = 0 and x(1.5) = -0.05 has a root for every branch of
+    # cos(1.5·sqrt(k)) = -1/2; the root near k = 7.8 must stay the one found from it.
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-k*x"}, params={"k": 1.0})
+    bc = casbvp.MultipointBC({0: {"x": 0.1, "v": 0.0}, 1.5: {"x": -0.05}})
+    bvp = casbvp.BVP(model, (0.0, 3.0), bc, unknowns={"k": 7.0})
+    first = casbvp.solve(bvp)
+    expected = (4 * np.pi / 3 / 1.5) ** 2  # 1.5·sqrt(k) = 4π/3 (2π/3 is the other root, k = 1.95)
+    assert first.unknowns["k"] == pytest.approx(expected, rel=1e-8)
+    again = casbvp.solve(bvp.replace(unknowns={"k": 1.0}), guess=first)
+    assert again.unknowns["k"] == pytest.approx(expected, rel=1e-8) and again.stats["iterations"] <= 1
+    shared = bvp.replace(solver_options={"segments": 10})
+    assert len(casbvp.solve(shared).t_nodes) - 1 == 10
+
+
+def test_continuable_condition_values_are_named_as_given():
+    bvp = casbvp.load("multipoint-2dof")
+    with pytest.raises(casbvp.InputError) as caught:
+        casbvp.continuation(bvp, "x1(12.5)", to=0.01, max_steps=2)
+    assert "no condition fixes x1(12.5) alone" in str(caught.value)
+    assert "x1(a), x2(a), x2(12.5), v1(b)" in str(caught.value)

@@ -227,3 +227,13 @@ def test_jit_falls_back_to_portable_flags_when_the_compiler_has_no_native_target
     assert compiled.stats["compile_flags"] and "-march=native" not in compiled.stats["compile_flags"]
     assert 0 < compiled.stats["compile_c_seconds"] <= compiled.stats["compile_seconds"]
     np.testing.assert_allclose(compiled.y_a, plain.y_a, rtol=0, atol=1e-12)
+
+
+def test_replace_keeps_the_unknowns_and_their_guesses():
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-k*x"}, params={"k": 1.0})
+    bc = casbvp.LinearBC.from_values(model, {"x": 0.1, "v": 0.0}, {"x": -0.05}, extra_rows=1)
+    bvp = casbvp.BVP(model, (0.0, 3.0), bc, unknowns={"k": 7.0})
+    renamed = bvp.replace(title="renamed")
+    assert dict(renamed.unknowns) == {"k": 7.0} and renamed.title == "renamed"
+    with pytest.raises(casbvp.InputError, match="given both as a parameter value and as an unknown"):
+        bvp.replace(params={"k": 5.0})

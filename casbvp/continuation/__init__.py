@@ -308,8 +308,7 @@ def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, to
     if isinstance(problem, MultipointBVP):
         # Its stack is the two-point problem followed; a condition value x2(12.5) is one of the
         # stack's boundary values, and the rows are read back at the problem's own times.
-        if isinstance(segments, (int, np.integer)) and not isinstance(segments, bool) and segments > 0:
-            segments = -(-int(segments) // problem.n_pieces)
+        segments = problem.per_piece(segments)
         family, x0 = _family(problem.stacked, problem.stacked_parameter(param), guess=problem.stacked_guess(guess),
                              segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol, tol=tol,
                              params=params, inputs=inputs, jit=jit, phase=phase, accuracy=accuracy, start=start)

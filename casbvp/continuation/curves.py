@@ -349,6 +349,8 @@ class _OrbitCurve:
     def row_weights(self, x):
         return np.append(self.tr.weights(x)[:-2], 1.0)
 
+    branch_end = None  # a curve's orbits shrink only at a codimension-two point, which is not checked
+
     def tests(self, x):
         return {}
 

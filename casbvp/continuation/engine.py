@@ -349,16 +349,16 @@ class Engine:
                 print(f"continuation ({self.family.kind}) {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
                       f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
             current, tests = new, tests_new
+            if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
+                events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
+                               "detail": f"{self.family.name} = {goal:g} reached"})
+                stop = "target reached" if goal == s.to else "mirror target reached"
+                break
             ending = getattr(self.family, "branch_end", None)
             reason = ending(x_new) if ending is not None else None
             if reason is not None:
                 stop = reason
                 events.append({"kind": "stopped", "index": index, self.family.name: float(x_new[-1]), "detail": stop})
-                break
-            if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
-                events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
-                               "detail": f"{self.family.name} = {goal:g} reached"})
-                stop = "target reached" if goal == s.to else "mirror target reached"
                 break
         else:
             self.limit = "steps"
