@@ -140,6 +140,10 @@ class _Untrusted(Exception):
     """A cached library that is not loaded: no recorded hash, another hash, or a failed load."""
 
 
+class NotCached(RuntimeError):
+    """No usable library in the cache, where the caller asked not to compile one."""
+
+
 def _check_trusted(library: Path) -> None:
     """Raises _Untrusted unless ``library`` has the sha256 that casbvp recorded when it built it
     (nothing else is ever loaded: loading runs the library's code)."""
@@ -194,7 +198,7 @@ def _casadi_source(functions, stem: str) -> str:
     return generator.dump()
 
 
-def _compile(generate, load, stem, identity, started):
+def _compile(generate, load, stem, identity, started, build_missing=True):
     compiler = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or ""]
     if not compiler[0]:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
@@ -211,6 +215,8 @@ def _compile(generate, load, stem, identity, started):
         else:
             return compiled, {"compiled": False, "cached": True, "seconds": time.perf_counter() - started,
                               "path": str(library), "flags": None, "c_seconds": None, "rebuilt": None}
+    if not build_missing:
+        raise NotCached(f"no compiled library in the cache{f' ({rebuilt})' if rebuilt else ''}")
     flags, c_seconds = _build(generate, stem, compiler, directory, library)
     try:
         compiled = load(library)
@@ -382,11 +388,14 @@ class Stepper:
         return out
 
 
-def compile_stepper(build, kinds: tuple[str, ...], stem: str, identity: str) -> tuple[Stepper, dict]:
+def compile_stepper(build, kinds: tuple[str, ...], stem: str, identity: str,
+                    build_missing: bool = True) -> tuple[Stepper, dict]:
     """The compiled step functions ``build()`` ({kind: CasADi function (state, q, h) -> state} for
     each of ``kinds``) in one library, repeated by a C loop with run-time counts (see ``Stepper``),
     and a report like `compile_functions`' (the same cache and trust rules).  ``identity`` describes
-    everything the step functions depend on; ``build`` is called only when the library is built."""
+    everything the step functions depend on; ``build`` is called only when the library is built.
+    With ``build_missing`` False nothing is compiled: ``NotCached`` when the cache has no trusted
+    library for them."""
     started = time.perf_counter()
 
     def generate():
@@ -406,6 +415,7 @@ def compile_stepper(build, kinds: tuple[str, ...], stem: str, identity: str) -> 
         return stepper
 
     try:
-        return _compile(generate, load, stem, f"{identity}|{kinds}|stepper {_STEPPER_DIGEST}", started)
+        return _compile(generate, load, stem, f"{identity}|{kinds}|stepper {_STEPPER_DIGEST}", started,
+                        build_missing)
     except OSError as err:
         raise RuntimeError(f"{err.__class__.__name__}: {err}") from None

@@ -71,7 +71,12 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--max-iter", type=int, dest="max_iter", help="iteration limit (default 50)")
     solve.add_argument("--guess", help="zeros | simulate | a number | a trajectory CSV file (t and one column per "
                                        "state, e.g. the trajectory.csv of an earlier `solve --out`)")
-    solve.add_argument("--jit", action="store_true", default=None, help="compile the flow map to C (cached)")
+    compiled = solve.add_mutually_exclusive_group()
+    compiled.add_argument("--jit", action="store_true", default=None,
+                          help="compile the rk4/rk8 flow map to C, cached on disk (default: compiled where that is "
+                               "cheap, at most 12 states, or already cached; the same numbers either way)")
+    compiled.add_argument("--no-jit", action="store_false", dest="jit", help="evaluate the flow map in CasADi's "
+                                                                             "virtual machine only")
     solve.add_argument("--no-fallback", action="store_true", dest="no_fallback",
                        help="direct solve only (by default a failed newton solve tries more segments, a simulated "
                             "guess and continuation)")
@@ -414,10 +419,13 @@ def _solve(args) -> int:
     started = time.perf_counter()
     _check_out(args.out)
     bvp = load(args.file)
+    # A repeated run loads the library the first one compiled: the interpreter's start-up is then
+    # most of the time.  A problem file's own `jit` is kept.
+    jit = args.jit if args.jit is not None or "jit" in bvp.solver_options else "auto"
     solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
                      rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy, max_iter=args.max_iter,
                      guess=_guess(args.guess, bvp.model),
-                     jit=args.jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
+                     jit=jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
                      fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps,
                      time_limit=args.time_limit)
     changed = solution.stats.get("settings_changed")

@@ -156,8 +156,12 @@ class FlowMap:
         """The mapped flow as a CasADi graph (differentiable), even after ``jit``."""
         return getattr(self, "_symbolic_flow_map", self._flow_map)
 
-    def jit(self) -> None:
+    def jit(self, build_missing: bool = True) -> None:
         raise RuntimeError(f"jit applies to the fixed-step rk4 integrator; {self.name} runs in CasADi's own code")
+
+    def cheap_to_compile(self) -> bool:
+        """Whether compiling this flow map takes about a second at most (what ``jit="auto"`` compiles)."""
+        return False
 
     def describe(self) -> dict:
         return {"integrator": self.name, "segments": self.n_segments}
@@ -295,17 +299,23 @@ class RK4Flow(FlowMap):
         count, the segments): the key of the NLP residual compiled for IPOPT."""
         return "|".join([self._step_identity(), repr(self.h), str(self.steps_per_segment), str(self.n_segments)])
 
-    def jit(self) -> None:
+    def jit(self, build_missing: bool = True) -> None:
         """Evaluate the flow and its sensitivities with compiled steps (one library per model, for
-        every step and segment count), bit for bit the numbers of CasADi's virtual machine."""
+        every step and segment count), bit for bit the numbers of CasADi's virtual machine.  With
+        ``build_missing`` False only a library already in the cache is used (``NotCached`` otherwise)."""
         from ._jit import compile_stepper
 
         # Serial loops: generated OpenMP maps from this CasADi build crashed when called (the work
         # memory it reports is sized for one thread).
         self._stepper, self.compile_report = compile_stepper(
             lambda: {"flow": self._graphs["step"], "sens": self._sens_step}, ("flow", "sens"), f"casbvp_{self.name}",
-            self._step_identity())
+            self._step_identity(), build_missing)
         self._jitted = True
+
+    def cheap_to_compile(self) -> bool:
+        # The dense sensitivity step of a small system compiles in 0.4 s (RK4) to 1 s (rk8) on a
+        # 2-DOF chain (docs/benchmarks.md); the large systems' sparse form takes seconds to minutes.
+        return self.n <= DENSE_STEP_JACOBIAN_MAX_STATES
 
     def _compiled(self, kind: str, Y0: np.ndarray, t0: np.ndarray, q: np.ndarray, steps: int | None = None,
                   record: bool = False, h=None) -> np.ndarray:

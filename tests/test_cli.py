@@ -27,6 +27,21 @@ def test_solve_json(capsys):
     assert summary["segments"] == 40
 
 
+def test_solve_uses_compiled_code_by_default_and_not_with_no_jit(capsys):
+    # By default the flow map of a small model is compiled (or loaded from the cache): the same
+    # numbers as CasADi's virtual machine, which --no-jit keeps to.
+    summaries = {}
+    for flags in ([], ["--no-jit"]):
+        assert main(["solve", "table4-set1-fdv", "--json", "--segments", "40", "--accuracy", "1e-6", *flags]) == 0
+        summaries[tuple(flags)] = json.loads(capsys.readouterr().out)
+    default, plain = summaries[()], summaries[("--no-jit",)]
+    assert default["stats"]["jit"] and not plain["stats"]["jit"] and not default["stats"]["notes"]
+    assert default["status"] == plain["status"] == "solved"
+    # rounding of the flow map moved by the conditioning (see test_jit_gives_the_same_answer_and_is_cached)
+    for name, value in plain["y_a"].items():
+        assert default["y_a"][name] == pytest.approx(value, rel=0, abs=1e-13)
+
+
 def test_not_solved_exits_1(capsys):
     code = main(["solve", "divergence-2dof", "--segments", "1", "--json", "--no-fallback"])
     summary = json.loads(capsys.readouterr().out)

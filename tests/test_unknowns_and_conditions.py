@@ -198,6 +198,41 @@ def test_jit_cache_tells_apart_constants_that_differ_in_the_seventh_digit():
         np.testing.assert_allclose(compiled.y_a, plain.y_a, rtol=0, atol=1e-12)
 
 
+def test_jit_auto_compiles_small_models_and_otherwise_uses_only_what_is_cached(tmp_path, monkeypatch):
+    from casbvp.integrators import RK4Flow
+
+    monkeypatch.setenv("CASBVP_CACHE", str(tmp_path))
+
+    def bvp():  # a new model each time: flows are cached per model, so each solve looks in the disk cache
+        model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x - 0.3*v + 0.2*x^3"})
+        return casbvp.BVP(model, (0.0, 2.0), casbvp.LinearBC.from_values(model, {"x": 0.1}, {"x": 0.05}))
+
+    settings = dict(segments=4, step=0.01, accuracy=1e-6)
+    plain = casbvp.solve(bvp(), **settings)
+    small = casbvp.solve(bvp(), jit="auto", **settings)
+    assert small.stats["jit"] and small.stats["compiled"] and not small.stats["notes"]
+    # The same arithmetic as the virtual machine (see test_jit_gives_the_same_answer_and_is_cached).
+    np.testing.assert_allclose(small.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
+    assert small.error_estimate == pytest.approx(plain.error_estimate, rel=1e-6, abs=1e-14)
+    assert small.status is plain.status
+
+    # A flow that is not cheap to compile: compiled code only from the cache, and no note without it.
+    monkeypatch.setattr(RK4Flow, "cheap_to_compile", lambda self: False)
+    monkeypatch.setenv("CASBVP_CACHE", str(tmp_path / "other"))
+    missing = casbvp.solve(bvp(), jit="auto", **settings)
+    assert not missing.stats["jit"] and not missing.stats["notes"] and "jit" not in missing.message
+    np.testing.assert_array_equal(missing.y_nodes, plain.y_nodes)  # the virtual machine, as without jit
+    assert casbvp.solve(bvp(), jit=True, **settings).stats["compiled"]
+    cached = casbvp.solve(bvp(), jit="auto", **settings)
+    assert cached.stats["jit"] and not cached.stats["compiled"]
+    np.testing.assert_allclose(cached.y_nodes, plain.y_nodes, rtol=0, atol=1e-13)
+    # CVODES has no compiled form: "auto" runs it as it is, without a note.
+    ode = casbvp.solve(bvp(), integrator="cvodes", segments=4, jit="auto", accuracy=1e-6)
+    assert ode.success and not ode.stats["jit"] and not ode.stats["notes"]
+    with pytest.raises(casbvp.InputError, match=r"`jit` must be True, False or 'auto', got 'yes'"):
+        casbvp.solve(bvp(), jit="yes", **settings)
+
+
 @pytest.mark.parametrize("integrator", ["cvodes", "collocation"])
 def test_integrator_failure_is_a_status_not_an_exception(integrator):
     # x' = x^2 from x(0) = 1 blows up at t = 1: CVODES gives up, the collocation Newton fails.  (CVODES

@@ -85,8 +85,12 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         The target for the estimated global error of the returned solution (default 1e-8).
     max_iter : int
     guess : None, "zeros", "simulate", ("simulate", free), number, array, callable or Solution
-    jit : bool
+    jit : bool or "auto"
         Generate C for the rk4 / rk8 flow map, compile it and cache the library on disk.
+        ``"auto"`` (the command line's default) compiles it only where that is cheap (at most 12
+        states, about a second) and otherwise uses a library already in the cache; where neither
+        applies, or no compiler is usable, CasADi's virtual machine evaluates it without a note.
+        The compiled code gives the virtual machine's numbers bit for bit (casbvp/_jit.py).
     throw : bool
         Raise :class:`SolveError` (carrying the Solution) when not solved.
     estimate_error : bool
@@ -163,8 +167,9 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         value = settings[key]
         if value is not None and not (_is_number(value) and value > 0 and math.isfinite(value)):
             raise InputError(f"`{key}` must be a positive number, got {value!r}")
-    if not isinstance(settings["jit"], (bool, np.bool_)):
-        raise InputError(f"`jit` must be True or False, got {settings['jit']!r}")
+    if not (isinstance(settings["jit"], (bool, np.bool_)) or (isinstance(settings["jit"], str)
+                                                              and settings["jit"] == "auto")):
+        raise InputError(f"`jit` must be True, False or 'auto', got {settings['jit']!r}")
 
     if fallback not in ("auto", None):
         raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
@@ -181,7 +186,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         rk4 = name == "kalnins-lestingi" or settings["step"] is not None or accuracy >= RK8_BELOW
         integrator = "rk4" if rk4 else "rk8"
     attempt = dict(segments=settings["segments"], integrator=integrator, step=settings["step"],
-                   rtol=settings["rtol"], atol=settings["atol"], jit=bool(settings["jit"]), tol=tol, accuracy=accuracy,
+                   rtol=settings["rtol"], atol=settings["atol"], jit=settings["jit"] if settings["jit"] == "auto" else bool(settings["jit"]), tol=tol, accuracy=accuracy,
                    max_iter=max_iter, verbose=verbose, estimate_error=estimate_error, method_options=method_options,
                    deadline=deadline,
                    h_omega=_first_h_omega(bvp, integrator, settings["step"], accuracy, estimate_error))

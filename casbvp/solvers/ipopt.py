@@ -138,7 +138,9 @@ def _residual_function(tr, compiled: bool = True):
     then comes from the compiled sensitivity sweep instead of AD through thousands of steps.
     The Jacobian with respect to q is declared structurally zero: q is fixed within one NLP.
     """
-    if not (compiled and getattr(tr.flow, "_jitted", False)):
+    # Compiled only when asked for: "auto" compiles the flow map alone, whose code serves every
+    # segment count, not this residual's, which is compiled for each.
+    if not (compiled and tr.jit is True and getattr(tr.flow, "_jitted", False)):
         z, q, r, _ = _residual_graph(tr, sens=False)
         return ca.Function("casbvp_nlp_residual", [z, q], [r]), None
     from .._jit import compile_functions

@@ -61,9 +61,10 @@ def _flow_for(model, key, build, jit):
     jit_note = None
     if jit:
         try:
-            flow.jit()
+            flow.jit(build_missing=jit is True or flow.cheap_to_compile())
         except RuntimeError as err:
-            jit_note = f"jit not used: {err}"
+            if jit is True:  # "auto" asked for compiled code only where it comes cheap: no note
+                jit_note = f"jit not used: {err}"
     cache[key] = (flow, note, jit_note)
     while len(cache) > _FLOWS_PER_MODEL:
         cache.popitem(last=False)
@@ -131,7 +132,8 @@ class Transcription:
             except InputError:
                 omega = 0.0
         h_omega = None if step is not None else h_omega  # a given step wins
-        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit), h_omega)
+        self.jit = jit = jit if jit == "auto" else bool(jit)
+        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, jit, h_omega)
         self.flow, self.step_note, self.jit_note, self.compile_report = _flow_for(
             model, key, lambda: make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
                                           sens_index=self.unknown_index, omega_max=omega, h_omega=h_omega), jit)
