@@ -122,11 +122,8 @@ def _residual_graph(tr, sens: bool):
     # vec(S_i) is column-major; the Jacobian data wants, per segment, row by row.
     order = [i * n * n_sens + c * n + row for i in range(M) for row in range(n) for c in range(n_sens)]
     data = ca.vertcat(ca.vec(S)[order], ca.DM(tr._minus_ones), ca.vec(ga.T), ca.vec(gb.T), ca.vec(gp.T))
-    from scipy.sparse import csc_matrix
-
-    index = csc_matrix((np.arange(1, tr._rows.size + 1), (tr._rows, tr._cols)), shape=(tr.size, tr.size))
-    sparsity = ca.Sparsity(tr.size, tr.size, index.indptr.tolist(), index.indices.tolist())
-    J = ca.MX(sparsity, data[(index.data - 1).tolist()])
+    sparsity = ca.Sparsity(tr.size, tr.size, tr._csc_indptr.tolist(), tr._csc_indices.tolist())
+    J = ca.MX(sparsity, data[tr._csc_order.tolist()])
     return z, q_in, r, J
 
 

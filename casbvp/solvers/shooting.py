@@ -79,10 +79,10 @@ def jacobian_layout(n: int, M: int, q: int, r: int) -> tuple[np.ndarray, ...]:
 
     Computed once per shape (read-only arrays shared by every transcription of that shape): every
     Jacobian then only permutes its data into the layout, instead of sorting coordinates at every
-    Newton iteration.
+    Newton iteration.  The layout is scipy's canonical CSC one (by column, rows ascending in each),
+    worked out with numpy: a transcription that never forms a Jacobian (an IVP) does not import
+    scipy.sparse, which costs about 0.2 s of a command's start.
     """
-    from scipy.sparse import csc_matrix
-
     segment = np.arange(M)[:, None, None]
     row_in, col_in = np.arange(n)[None, :, None], np.arange(n + q)[None, None, :]
     # Block i: rows of defect i, columns of node i (first n) and of the unknown parameters.
@@ -95,8 +95,11 @@ def jacobian_layout(n: int, M: int, q: int, r: int) -> tuple[np.ndarray, ...]:
             np.tile(np.arange(n), r), np.tile(n * M + np.arange(n), r), np.tile(n * (M + 1) + np.arange(q), r)]
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     size = n * (M + 1) + q
-    index = csc_matrix((np.arange(1, rows.size + 1), (rows, cols)), shape=(size, size))
-    layout = (rows, cols, -np.ones(n * M), index.data - 1, index.indices, index.indptr)
+    order = np.lexsort((rows, cols))  # every (row, column) occurs once
+    index_type = np.int32 if rows.size < 2**31 - 1 else np.int64  # scipy's choice
+    indptr = np.zeros(size + 1, dtype=index_type)
+    np.cumsum(np.bincount(cols, minlength=size), out=indptr[1:])
+    layout = (rows, cols, -np.ones(n * M), order, rows[order].astype(index_type), indptr)
     for array in layout:
         array.setflags(write=False)
     return layout
