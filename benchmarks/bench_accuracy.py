@@ -17,9 +17,8 @@ For each:
   true error is <= 1e-8, over uniform initial meshes of 20 to 160 nodes per period (the fastest that
   meets it, as the suite tunes it at 1e-6).
 
-Then ``casbvp solve table4-set1-fdv --json`` end to end, with and without ``--jit``, warm caches
-(the jit library, and the interpreter's bytecode: written to a temporary PYTHONPYCACHEPREFIX, as an
-installed package has it), and what its imports cost alone.
+Then ``casbvp solve table4-set1-fdv --json`` end to end by default, with ``--jit`` and with
+``--no-jit``, warm caches, and what its imports cost alone (benchmarks/bench_startup.py).
 
 Every figure comes from one run on one machine; the load average is printed beside them.
 Run from the repository root:  .venv/bin/python benchmarks/bench_accuracy.py
@@ -32,9 +31,7 @@ import tempfile
 
 os.environ.setdefault("CASBVP_CACHE", tempfile.mkdtemp(prefix="casbvp-bench-accuracy-"))
 
-import json  # noqa: E402
 import statistics  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -44,6 +41,7 @@ import numpy as np  # noqa: E402
 import casbvp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_startup  # noqa: E402
 import bench_suite as suite  # noqa: E402
 
 ACCURACY = 1e-8
@@ -103,33 +101,6 @@ def measure(p) -> dict:
     return out
 
 
-def end_to_end() -> None:
-    pycache = tempfile.mkdtemp(prefix="casbvp-bench-pyc-")
-    env = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
-    env["PYTHONPYCACHEPREFIX"] = pycache  # bytecode, as an installed package has it
-    for flags in ([], ["--jit"]):
-        command = [sys.executable, "-m", "casbvp.cli", "solve", "table4-set1-fdv", "--json", *flags]
-        subprocess.run(command, capture_output=True, check=False, env=env)  # warm: bytecode, jit library
-        runs = []
-        for _ in range(REPEATS):
-            started = time.perf_counter()
-            out = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
-            runs.append(time.perf_counter() - started)
-        summary = json.loads(out.stdout)
-        solves = summary["stats"]["refinements"]
-        print(f"casbvp solve table4-set1-fdv --json {' '.join(flags)}: {statistics.median(runs):.2f} s end to end "
-              f"(min {min(runs):.2f} s; status {summary['status']}, {len(solves)} solves, final step "
-              f"{solves[-1]['step']:.4g} s, solve {summary['wall_time']:.3f} s; goal < 0.5 s)")
-    for what in ("pass", "import casbvp.cli", "import numpy, casadi", "import scipy.sparse",
-                 "import scipy.sparse.linalg"):
-        runs = []
-        for _ in range(REPEATS):
-            started = time.perf_counter()
-            subprocess.run([sys.executable, "-c", what], check=True, env=env)
-            runs.append(time.perf_counter() - started)
-        print(f"  python -c {what!r}: {statistics.median(runs) * 1e3:.0f} ms")
-
-
 def main():
     print(f"load average at start: {os.getloadavg()}")
     for factory in (suite.problem_a, suite.problem_b):
@@ -140,7 +111,7 @@ def main():
         else:
             reference_b(p)
         measure(p)
-    end_to_end()
+    bench_startup.end_to_end(repeats=REPEATS)
     print(f"load average at end: {os.getloadavg()}")
 
 
