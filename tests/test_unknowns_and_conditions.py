@@ -229,7 +229,7 @@ def test_jit_auto_compiles_small_models_and_otherwise_uses_only_what_is_cached(t
     # CVODES has no compiled form: "auto" runs it as it is, without a note.
     ode = casbvp.solve(bvp(), integrator="cvodes", segments=4, jit="auto", accuracy=1e-6)
     assert ode.success and not ode.stats["jit"] and not ode.stats["notes"]
-    with pytest.raises(casbvp.InputError, match=r"`jit` must be True, False or 'auto', got 'yes'"):
+    with pytest.raises(casbvp.InputError, match=r"`jit` must be True or False \(or 'auto'\), got 'yes'"):
         casbvp.solve(bvp(), jit="yes", **settings)
 
 

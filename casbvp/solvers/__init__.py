@@ -169,7 +169,7 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
             raise InputError(f"`{key}` must be a positive number, got {value!r}")
     if not (isinstance(settings["jit"], (bool, np.bool_)) or (isinstance(settings["jit"], str)
                                                               and settings["jit"] == "auto")):
-        raise InputError(f"`jit` must be True, False or 'auto', got {settings['jit']!r}")
+        raise InputError(f"`jit` must be True or False (or 'auto'), got {settings['jit']!r}")
 
     if fallback not in ("auto", None):
         raise InputError(f"`fallback` must be 'auto' or None, got {fallback!r}")
