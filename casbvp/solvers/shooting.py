@@ -60,10 +60,11 @@ def _flow_for(model, key, build, jit):
     flow, note = build()
     jit_note = None
     if jit:
+        auto = isinstance(jit, str)  # "auto" asks for compiled code only where it comes cheap: no note
         try:
-            flow.jit(build_missing=jit is True or flow.cheap_to_compile())
+            flow.jit(build_missing=not auto or flow.cheap_to_compile())
         except RuntimeError as err:
-            if jit is True:  # "auto" asked for compiled code only where it comes cheap: no note
+            if not auto:
                 jit_note = f"jit not used: {err}"
     cache[key] = (flow, note, jit_note)
     while len(cache) > _FLOWS_PER_MODEL:
