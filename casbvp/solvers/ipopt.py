@@ -122,11 +122,8 @@ def _residual_graph(tr, sens: bool):
     # vec(S_i) is column-major; the Jacobian data wants, per segment, row by row.
     order = [i * n * n_sens + c * n + row for i in range(M) for row in range(n) for c in range(n_sens)]
     data = ca.vertcat(ca.vec(S)[order], ca.DM(tr._minus_ones), ca.vec(ga.T), ca.vec(gb.T), ca.vec(gp.T))
-    from scipy.sparse import csc_matrix
-
-    index = csc_matrix((np.arange(1, tr._rows.size + 1), (tr._rows, tr._cols)), shape=(tr.size, tr.size))
-    sparsity = ca.Sparsity(tr.size, tr.size, index.indptr.tolist(), index.indices.tolist())
-    J = ca.MX(sparsity, data[(index.data - 1).tolist()])
+    sparsity = ca.Sparsity(tr.size, tr.size, tr._csc_indptr.tolist(), tr._csc_indices.tolist())
+    J = ca.MX(sparsity, data[tr._csc_order.tolist()])
     return z, q_in, r, J
 
 
@@ -138,7 +135,9 @@ def _residual_function(tr, compiled: bool = True):
     then comes from the compiled sensitivity sweep instead of AD through thousands of steps.
     The Jacobian with respect to q is declared structurally zero: q is fixed within one NLP.
     """
-    if not (compiled and getattr(tr.flow, "_jitted", False)):
+    # Compiled only when asked for: "auto" compiles the flow map alone, whose code serves every
+    # segment count, not this residual's, which is compiled for each.
+    if not (compiled and tr.jit is True and getattr(tr.flow, "_jitted", False)):
         z, q, r, _ = _residual_graph(tr, sens=False)
         return ca.Function("casbvp_nlp_residual", [z, q], [r]), None
     from .._jit import compile_functions
