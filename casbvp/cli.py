@@ -74,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     compiled = solve.add_mutually_exclusive_group()
     compiled.add_argument("--jit", action="store_true", default=None,
                           help="compile the rk4/rk8 flow map to C, cached on disk (default: compiled where that is "
-                               "cheap, at most 12 states, or already cached; the same numbers either way)")
+                               "cheap, at most 6 states, or already cached; the same numbers either way)")
     compiled.add_argument("--no-jit", action="store_false", dest="jit", help="evaluate the flow map in CasADi's "
                                                                              "virtual machine only")
     solve.add_argument("--no-fallback", action="store_true", dest="no_fallback",

@@ -312,10 +312,13 @@ class RK4Flow(FlowMap):
             self._step_identity(), build_missing)
         self._jitted = True
 
+    # The dense sensitivity step of a 2-DOF chain compiles in 0.4 s (RK4) to 1 s (rk8)
+    # (docs/benchmarks.md), and its code grows like the square of the states: a two-piece
+    # multipoint stack of that chain (8 states) took 16 s on a busy machine.
+    CHEAP_TO_COMPILE_STATES = 6
+
     def cheap_to_compile(self) -> bool:
-        # The dense sensitivity step of a small system compiles in 0.4 s (RK4) to 1 s (rk8) on a
-        # 2-DOF chain (docs/benchmarks.md); the large systems' sparse form takes seconds to minutes.
-        return self.n <= DENSE_STEP_JACOBIAN_MAX_STATES
+        return self.n <= self.CHEAP_TO_COMPILE_STATES
 
     def _compiled(self, kind: str, Y0: np.ndarray, t0: np.ndarray, q: np.ndarray, steps: int | None = None,
                   record: bool = False, h=None) -> np.ndarray:

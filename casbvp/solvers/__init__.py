@@ -87,8 +87,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     guess : None, "zeros", "simulate", ("simulate", free), number, array, callable or Solution
     jit : bool or "auto"
         Generate C for the rk4 / rk8 flow map, compile it and cache the library on disk.
-        ``"auto"`` (the command line's default) compiles it only where that is cheap (at most 12
-        states, about a second) and otherwise uses a library already in the cache; where neither
+        ``"auto"`` (the command line's default) compiles it only where that is cheap (at most 6
+        states, a few seconds at most) and otherwise uses a library already in the cache; where neither
         applies, or no compiler is usable, CasADi's virtual machine evaluates it without a note.
         The compiled code gives the virtual machine's numbers bit for bit (casbvp/_jit.py).
     throw : bool
