@@ -228,4 +228,5 @@ def test_the_fallback_verdict_does_not_depend_on_the_speed_of_the_machine(monkey
     # The work budget on any clock: ten continuation steps are not enough, and exactly ten are taken.
     few = casbvp.solve(bvp, throw=False, fallback_max_steps=10)
     assert not few.success and few.stats["fallback_limit"] == "steps" and few.stats["fallback_steps"] == 10
-    assert "10 steps made" in few.message
+    # Half of them at rk8's step, half left to the retry with rk4 after it.
+    assert "5 steps made" in few.message and "retried with rk4" in few.message

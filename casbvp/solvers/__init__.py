@@ -111,7 +111,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         gives the same verdict, only later.
     fallback_max_steps : int, optional
         Continuation steps (attempted, accepted or not) the fallback's continuations may take
-        together (default 20000; each direct solve is bounded by ``max_iter``).
+        together (default 20000; each direct solve is bounded by ``max_iter``); with the integrator
+        left free, the first run (rk8) takes at most half, and the rk4 retry the rest.
         ``stats["fallback_limit"]`` says which limit, if any, stopped the fallback: ``"steps"``,
         ``"time"`` (``fallback_budget``) or ``"time_limit"``; ``stats["fallback_steps"]`` the
         continuation steps taken.
@@ -205,11 +206,14 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     # the earlier ones left.
     used = {"seconds": 0.0, "steps": 0}
 
-    def run_fallback_within_budget(first, tried):
+    def run_fallback_within_budget(first, tried, share=1.0):
+        """The fallback within what the earlier runs left: of the steps, at most ``share`` of the
+        whole (the eighth-order run leaves half to the rk4 retry after it)."""
         from ..fallback import MAX_STEPS, run_fallback
 
         budget = None if fallback_budget is None else max(0.0, float(fallback_budget) - used["seconds"])
-        steps = (MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps)) - used["steps"]
+        total = MAX_STEPS if fallback_max_steps is None else int(fallback_max_steps)
+        steps = min(total - used["steps"], math.ceil(share * total))
         begun = time.perf_counter()
         try:
             found = run_fallback(bvp, first, tried, settings["guess"], budget=budget, max_steps=max(0, steps),
@@ -220,9 +224,11 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         return found
 
     if not solution.discretely_solved and fallback == "auto" and name == "newton" and not expired(deadline):
-        solution = run_fallback_within_budget(solution, attempt)
-        if (not solution.discretely_solved and settings["integrator"] is None and integrator == "rk8"
-                and not expired(deadline)):
+        retry = settings["integrator"] is None and integrator == "rk8"
+        # A continuation that loses its way at rk8's long step (the thesis's table12-comb4-a: 925 folds
+        # in 20 000 steps) must not leave the rk4 retry, which solves it in 1 028, no steps at all.
+        solution = run_fallback_within_budget(solution, attempt, share=0.5 if retry else 1.0)
+        if not solution.discretely_solved and retry and not expired(deadline):
             # The eighth-order step chosen for the accuracy is long: on large-amplitude nonlinear
             # solutions (the thesis's 3-DOF chains at 1e4 m/s) Newton and the continuation lose their
             # way where RK4's shorter default step keeps them; the error control then refines it.
@@ -233,6 +239,11 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
             if second.discretely_solved:
                 second.message += " (the eighth-order default step did not solve it; solved with rk4)"
                 solution = second
+            else:
+                solution.message += f" [retried with rk4: {second.status.value}]"
+            solution.stats["fallback_steps"] = used["steps"]  # both runs' together
+            if not solution.discretely_solved and second.stats.get("fallback_limit"):
+                solution.stats["fallback_limit"] = second.stats["fallback_limit"]
     if estimate_error and solution.discretely_solved:
         fixed = {key for key in ("step", "rtol", "atol") if settings[key] is not None}
         afresh = None
