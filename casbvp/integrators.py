@@ -691,20 +691,11 @@ def rk_step_error(integrator: str, z: complex) -> float:
     return abs(sum(d * z**k for k, d in _error_series(integrator)))
 
 
-def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, atol=None, sens_index=(),
-              omega_max: float = 1.0, degree: int = 3, h_omega: float | None = None):
-    """Build the flow map named ``integrator``; returns (flow, note about the step or None).
-    Without ``step``, the step is h·ω_max = ``h_omega`` (default: DEFAULT_H_OMEGA's)."""
-    if integrator not in INTEGRATORS:
-        raise InputError(f"unknown integrator {integrator!r}; expected one of: {', '.join(INTEGRATORS)}")
+def step_count(integrator: str, t_nodes, *, step=None, rtol=None, atol=None, omega_max: float = 1.0,
+               h_omega: float | None = None) -> tuple[int, float, str | None]:
+    """(steps or elements per segment, the step, a note about the step or None) of a fixed-step
+    flow map; see make_flow."""
     H = float(t_nodes[1] - t_nodes[0])
-    if integrator == "cvodes":
-        rtol = 1e-10 if rtol is None else float(rtol)
-        atol = 1e-10 if atol is None else float(atol)
-        for name, value in (("rtol", rtol), ("atol", atol)):
-            if not (value > 0 and math.isfinite(value)):
-                raise InputError(f"`{name}` must be a positive number, got {value}")
-        return CvodesFlow(model, t_nodes, rtol, atol, sens_index), None
     count, used, note = choose_step(omega_max, H, step, h_omega or DEFAULT_H_OMEGA[integrator])
     total = count * (len(t_nodes) - 1)
     if total > MAX_TOTAL_STEPS:
@@ -718,6 +709,24 @@ def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, 
     if rtol is not None or atol is not None:
         ignored = f"rtol/atol apply to cvodes only; ignored by {integrator}"
         note = f"{note}; {ignored}" if note else ignored
+    return count, used, note
+
+
+def make_flow(model, t_nodes, integrator: str = "rk4", *, step=None, rtol=None, atol=None, sens_index=(),
+              omega_max: float = 1.0, degree: int = 3, h_omega: float | None = None):
+    """Build the flow map named ``integrator``; returns (flow, note about the step or None).
+    Without ``step``, the step is h·ω_max = ``h_omega`` (default: DEFAULT_H_OMEGA's)."""
+    if integrator not in INTEGRATORS:
+        raise InputError(f"unknown integrator {integrator!r}; expected one of: {', '.join(INTEGRATORS)}")
+    if integrator == "cvodes":
+        rtol = 1e-10 if rtol is None else float(rtol)
+        atol = 1e-10 if atol is None else float(atol)
+        for name, value in (("rtol", rtol), ("atol", atol)):
+            if not (value > 0 and math.isfinite(value)):
+                raise InputError(f"`{name}` must be a positive number, got {value}")
+        return CvodesFlow(model, t_nodes, rtol, atol, sens_index), None
+    count, _, note = step_count(integrator, t_nodes, step=step, rtol=rtol, atol=atol, omega_max=omega_max,
+                                h_omega=h_omega)
     if integrator in ("rk4", "rk8"):
         return {"rk4": RK4Flow, "rk8": RK8Flow}[integrator](model, t_nodes, count, sens_index), note
     return CollocationFlow(model, t_nodes, count, degree, sens_index), note

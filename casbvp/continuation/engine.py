@@ -28,6 +28,11 @@ from ..solvers.accuracy import MAX_REFINEMENTS, refined_settings, SAFETY, TARGET
 
 
 # -- the engine -------------------------------------------------------------------------------------
+# A point's estimate is polished before the step is refined only when the Newton step left at it
+# is at least this share of the estimate: a smaller one can only move the estimate by as much.
+POLISH_SHARE = 0.01
+
+
 @dataclass
 class _Point:
     x: np.ndarray
@@ -83,9 +88,26 @@ def _parity(perm: np.ndarray) -> float:
 
 
 def _augmented(J, row):
-    from scipy.sparse import csr_matrix, vstack
+    """[J; row] in CSC for J with one row fewer than columns: the row's nonzeros appended to J's
+    columns, entry for entry the matrix scipy's vstack makes, without its format conversions
+    (which cost several times the factorization of a small orbit's system)."""
+    from scipy.sparse import csc_matrix
 
-    return vstack([J, csr_matrix(row.reshape(1, -1))]).tocsc()
+    J = J.tocsc()
+    if not J.has_sorted_indices:
+        J = J.sorted_indices()
+    m, n = J.shape
+    row = np.asarray(row, dtype=float).reshape(-1)
+    keep = row != 0
+    indptr = J.indptr.copy()
+    indptr[1:] += np.cumsum(keep)
+    data = np.empty(indptr[-1])
+    indices = np.empty(indptr[-1], dtype=J.indices.dtype)
+    moved = np.arange(J.nnz) + np.repeat(indptr[:-1] - J.indptr[:-1], np.diff(J.indptr))
+    data[moved], indices[moved] = J.data, J.indices
+    last = indptr[1:][keep] - 1  # the new row is the last one of each column it has an entry in
+    data[last], indices[last] = row[keep], m
+    return csc_matrix((data, indices, indptr), shape=(m + 1, n))
 
 
 class Engine:
@@ -398,7 +420,12 @@ class Engine:
             if lu is None:
                 return x, tangent, sign, None, "the augmented Jacobian is singular: no error estimate"
             error = family.error(x, lu, accuracy)
-            if not polished and not (error["trusted"] and SAFETY * error["max"] <= accuracy):
+            met = error["trusted"] and SAFETY * error["max"] <= accuracy
+            if not polished and not met and error.get("newton", math.inf) < POLISH_SHARE * error["max"]:
+                # What is left is the discretization's: a polish would not change the estimate, and
+                # the refinement below polishes at the finer step anyway.
+                polished = True
+            if not polished and not met:
                 # The corrector stops at `tol`; what that residual leaves, times the conditioning, is
                 # part of the estimate.  One more Newton step removes it before the step is blamed.
                 polished = True

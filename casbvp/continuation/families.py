@@ -16,7 +16,7 @@ from ..models.ode import Model
 from ..problem import BVP
 from ..periodic import (_conditions, _forced_verdict, _integral_conditions, integral_phase_model, period_name,
                         reference_coefficients, refined_amplitudes, time_scaled, trace_integral)
-from ..solvers.accuracy import estimate, state_scales
+from ..solvers.accuracy import estimate, residual_error, state_scales
 from ..solvers.shooting import segment_blocks, Transcription
 from ..stability import (eigen_verdict, first_lyapunov_coefficient, floquet_multipliers, hopf_criticality,
                          liouville_checked, orbit_verdict)
@@ -205,7 +205,13 @@ class _ShootingFamily:
         Y, pu = self.tr.unpack(x)
         scale = state_scales(self.tr, Y, self.tr.q_of(pu))
         scale[self.answer_states:] = np.inf
-        return estimate(self.tr, x, lu, accuracy, scale)
+        error = estimate(self.tr, x, lu, accuracy, scale)
+        # What one more Newton step would move x by (lu factorizes [J; the engine's row], and x lies
+        # on that row's plane): the part of the estimate a polish of x can remove.
+        rows = self.tr.residual(x)
+        rows[-1] = 0.0
+        error["newton"] = residual_error(self.tr, x, lu, scale, residual=rows)
+        return error
 
     def refine(self, settings: dict, x):
         """Rebuild the transcription with new discretization settings (step, rtol, atol,

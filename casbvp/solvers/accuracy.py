@@ -243,10 +243,11 @@ def conditioning_converges(tr, z: np.ndarray, conditioning: float, scale: np.nda
     return {"coarse": value, "agrees": bool(agrees)}
 
 
-def residual_error(tr, z: np.ndarray, lu, scale: np.ndarray) -> float:
+def residual_error(tr, z: np.ndarray, lu, scale: np.ndarray, residual: np.ndarray | None = None) -> float:
     """The error the residual left at z causes: the next Newton correction J⁻¹ r(z), measured like
-    the error (a sharper bound than the conditioning times the residual)."""
-    r = tr.residual(z)
+    the error (a sharper bound than the conditioning times the residual).  ``residual``: the rows
+    ``lu`` factorizes, where they are not the transcription's own (a continuation's)."""
+    r = tr.residual(z) if residual is None else residual
     if not np.all(np.isfinite(r)):
         return math.inf
     _, pu = tr.unpack(z)

@@ -17,7 +17,7 @@ import numpy as np
 
 from .._time_limit import expired
 from ..errors import InputError
-from ..integrators import make_flow
+from ..integrators import make_flow, step_count
 
 MAX_DEFAULT_SEGMENTS = 2000
 MAX_SEGMENTS = 100_000
@@ -131,10 +131,15 @@ class Transcription:
             except InputError:
                 omega = 0.0
         h_omega = None if step is not None else h_omega  # a given step wins
-        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index, omega, bool(jit), h_omega)
+        # A given step does not depend on ω_max (only its note does): the flow is the same for every
+        # parameter value, as a continuation's points need (their T·f changes ω_max at every one).
+        key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index,
+               omega if step is None else None, bool(jit), h_omega)
         self.flow, self.step_note, self.jit_note, self.compile_report = _flow_for(
             model, key, lambda: make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
                                           sens_index=self.unknown_index, omega_max=omega, h_omega=h_omega), jit)
+        if step is not None and integrator != "cvodes":
+            self.step_note = step_count(integrator, self.t_nodes, step=step, rtol=rtol, atol=atol, omega_max=omega)[2]
         self._bc = bvp.bc_derivatives()
         self._bc_values = bvp.bc_numeric()
         self.n_rows_bc = self._bc.size1_out(0)
@@ -178,7 +183,8 @@ class Transcription:
         self.n_residual_evaluations += 1
         Y, pu = self.unpack(z)
         q = self.q_of(pu)
-        end = self.flow.propagate(Y[:, :-1], q)
+        swept = _swept(self.flow, Y[:, :-1], q)
+        end = self.flow.propagate(Y[:, :-1], q) if swept is None else swept[0]
         g = self._bc_values(Y[:, 0], Y[:, -1], q[: len(self.bvp.model.param_names)])[0].reshape(-1)
         return np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g])
 
@@ -188,12 +194,15 @@ class Transcription:
         from scipy.sparse import csc_matrix
 
         other = flow is not None
-        if not other:
-            self.n_residual_evaluations += 1
-            self.n_jacobian_evaluations += 1
         Y, pu = self.unpack(z)
         q = self.q_of(pu)
-        end, S = (flow if other else self.flow).sensitivities(Y[:, :-1], q)
+        swept = _swept(flow if other else self.flow, Y[:, :-1], q)
+        if swept is None:
+            if not other:
+                self.n_residual_evaluations += 1
+                self.n_jacobian_evaluations += 1
+            swept = _sweep(flow if other else self.flow, Y[:, :-1], q)
+        end, S = swept
         g, ga, gb, gp = self._bc_values(Y[:, 0], Y[:, -1], q[: len(self.bvp.model.param_names)])
         r = np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g.reshape(-1)])
         data = np.concatenate([
@@ -347,6 +356,28 @@ def factorize(tr: Transcription, z: np.ndarray, with_jacobian: bool = False):
     except RuntimeError:
         lu = None
     return (lu, J) if with_jacobian else lu
+
+
+def _sweep_key(Y0: np.ndarray, q: np.ndarray) -> tuple[bytes, bytes]:
+    return np.ascontiguousarray(Y0).tobytes(), np.ascontiguousarray(q).tobytes()
+
+
+def _swept(flow, Y0: np.ndarray, q: np.ndarray):
+    """(end states, sensitivities) of the flow's last sensitivity sweep if it started from these
+    very node states and parameters, else None.  The sweep is kept on the flow, which the
+    transcriptions of one discretization share: a continuation renews its phase condition (a new
+    transcription, the same flow) between the corrector's last Jacobian at a point and the
+    tangent, the error estimate and the multipliers there, which all need that same sweep."""
+    last = flow.__dict__.get("_last_sweep")
+    if last is not None and last[0] == _sweep_key(Y0, q):
+        return last[1], last[2]
+    return None
+
+
+def _sweep(flow, Y0: np.ndarray, q: np.ndarray):
+    end, S = flow.sensitivities(Y0, q)
+    flow.__dict__["_last_sweep"] = (_sweep_key(Y0, q), end, S)
+    return end, S
 
 
 def segment_blocks(tr: Transcription, J) -> np.ndarray:
