@@ -359,6 +359,18 @@ class RK4Flow(FlowMap):
 
     def _grids(self, Y_nodes: np.ndarray, segments: np.ndarray, q: np.ndarray, steps: int) -> np.ndarray:
         """The states after each of the first ``steps`` steps of the given segments, n x steps x len(segments)."""
+        if segments.size == 1:
+            # One segment at a time is what a search along the trajectory asks for (the maximum of a
+            # state, by Brent's method): each of its steps is taken once, not at every evaluation.
+            key = (int(segments[0]), Y_nodes[:, segments[0]].tobytes(), np.asarray(q, dtype=float).tobytes())
+            last = self.__dict__.get("_last_segment")
+            if last is None or last[0] != key:
+                last = (key, self._grids_of(Y_nodes, segments, q, self.steps_per_segment))
+                self.__dict__["_last_segment"] = last
+            return last[1][:, :steps]
+        return self._grids_of(Y_nodes, segments, q, steps)
+
+    def _grids_of(self, Y_nodes: np.ndarray, segments: np.ndarray, q: np.ndarray, steps: int) -> np.ndarray:
         n = self.n
         if self._stepper is not None:  # a call for as many segments as about 16 MB of states hold
             chunk = max(1, 2_000_000 // (steps * (n + 1)))
@@ -368,14 +380,34 @@ class RK4Flow(FlowMap):
                 out = self._compiled("flow", Y_nodes[:, part], self.t_nodes[part], q, steps=steps, record=True)
                 parts.append(out[:, :n].reshape(part.size, steps, n).transpose(2, 1, 0))
             return np.concatenate(parts, axis=2)
-        return np.stack([np.array(self._trajectory(np.append(Y_nodes[:, i], self.t_nodes[i]), q, self.h))[:n, :steps]
-                         for i in segments], axis=2)
+        # One call for all the segments (the CasADi call costs as much as a short segment's steps).
+        starts = np.vstack([Y_nodes[:, segments], self.t_nodes[segments][None, :]])
+        states = self._mapped("_trajectory", segments.size)(starts, q, self.h)[0][:n]
+        return states.reshape(n, segments.size, self.steps_per_segment)[:, :, :steps].transpose(0, 2, 1)
+
+    # Mapped functions kept per flow, by how many columns they take (a flow's dense output is asked
+    # for a few counts: all its segments, one time, a sampling grid).
+    MAPPED_KEPT = 8
+
+    def _mapped(self, name: str, count: int) -> NumericCall:
+        """``name``'s function mapped over ``count`` columns, built once per count, evaluated on
+        buffers (see _evaluate)."""
+        kept = self.__dict__.setdefault("_mapped_functions", {})
+        key = (name, count)
+        call = kept.get(key)
+        if call is None:
+            function = getattr(self, name)
+            call = NumericCall(function.map(count) if count > 1 else function)
+            if len(kept) >= self.MAPPED_KEPT:
+                kept.pop(next(iter(kept)))
+            kept[key] = call
+        return call
 
     def _partial_steps(self, Y0: np.ndarray, t0: np.ndarray, h: np.ndarray, q: np.ndarray) -> np.ndarray:
         """One step of its own length from each column of Y0 at the times t0."""
         if self._stepper is not None:
             return self._compiled("flow", Y0, t0, q, steps=1, h=h)[:, : self.n].T
-        return np.array(self._step_h.map(h.size)(Y0, t0[None, :], h[None, :], q))
+        return self._mapped("_step_h", h.size)(Y0, t0[None, :], h[None, :], q)[0]
 
     def dense(self, Y_nodes: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
