@@ -244,6 +244,7 @@ class Engine:
             events.append({"kind": "target", "index": start_index, self.family.name: float(x0[-1]),
                            "detail": f"{self.family.name} = {s.to:g} reached"})
             return events, "target reached"
+        before = None  # the point before the current one: with it, the predictor follows the curve's bend
         for _ in range(s.max_steps):
             if s.deadline is not None and time.perf_counter() > s.deadline:
                 stop = f"time limit reached at {self.family.name} = {current.x[-1]:.8g}"
@@ -253,7 +254,7 @@ class Engine:
             self.steps += 1
             ds = current.ds
             if s.arclength:
-                x_pred = current.x + ds * current.tangent
+                x_pred = current.x + ds * current.tangent + self._bend(before, current, ds)
             elif abs(current.tangent[-1]) > 1e-12:
                 x_pred = current.x + current.tangent * (ds * direction / current.tangent[-1])
             else:
@@ -370,7 +371,7 @@ class Engine:
             if s.progress:
                 print(f"continuation ({self.family.kind}) {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
                       f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
-            current, tests = new, tests_new
+            before, (current, tests) = current, (new, tests_new)
             ending = getattr(self.family, "branch_end", None)
             reason = ending(x_new) if ending is not None else None
             if reason is not None:
@@ -474,6 +475,26 @@ class Engine:
         if new_tangent is None:
             return x, tangent, sign, False
         return x, new_tangent, sign, True
+
+    # The bend is followed only where the tangent turned this little between the last two points
+    # (cos of the angle), and its term is at most this share of the step.
+    BEND_COSINE = 0.9
+    BEND_SHARE = 0.5
+
+    def _bend(self, before, current: _Point, ds: float) -> np.ndarray:
+        """The second-order term of the predictor, ds²/2 · dτ/ds, with the tangent's change from the
+        point before: the tangent alone leaves the prediction O(ds²) off the curve where the branch
+        bends (a van der Pol orbit as μ grows), which costs the corrector one or two sweeps more."""
+        zero = np.zeros_like(current.x)
+        if before is None:
+            return zero
+        w = self.weights(current.x)
+        distance = math.sqrt(float(np.sum(w * (current.x - before.x) ** 2)))
+        if not (distance > 0 and float(np.sum(w * current.tangent * before.tangent)) >= self.BEND_COSINE):
+            return zero
+        term = 0.5 * ds * ds * (current.tangent - before.tangent) / distance
+        size = math.sqrt(float(np.sum(w * term * term)))
+        return term if math.isfinite(size) and size <= self.BEND_SHARE * ds else zero
 
     # Largest turn of the tangent in one step (60°) and largest corrector move (in units of ds): a
     # guard against jumping across to another part of the curve, loose enough not to crawl
