@@ -644,6 +644,12 @@ class Engine:
             c = (a * fb - b * fa) / (fb - fa)
             x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
             fc = math.nan if x_c is None else test(x_c)
+            if not math.isfinite(fc) and abs(b - a) > self._bracket_tolerance():
+                # Regula falsi aimed (nearly) at the singular point itself: the midpoint of the
+                # longer part of the bracket is far enough from it to be corrected, and halves it.
+                c = 0.5 * (a + c) if c - a > b - c else 0.5 * (c + b)
+                x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
+                fc = math.nan if x_c is None else test(x_c)
             if not math.isfinite(fc):
                 # Next to the special point the corrector's matrix may be singular (at a branch point
                 # [J; τᵀW] is, and regula falsi on an odd test aims right at it): the bracket, whose
