@@ -500,45 +500,69 @@ def trace_integral(model, t_nodes, y_nodes, p_values, u_values) -> float:
     """∫ tr ∂f/∂y dt along the orbit through the nodes (Liouville's formula: it equals the sum
     of log|λ| of the multipliers): each segment integrated from its node, tightly and
     independently of the solve's integrator (CVODES at rtol = atol = 1e-12 on the state and the
-    trace together, all segments in one mapped call)."""
+    trace together), up to TRACE_GROUP segments as one system of their own, all in one mapped call."""
     t_nodes = np.asarray(t_nodes, dtype=float)
     M = len(t_nodes) - 1
-    mapped = _trace_map(model, M)
+    mapped, groups, size = _trace_map(model, M)
+    n = model.n_states
     starts = np.vstack([np.asarray(y_nodes, dtype=float)[:, :M], np.zeros((1, M))])
-    params = np.vstack([np.tile(np.asarray(p_values, dtype=float).reshape(-1, 1), (1, M)),
-                        np.tile(np.asarray(u_values, dtype=float).reshape(-1, 1), (1, M)),
-                        t_nodes[:-1][None, :], np.diff(t_nodes)[None, :]])
+    t0, dt = t_nodes[:-1], np.diff(t_nodes)
+    # The last group is filled up with copies of the last segment of no length: they stay where they
+    # start (their trace integral is 0) at a state where the model is finite.
+    pad = groups * size - M
+    starts = np.hstack([starts, np.repeat(starts[:, -1:], pad, axis=1)])
+    t0 = np.concatenate([t0, np.full(pad, t0[-1])])
+    dt = np.concatenate([dt, np.zeros(pad)])
+    x0 = starts.T.reshape(groups, size * (n + 1)).T  # a group's segments one after the other
+    shared = np.concatenate([np.asarray(p_values, dtype=float).reshape(-1), np.asarray(u_values, dtype=float).reshape(-1)])
+    params = np.vstack([np.tile(shared.reshape(-1, 1), (1, groups)), t0.reshape(groups, size).T, dt.reshape(groups, size).T])
     from .integrators import _native_stderr_silenced
 
     try:
         with _native_stderr_silenced():
-            ends = np.array(mapped(starts, params))
+            ends = np.array(mapped(x0, params))
     except RuntimeError:  # CVODES gave up on a segment (the orbit is not one of the model)
         return math.nan
-    total = float(np.sum(ends[-1]))
+    total = float(np.sum(ends.T.reshape(groups * size, n + 1)[:M, n]))
     return total if math.isfinite(total) else math.nan
 
 
+# Segments whose trace integrals CVODES integrates as one system.  One call per segment cost more in
+# setting CVODES up than in its steps: 20 segments of a van der Pol or Brusselator orbit took 18 ms
+# one by one, 2-5 ms together (at μ = 100, 42 and 22 ms), the integrals as accurate (within 2e-9
+# of rtol = 1e-14 values up to μ = 10).  The steps are then the hardest segment's for all of them,
+# which bounds how many are worth grouping.
+TRACE_GROUP = 32
+
+
 def _trace_map(model, segments: int):
-    """The augmented flow (y, ∫ tr J) over a segment of length dt from t0, mapped over segments."""
+    """(the augmented flow (y, ∫ tr J) over groups of segments, each of length dt from t0, mapped
+    over the groups; the number of groups; the segments per group)."""
     cache = model.__dict__.setdefault("_trace_maps", {})
     if segments in cache:
         return cache[segments]
+    groups = -(-segments // TRACE_GROUP)
+    size = -(-segments // groups)
     n = model.n_states
+    n_p, n_u = len(model.param_names), len(model.inputs)
     y = ca.SX.sym("y", n + 1)
     tau = ca.SX.sym("tau")
-    p, u = ca.SX.sym("p", len(model.param_names)), ca.SX.sym("u", len(model.inputs))
+    p, u = ca.SX.sym("p", n_p), ca.SX.sym("u", n_u)
     t0, dt = ca.SX.sym("t0"), ca.SX.sym("dt")
     time_ = t0 + dt * tau
     f = ca.substitute([model.f], [model.t, model.y, model.p, model.u], [time_, y[:n], p, u])[0]
     trace = ca.substitute([ca.trace(ca.jacobian(model.f, model.y))], [model.t, model.y, model.p, model.u],
                           [time_, y[:n], p, u])[0]
-    dae = {"x": y, "p": ca.vertcat(p, u, t0, dt), "t": tau, "ode": dt * ca.vertcat(f, trace)}
+    rate = ca.Function("liouville_rate", [y, tau, p, u, t0, dt], [dt * ca.vertcat(f, trace)])
+    ys = ca.SX.sym("ys", size * (n + 1))
+    t0s, dts = ca.SX.sym("t0s", size), ca.SX.sym("dts", size)
+    ode = ca.vertcat(*[rate(ys[i * (n + 1):(i + 1) * (n + 1)], tau, p, u, t0s[i], dts[i]) for i in range(size)])
+    dae = {"x": ys, "p": ca.vertcat(p, u, t0s, dts), "t": tau, "ode": ode}
     options = {"abstol": 1e-12, "reltol": 1e-12, "max_num_steps": 100000}
     integrator = ca.integrator("liouville_trace", "cvodes", dae, 0.0, 1.0, options)
-    x0, q = ca.MX.sym("x0", n + 1), ca.MX.sym("q", len(model.param_names) + len(model.inputs) + 2)
-    segment = ca.Function("liouville_segment", [x0, q], [integrator(x0=x0, p=q)["xf"]])
-    cache[segments] = segment.map(segments)
+    x0, q = ca.MX.sym("x0", size * (n + 1)), ca.MX.sym("q", n_p + n_u + 2 * size)
+    group = ca.Function("liouville_group", [x0, q], [integrator(x0=x0, p=q)["xf"]])
+    cache[segments] = (group.map(groups), groups, size)
     return cache[segments]
 
 
