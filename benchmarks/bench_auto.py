@@ -341,6 +341,16 @@ def main() -> int:
                   f"{points} | {ratio} |")
 
     print()
+    # Per branch point: casbvp's branch without its first orbit (the simulated guess and its solve),
+    # AUTO's executable alone (its points include the first, the guess as given).
+    for name, _, warm, _, _, out in runs["vdp"]:
+        if "orbit_seconds" in out:
+            branch = warm - out["orbit_seconds"]
+            print(f"{name}, van der Pol branch alone: {seconds(branch)}, {branch / (out['points'] - 1) * 1e3:.0f} ms a point")
+        elif "executable" in out:
+            print(f"{name}, van der Pol executable: {out['executable'] / out['points'] * 1e3:.1f} ms a point")
+
+    print()
     print("| value | DOP853 / exact | code | value | error | estimate |")
     print("| --- | --- | --- | --- | --- | --- |")
     for mu, ref in references.items():
