@@ -28,6 +28,11 @@ from ..solvers.accuracy import MAX_REFINEMENTS, refined_settings, SAFETY, TARGET
 
 
 # -- the engine -------------------------------------------------------------------------------------
+# A point's estimate is polished before the step is refined only when the Newton step left at it
+# is at least this share of the estimate: a smaller one can only move the estimate by as much.
+POLISH_SHARE = 0.01
+
+
 @dataclass
 class _Point:
     x: np.ndarray
@@ -83,9 +88,26 @@ def _parity(perm: np.ndarray) -> float:
 
 
 def _augmented(J, row):
-    from scipy.sparse import csr_matrix, vstack
+    """[J; row] in CSC for J with one row fewer than columns: the row's nonzeros appended to J's
+    columns, entry for entry the matrix scipy's vstack makes, without its format conversions
+    (which cost several times the factorization of a small orbit's system)."""
+    from scipy.sparse import csc_matrix
 
-    return vstack([J, csr_matrix(row.reshape(1, -1))]).tocsc()
+    J = J.tocsc()
+    if not J.has_sorted_indices:
+        J = J.sorted_indices()
+    m, n = J.shape
+    row = np.asarray(row, dtype=float).reshape(-1)
+    keep = row != 0
+    indptr = J.indptr.copy()
+    indptr[1:] += np.cumsum(keep)
+    data = np.empty(indptr[-1])
+    indices = np.empty(indptr[-1], dtype=J.indices.dtype)
+    moved = np.arange(J.nnz) + np.repeat(indptr[:-1] - J.indptr[:-1], np.diff(J.indptr))
+    data[moved], indices[moved] = J.data, J.indices
+    last = indptr[1:][keep] - 1  # the new row is the last one of each column it has an entry in
+    data[last], indices[last] = row[keep], m
+    return csc_matrix((data, indices, indptr), shape=(m + 1, n))
 
 
 class Engine:
@@ -222,6 +244,7 @@ class Engine:
             events.append({"kind": "target", "index": start_index, self.family.name: float(x0[-1]),
                            "detail": f"{self.family.name} = {s.to:g} reached"})
             return events, "target reached"
+        before = None  # the point before the current one: with it, the predictor follows the curve's bend
         for _ in range(s.max_steps):
             if s.deadline is not None and time.perf_counter() > s.deadline:
                 stop = f"time limit reached at {self.family.name} = {current.x[-1]:.8g}"
@@ -231,7 +254,7 @@ class Engine:
             self.steps += 1
             ds = current.ds
             if s.arclength:
-                x_pred = current.x + ds * current.tangent
+                x_pred = current.x + ds * current.tangent + self._bend(before, current, ds)
             elif abs(current.tangent[-1]) > 1e-12:
                 x_pred = current.x + current.tangent * (ds * direction / current.tangent[-1])
             else:
@@ -348,7 +371,7 @@ class Engine:
             if s.progress:
                 print(f"continuation ({self.family.kind}) {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
                       f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
-            current, tests = new, tests_new
+            before, (current, tests) = current, (new, tests_new)
             if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
                 events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
                                "detail": f"{self.family.name} = {goal:g} reached"})
@@ -398,7 +421,12 @@ class Engine:
             if lu is None:
                 return x, tangent, sign, None, "the augmented Jacobian is singular: no error estimate"
             error = family.error(x, lu, accuracy)
-            if not polished and not (error["trusted"] and SAFETY * error["max"] <= accuracy):
+            met = error["trusted"] and SAFETY * error["max"] <= accuracy
+            if not polished and not met and error.get("newton", math.inf) < POLISH_SHARE * error["max"]:
+                # What is left is the discretization's: a polish would not change the estimate, and
+                # the refinement below polishes at the finer step anyway.
+                polished = True
+            if not polished and not met:
                 # The corrector stops at `tol`; what that residual leaves, times the conditioning, is
                 # part of the estimate.  One more Newton step removes it before the step is blamed.
                 polished = True
@@ -447,6 +475,26 @@ class Engine:
         if new_tangent is None:
             return x, tangent, sign, False
         return x, new_tangent, sign, True
+
+    # The bend is followed only where the tangent turned this little between the last two points
+    # (cos of the angle), and its term is at most this share of the step.
+    BEND_COSINE = 0.9
+    BEND_SHARE = 0.5
+
+    def _bend(self, before, current: _Point, ds: float) -> np.ndarray:
+        """The second-order term of the predictor, ds²/2 · dτ/ds, with the tangent's change from the
+        point before: the tangent alone leaves the prediction O(ds²) off the curve where the branch
+        bends (a van der Pol orbit as μ grows), which costs the corrector one or two sweeps more."""
+        zero = np.zeros_like(current.x)
+        if before is None:
+            return zero
+        w = self.weights(current.x)
+        distance = math.sqrt(float(np.sum(w * (current.x - before.x) ** 2)))
+        if not (distance > 0 and float(np.sum(w * current.tangent * before.tangent)) >= self.BEND_COSINE):
+            return zero
+        term = 0.5 * ds * ds * (current.tangent - before.tangent) / distance
+        size = math.sqrt(float(np.sum(w * term * term)))
+        return term if math.isfinite(size) and size <= self.BEND_SHARE * ds else zero
 
     # Largest turn of the tangent in one step (60°) and largest corrector move (in units of ds): a
     # guard against jumping across to another part of the curve, loose enough not to crawl
@@ -596,6 +644,12 @@ class Engine:
             c = (a * fb - b * fa) / (fb - fa)
             x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
             fc = math.nan if x_c is None else test(x_c)
+            if not math.isfinite(fc) and abs(b - a) > self._bracket_tolerance():
+                # Regula falsi aimed (nearly) at the singular point itself: the midpoint of the
+                # longer part of the bracket is far enough from it to be corrected, and halves it.
+                c = 0.5 * (a + c) if c - a > b - c else 0.5 * (c + b)
+                x_c, _ = self.correct(old.x + c * old.tangent, old.tangent, natural=False)
+                fc = math.nan if x_c is None else test(x_c)
             if not math.isfinite(fc):
                 # Next to the special point the corrector's matrix may be singular (at a branch point
                 # [J; τᵀW] is, and regula falsi on an odd test aims right at it): the bracket, whose
