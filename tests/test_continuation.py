@@ -164,6 +164,9 @@ def test_continuation_bad_input(hopf_model):
         casbvp.solve(casbvp.load("table4-set1-fdv"), fallback="always")
 
 
+# Slow (~8 s).  By default continuation in a boundary value is checked against the exact answer by
+# test_multipoint.py::test_continuation_in_an_interior_condition_value (the same BVP family).
+@pytest.mark.slow
 def test_continuation_in_a_boundary_value_matches_direct_solves():
     # The linear Table 4 problem: every point of the branch in v1(b) is the BVP with that value.
     bvp = casbvp.load("table4-set1-fdv")

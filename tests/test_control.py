@@ -391,6 +391,9 @@ def test_cli_bad_input_exit_2_and_nothing_written(tmp_path):
     assert not out.exists()
 
 
+# Slow (~18 s: a passive design and its verification through the CLI).  By default the control CLI
+# is run by test_cli_json_contract_solved_and_infeasible and the control figures by docs/control.md's examples.
+@pytest.mark.slow
 def test_cli_writes_the_figures(tmp_path):
     out = tmp_path / "friction"
     result = run_cli("control", "control/friction-mode-coupling", "--design", "--out", str(out), "-q")

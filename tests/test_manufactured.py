@@ -20,9 +20,9 @@ PATTERNS_3DOF = {"table11": ["x1", "x2", "x3"], "mixed": ["x1", "v2", "x3"]}
 SETS = list(itertools.product(COMBINATIONS, CASES))
 # IPOPT solves the same residual as newton (both objectives recover the 4-d manufactured solution in
 # test_ipopt.py; it agrees with newton in test_compare.py), at several seconds a set: by default it
-# runs here on the plainest set (combination 1, case a) and on the one with every nonlinear element
-# (4, d); the other 14 sets of each table run with `-m slow` (newton runs on all 16 by default).
-REPRESENTATIVE_SETS = {(1, "a"), (4, "d")}
+# runs here on the set with every nonlinear element (4, d); the other 15 sets of each table run with
+# `-m slow` (newton runs on all 16 by default).
+REPRESENTATIVE_SETS = {(4, "d")}
 
 
 def by_method(sets):

@@ -87,6 +87,9 @@ def test_the_step_a_point_ended_on_is_the_next_ones_first_try():
     assert np.all(true <= 1e-10)
 
 
+# Slow (~8 s).  By default periodic sweep points are checked against direct computations by
+# test_sweep.py::test_periodic_and_simulate_sweeps_classify_like_direct_computations.
+@pytest.mark.slow
 def test_periodic_points_meet_the_accuracy():
     accuracy = 1e-9
     frame = sweep("hopf-2dof", {"beta[1]": [0.15, 0.25]}, "periodic", accuracy=accuracy, progress=False, workers=1)
