@@ -25,6 +25,10 @@ def table4():
     return casbvp.compare(casbvp.load("table4-set1-fdv"), SHOOTING, segments=20, step=0.005)
 
 
+# Slow (~13 s with its fixture: three isolated runs and the reference).  By default the comparison and its
+# reference are checked by test_cli_writes_the_three_files, test_a_failing_method_keeps_its_row_next_to_a_solved_one
+# and test_multipoint.py::test_compare_judges_every_method_against_the_reference.
+@pytest.mark.slow
 def test_shooting_methods_agree_with_the_cvodes_reference(table4):
     frame = table4
     assert COLUMNS <= set(frame.columns)
@@ -57,6 +61,9 @@ def test_shooting_methods_agree_with_the_cvodes_reference(table4):
     assert np.max(absolute / scale) == pytest.approx(frame["error"].iloc[0], rel=1e-12)
 
 
+# Slow: it reads the fixture above.  RK4's order is checked by default in
+# test_linear_exact.py::test_rk4_converges_with_order_four.
+@pytest.mark.slow
 def test_error_falls_with_the_fourth_power_of_the_step(table4):
     # In this process, against the reference of the isolated comparison (given as samples).
     coarse = casbvp.compare(casbvp.load("table4-set1-fdv"), ("newton",), segments=20, step=0.01, isolate=False,

@@ -90,6 +90,9 @@ def test_arclength_passes_the_folds_and_the_bvp_is_then_solved(comb3_40s):
     np.testing.assert_allclose(sol.y_b[[1, 3]], [0.70, 0.80], atol=1e-9)
 
 
+# Slow (~16 s).  By default the fallback's continuation in the conditions' values solves van der Pol's
+# table1-mu100 in test_the_fallback_verdict_does_not_depend_on_the_speed_of_the_machine.
+@pytest.mark.slow
 def test_solve_falls_back_to_continuation_over_the_full_100_s():
     # With RK4 (the eighth-order default of accuracy 1e-8 solves it directly) direct Newton fails.
     bvp = casbvp.load("table10-set1-comb3-a")
@@ -188,7 +191,7 @@ def test_continuation_in_a_boundary_value_matches_direct_solves():
 
 
 # Slow (~11 s: a continuation through s = 0 to s = -1).  By default the fallback's continuation in the
-# conditions' values is shown on the README's own case in test_solve_falls_back_to_continuation_over_the_full_100_s.
+# conditions' values solves table1-mu100 in test_the_fallback_verdict_does_not_depend_on_the_speed_of_the_machine.
 @pytest.mark.slow
 def test_an_odd_model_reaches_its_solution_through_the_mirror_image():
     # The chain's forces are odd (k x + k3 x^3, c v + c3 v^3, alpha x + beta v + gamma x^2 v) and the
