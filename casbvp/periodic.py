@@ -573,27 +573,36 @@ def _amplitudes(solution, evaluate=None) -> dict:
 
 
 def refined_amplitudes(evaluate, T: float, states, samples: int, values=None) -> dict:
-    """Largest |state| over one period of ``evaluate(t) -> (n, len(t))``: the largest sample of a
-    uniform grid, refined by Brent's method on the trajectory itself (the maximum of a smooth
-    function: the sampling error, quadratic in the spacing, is removed).  ``values``: the grid's
-    samples when the caller has them already."""
+    """Largest |state| over one period of ``evaluate(t) -> (n, len(t))`` (see refined_extremes)."""
+    return {state: max(-low, high) for state, (low, high) in refined_extremes(evaluate, T, states, samples,
+                                                                             values).items()}
+
+
+def refined_extremes(evaluate, T: float, states, samples: int, values=None) -> dict:
+    """(smallest, largest) value of each state over one period of ``evaluate(t) -> (n, len(t))``:
+    the extreme samples of a uniform grid, each refined by Brent's method on the trajectory itself
+    (the extremum of a smooth function: the sampling error, quadratic in the spacing, is removed).
+    ``values``: the grid's samples when the caller has them already."""
     from scipy.optimize import minimize_scalar
 
     t = np.linspace(0.0, T, samples)
-    values = np.abs(evaluate(t) if values is None else values)
+    values = np.asarray(evaluate(t) if values is None else values)
     out = {}
     dt = t[1] - t[0]
     for k, state in enumerate(states):
-        j = int(np.argmax(values[k]))
-        best = float(values[k, j])
-        try:
-            result = minimize_scalar(lambda s: -abs(float(evaluate(np.array([s]))[k, 0])),
-                                     bracket=(t[j] - dt, t[j], t[j] + dt), tol=1e-12)
-        except ValueError:  # no interior maximum at the sample (a flat state, e.g. an orbit shrunk to a point)
-            result = None
-        if result is not None and result.success and -result.fun >= best:
-            best = float(-result.fun)
-        out[state] = best
+        extremes = []
+        for sign in (-1.0, 1.0):  # the minimum, then the maximum
+            j = int(np.argmax(sign * values[k]))
+            best = float(sign * values[k, j])
+            try:
+                result = minimize_scalar(lambda s: -sign * float(evaluate(np.array([s]))[k, 0]),
+                                         bracket=(t[j] - dt, t[j], t[j] + dt), tol=1e-12)
+            except ValueError:  # no interior extremum at the sample (a flat state, e.g. an orbit shrunk to a point)
+                result = None
+            if result is not None and result.success and -result.fun >= best:
+                best = float(-result.fun)
+            extremes.append(sign * best)
+        out[state] = tuple(extremes)
     return out
 
 

@@ -521,6 +521,7 @@ def test_cyclic_fold_curve_of_the_bautin_normal_form_from_the_command_line(tmp_p
     assert curve["b2"].iloc[0] == pytest.approx(1.0, abs=1e-12) and curve["b2"].iloc[-1] == pytest.approx(2.0, abs=1e-12)
     assert np.max(np.abs(curve["b1"] + curve["b2"] ** 2 / 4)) <= 1e-8
     assert np.max(np.abs(curve["amplitude_x"] - np.sqrt(curve["b2"] / 2))) <= 1e-8
+    assert np.max(np.abs(curve["half_range_y"] - np.sqrt(curve["b2"] / 2))) <= 1e-8  # refined like the amplitude
     assert np.max(np.abs(curve["period"] - 2 * np.pi)) <= 1e-8 * 2 * np.pi
     assert (curve["error_estimate"] <= 1e-8).all()
     assert (out / "boundary.png").exists()

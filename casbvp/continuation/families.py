@@ -15,7 +15,7 @@ from ..errors import InputError
 from ..models.ode import Model
 from ..problem import BVP
 from ..periodic import (_conditions, _forced_verdict, _integral_conditions, integral_phase_model, period_name,
-                        reference_coefficients, refined_amplitudes, time_scaled, trace_integral)
+                        reference_coefficients, refined_extremes, time_scaled, trace_integral)
 from ..solvers.accuracy import estimate, residual_error, state_scales
 from ..solvers.shooting import segment_blocks, Transcription
 from ..stability import (eigen_verdict, first_lyapunov_coefficient, floquet_multipliers, hopf_criticality,
@@ -530,13 +530,14 @@ class PeriodicFamily(_ShootingFamily):
 
         period = self.period_of(x)
         samples = orbit(np.linspace(0.0, 1.0, 20 * self.tr.M + 1))
-        amplitude = refined_amplitudes(orbit, 1.0, self.model.states, samples.shape[1], values=samples)
+        extremes = refined_extremes(orbit, 1.0, self.model.states, samples.shape[1], values=samples)
         row = {self.name: float(x[-1]), "period": period}
         row.update({f"{s}(0)": float(v) for s, v in zip(self.model.states, Y[:n, 0])})
-        row.update({f"amplitude_{s}": v for s, v in amplitude.items()})
+        row.update({f"amplitude_{s}": max(-low, high) for s, (low, high) in extremes.items()})
         # The half peak-to-peak about the orbit's mean: what a gauge on an oscillating mass shows
-        # when the rest position is offset (a mass on a belt, the Brusselator).
-        row.update({f"half_range_{s}": float(0.5 * np.ptp(samples[k])) for k, s in enumerate(self.model.states)})
+        # when the rest position is offset (a mass on a belt, the Brusselator); refined like the
+        # amplitude (the grid's own extremes were some 5e-6 off).
+        row.update({f"half_range_{s}": 0.5 * (high - low) for s, (low, high) in extremes.items()})
         multipliers = self._floquet(x)
         if self.forced:
             # The forcing fixes the phase: no multiplier is 1 by construction, every one counts.
