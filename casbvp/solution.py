@@ -118,13 +118,18 @@ class Solution:
         self.stats = stats
         self.conditioning = conditioning
         self.title = title or (bvp.title if bvp is not None else model.name)
-        self.success = status in (Status.SOLVED, Status.SIMULATED)
         self.message = message
         # A method with a continuous solution of its own (scipy's collocation polynomial) is
         # evaluated by it; shooting methods re-integrate from their nodes.
         self._interpolant = interpolant
 
     # -- values -------------------------------------------------------------------------------
+    @property
+    def success(self) -> bool:
+        """Read off the status, so a status a check changes later (an orbit's amplitude that misses
+        the accuracy) is the verdict too: a stored flag once stayed True there."""
+        return self.status in (Status.SOLVED, Status.SIMULATED)
+
     @property
     def discretely_solved(self) -> bool:
         """Whether the discrete shooting equations hold within ``tol`` (solved, or solved to an

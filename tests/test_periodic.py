@@ -424,3 +424,12 @@ def test_trajectory_guess_in_problem_files_and_on_the_command_line(vdp1, tmp_pat
     assert main(["periodic", str(problem)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"casbvp: error: {problem}: [periodic] guess ") and "none.csv" in err and "cannot read" in err
+
+
+def test_a_status_changed_after_the_solve_is_the_verdict():
+    # periodic() turns "solved" into accuracy_not_reached when the amplitude between the nodes
+    # misses the accuracy; success must follow (it once stayed True: a false success).
+    orbit = casbvp.periodic(casbvp.van_der_pol(mu=1.0))
+    assert orbit.success and orbit.status is casbvp.Status.SOLVED
+    orbit.status = casbvp.Status.ACCURACY_NOT_REACHED
+    assert not orbit.success and orbit.discretely_solved
