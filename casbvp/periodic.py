@@ -474,9 +474,14 @@ def _amplitude_errors(solution, amplitude: dict, node_errors: dict | None) -> di
     p = order_of(solution._flow)
     shrink = 1.0 - 2.0 ** -p if p is not None else 1.0
     out = {}
+    # A state that vanishes on the orbit (a plane's z = 0) is measured against a millionth of the
+    # largest amplitude, as the nodes' estimate measures it (accuracy.state_scales): its own
+    # rounding-level "amplitude" is no scale.
+    floor = 1e-6 * max(amplitude.values(), default=0.0)
     for state, value in amplitude.items():
         within = abs(refined[state] - value) / shrink
-        out[state] = float(node_errors[state] + within / value) if value > 0 else math.inf
+        scale = max(value, floor)
+        out[state] = float(node_errors[state] + within / scale) if scale > 0 else math.inf
     return out
 
 
