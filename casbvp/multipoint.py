@@ -369,18 +369,11 @@ class MultipointBVP:
     def n_pieces(self) -> int:
         return len(self.times) - 1
 
-    def replace(self, **changes) -> "MultipointBVP":
-        fields = dict(model=self.model, interval=(self.a, self.b), bc=self.bc, params=dict(self.params),
-                      unknowns=dict(self.unknowns), inputs=dict(self.inputs), title=self.title,
-                      solver_options=dict(self.solver_options), source=self.source)
-        given = dict(changes.pop("params", {}) or {})
-        fields.update(changes)
-        # An unknown's value is its first guess, not a parameter value (unless given as one now).
-        fields["params"] = {k: v for k, v in fields["params"].items() if k not in fields["unknowns"]}
-        fields["params"].update(given)
-        from .problem import BVP
+    def replace(self, **changes):
+        """A copy with some fields changed, as BVP.replace (a two-point ``bc`` gives a BVP)."""
+        from .problem import replaced
 
-        return BVP(fields.pop("model"), fields.pop("interval"), fields.pop("bc"), **fields)
+        return replaced(self, changes)
 
     # -- between the pieces and [a, b] ---------------------------------------------------------
     def stacked_parameter(self, param):

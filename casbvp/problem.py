@@ -167,18 +167,7 @@ class BVP:
 
     def replace(self, **changes) -> "BVP":
         """A copy with some fields changed (``params`` are merged into the current ones)."""
-        fields = dict(model=self.model, interval=(self.a, self.b), bc=self.bc, params=dict(self.params),
-                      unknowns=dict(self.unknowns), inputs=dict(self.inputs), title=self.title,
-                      solver_options=dict(self.solver_options), source=self.source)
-        given = dict(changes.pop("params", {}) or {})
-        fields.update(changes)
-        # An unknown's value is its first guess, not a parameter value (unless given as one now).
-        fields["params"] = {k: v for k, v in fields["params"].items() if k not in fields["unknowns"]}
-        fields["params"].update(given)
-        model = fields.pop("model")
-        interval = fields.pop("interval")
-        bc = fields.pop("bc")
-        return BVP(model, interval, bc, **fields)
+        return replaced(self, changes)
 
     @property
     def interval(self) -> tuple[float, float]:
@@ -233,3 +222,18 @@ class BVP:
 
     def __repr__(self):
         return f"BVP({self.title!r}, interval=({self.a}, {self.b}), bc={self.bc!r}, unknowns={dict(self.unknowns)})"
+
+
+def replaced(problem, changes: dict):
+    """``problem`` (a BVP or a multipoint problem) with some fields changed, built anew through BVP:
+    ``params`` are merged into the current values; an unknown's value is its first guess, not a
+    parameter value (unless given as one now)."""
+    fields = dict(model=problem.model, interval=(problem.a, problem.b), bc=problem.bc, params=dict(problem.params),
+                  unknowns=dict(problem.unknowns), inputs=dict(problem.inputs), title=problem.title,
+                  solver_options=dict(problem.solver_options), source=problem.source)
+    changes = dict(changes)
+    given = dict(changes.pop("params", {}) or {})
+    fields.update(changes)
+    fields["params"] = {k: v for k, v in fields["params"].items() if k not in fields["unknowns"]}
+    fields["params"].update(given)
+    return BVP(fields.pop("model"), fields.pop("interval"), fields.pop("bc"), **fields)
