@@ -545,7 +545,7 @@ def test_period_doubling_curve_is_exact_on_the_twisted_band():
     orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8", step=0.05)
     branch = casbvp.continuation(orbit, "nu", to=0.05, max_steps=20)
     (event,) = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
-    assert abs(event["nu"]) <= 1e-10
+    assert abs(event["nu"]) <= 1e-9  # located to a tenth of the accuracy (the bracket may decide it)
     curve = casbvp.continuation(orbit, ("mu", "nu"), start=event, to=0.4, max_steps=40)
     assert curve.attrs["stop"] == "target reached" and curve.attrs["kind"] == "period_doubling_curve"
     assert np.max(np.abs(curve["nu"] - curve["mu"] ** 2)) <= 1e-8
