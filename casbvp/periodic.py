@@ -9,6 +9,7 @@ shift.  Floquet multipliers come from the segments' sensitivity matrices at the 
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -690,6 +691,85 @@ def _ivp_functions(model, p, u):
     return (lambda t, y: f(t, y)[0].reshape(-1)), (lambda t, y: jac(t, y)[0])
 
 
+class _SampledStretch:
+    """A stretch of simulation by CVODES (Adams, inside CasADi: no Python call per step, about a
+    tenth of LSODA's time through scipy), shaped like solve_ivp's result for the crossings: ``t``,
+    ``y`` and a dense ``sol`` -- a cubic Hermite interpolant of samples of the stretch's second half,
+    which is all the crossings read.  The samples are refined until the interpolant is within
+    HERMITE_ACCURACY (relative to the largest range) of the samples it leaves out: its crossing
+    times are then within about HERMITE_ACCURACY·T/π, a tenth of the crossings' 1e-6 agreement."""
+
+    HERMITE_ACCURACY = 1e-7
+    SAMPLES_PER_SCALE = 256
+    MAX_VALUES = 4_000_000  # samples × states kept: beyond, the stretch is LSODA's
+
+    def __init__(self, model, p, u, t0, length, y0, scale, samples_per_scale=None):
+        from scipy.interpolate import CubicHermiteSpline
+
+        n = model.n_states
+        per_scale = samples_per_scale or self.SAMPLES_PER_SCALE
+        fine = max(64, int(math.ceil(0.5 * length / scale * per_scale)))
+        if fine * n > self.MAX_VALUES:
+            raise _NotSampled("too many samples")
+        # The first half at 8 samples per time scale keeps CVODES's steps per output bounded.
+        coarse = max(8, int(math.ceil(0.5 * length / scale * 8)))
+        grid = np.concatenate([np.linspace(0.0, 0.5, coarse + 1)[1:], np.linspace(0.5, 1.0, fine + 1)[1:]])
+        y, tau, start, span = ca.SX.sym("y", n), ca.SX.sym("tau"), ca.SX.sym("t0"), ca.SX.sym("dt")
+        dae = {"x": y, "p": ca.vertcat(start, span), "t": tau,
+               "ode": span * model.rhs_function(start + span * tau, y, p, u)}
+        options = {"abstol": 1e-12, "reltol": 1e-10, "linear_multistep_method": "adams", "max_num_steps": 100000}
+        from .integrators import _native_stderr_silenced
+
+        try:
+            with _native_stderr_silenced():
+                states = np.array(ca.integrator("orbit_guess_simulation", "cvodes", dae, 0.0, grid, options)(
+                    x0=np.asarray(y0, dtype=float), p=ca.vertcat(t0, length))["xf"])
+        except RuntimeError as error:
+            raise _NotSampled(str(error)) from None
+        if not np.all(np.isfinite(states)):
+            raise _NotSampled("a non-finite state")
+        t = t0 + length * grid[coarse - 1:]
+        Y = states[:, coarse - 1:]
+        rhs = ca.Function("orbit_guess_rhs", [model.t, model.y], [model.rhs_function(model.t, model.y, p, u)])
+        F = np.array(rhs.map(t.size)(t, Y))
+        half = CubicHermiteSpline(t[::2], Y[:, ::2], F[:, ::2], axis=1)
+        missed = float(np.max(np.abs(half(t[1::2]) - Y[:, 1::2]), initial=0.0))
+        # Halving the spacing divides a cubic Hermite interpolant's error by 16.
+        target = self.HERMITE_ACCURACY * (1.0 + float(np.max(np.ptp(Y, axis=1))))
+        if missed / 16.0 > target:
+            # The error goes as the spacing to the fourth: the density that meets the target, and some.
+            raise _TooCoarse(per_scale * 2 ** math.ceil(math.log2(1.3 * (missed / 16.0 / target) ** 0.25)))
+        self.t = np.concatenate([[t0], t])
+        self.y = np.hstack([np.asarray(y0, dtype=float).reshape(-1, 1), Y])
+        self.sol = CubicHermiteSpline(t, Y, F, axis=1)
+        self.success, self.message = True, ""
+
+
+class _NotSampled(Exception):
+    """CVODES could not give the stretch: LSODA simulates it (and reports why it fails, if it does)."""
+
+
+class _TooCoarse(Exception):
+    """The samples are too sparse for the interpolant; ``args[0]``: the density that should do."""
+
+
+def _simulated_stretch(model, p, u, t0, length, y0, scale, rhs_and_jacobian, density):
+    """One stretch of simulation from y0 at t0: CVODES sampled (_SampledStretch), or scipy's LSODA
+    when CVODES gives up or its samples would be too many or still too coarse.  ``density`` (a
+    dict) carries the samples per time scale found sufficient on to the next stretch."""
+    for _ in range(3):
+        try:
+            return _SampledStretch(model, p, u, t0, length, y0, scale, density.get("per_scale"))
+        except _TooCoarse as coarse:
+            density["per_scale"] = coarse.args[0]
+        except _NotSampled:
+            break
+    from scipy.integrate import solve_ivp
+
+    rhs, jac = rhs_and_jacobian()
+    return solve_ivp(rhs, (t0, t0 + length), y0, method="LSODA", jac=jac, rtol=1e-10, atol=1e-12, dense_output=True)
+
+
 def _time_scale(model, y0, p, u) -> float:
     """A time scale of the dynamics: one period of the fastest linearized oscillation at y0."""
     try:
@@ -713,16 +793,13 @@ def simulated_orbit(model, y0, p, u, *, transient=None, phase=None, max_scale_mu
     the middle of its range, or through the phase condition's value); the period is the spacing
     of the last crossings, accepted when three successive spacings and the ranges agree to 1e-6.
     """
-    from scipy.integrate import solve_ivp
-
-    rhs, jac = _ivp_functions(model, p, u)
+    functions, density = functools.cache(lambda: _ivp_functions(model, p, u)), {}
     scale = _time_scale(model, y0, p, u)
     length = float(transient) if transient is not None else 50.0 * scale
     limit = max(length, max_scale_multiple * scale) if transient is None else length * 1.0001
     t0, y = 0.0, np.asarray(y0, dtype=float)
     while True:
-        result = solve_ivp(rhs, (t0, t0 + length), y, method="LSODA", jac=jac, rtol=1e-10, atol=1e-12,
-                           dense_output=True)
+        result = _simulated_stretch(model, p, u, t0, length, y, scale, functions, density)
         if not result.success or not np.all(np.isfinite(result.y)):
             raise NotFoundError(f"the simulation for the orbit guess failed at t = {result.t[-1]:.4g} s "
                              f"({result.message}); give a guess closer to the orbit")
@@ -801,11 +878,11 @@ def _crossings(result, phase, model):
 def _forced_guess(model, y0, p, u, T, transient):
     """The response to a forcing of period T after a transient: the state after it, sampled over
     one forcing period."""
-    from scipy.integrate import solve_ivp
-
-    rhs, jac = _ivp_functions(model, p, u)
     settle = T * math.ceil((transient if transient is not None else 50.0 * T) / T)
-    result = solve_ivp(rhs, (0.0, settle + T), y0, method="LSODA", jac=jac, rtol=1e-10, atol=1e-12, dense_output=True)
+    y0 = np.asarray(y0, dtype=float)
+    # The stretch's second half, the one sampled densely, holds the last forcing period.
+    result = _simulated_stretch(model, p, u, 0.0, settle + T, y0, min(T, _time_scale(model, y0, p, u)),
+                                functools.cache(lambda: _ivp_functions(model, p, u)), {})
     if not result.success or not np.all(np.isfinite(result.y)):
         raise InputError(f"the simulation for the orbit guess failed ({result.message}); give a guess")
     return (lambda tau: result.sol(settle + np.asarray(tau) * T)), T
