@@ -586,30 +586,34 @@ def refined_amplitudes(evaluate, T: float, states, samples: int, values=None) ->
 
 def refined_extremes(evaluate, T: float, states, samples: int, values=None) -> dict:
     """(smallest, largest) value of each state over one period of ``evaluate(t) -> (n, len(t))``:
-    the extreme samples of a uniform grid, each refined by Brent's method on the trajectory itself
-    (the extremum of a smooth function: the sampling error, quadratic in the spacing, is removed).
-    ``values``: the grid's samples when the caller has them already."""
-    from scipy.optimize import minimize_scalar
-
+    the extreme samples of a uniform grid, each refined by parabolas through three points about
+    it, the spacing a tenth at each round (the vertex's error goes as the spacing squared, and the
+    sampling error of the extremum, quadratic in the spacing, is removed).  All extremes are
+    refined together, one evaluation a round.  ``values``: the grid's samples when the caller has
+    them already."""
     t = np.linspace(0.0, T, samples)
     values = np.asarray(evaluate(t) if values is None else values)
-    out = {}
-    dt = t[1] - t[0]
-    for k, state in enumerate(states):
-        extremes = []
-        for sign in (-1.0, 1.0):  # the minimum, then the maximum
-            j = int(np.argmax(sign * values[k]))
-            best = float(sign * values[k, j])
-            try:
-                result = minimize_scalar(lambda s: -sign * float(evaluate(np.array([s]))[k, 0]),
-                                         bracket=(t[j] - dt, t[j], t[j] + dt), tol=1e-12)
-            except ValueError:  # no interior extremum at the sample (a flat state, e.g. an orbit shrunk to a point)
-                result = None
-            if result is not None and result.success and -result.fun >= best:
-                best = float(-result.fun)
-            extremes.append(sign * best)
-        out[state] = tuple(extremes)
-    return out
+    n = len(states)
+    signs = np.repeat([[-1.0, 1.0]], n, axis=0).reshape(-1)  # the minimum, then the maximum, of each state
+    rows = np.repeat(np.arange(n), 2)
+    picked = signs[:, None] * values[rows]
+    at = t[np.argmax(picked, axis=1)]
+    best = np.max(picked, axis=1)
+    h = t[1] - t[0]
+    for _ in range(4):
+        stencil = np.concatenate([at - h, at, at + h])
+        seen = np.tile(signs, 3) * np.asarray(evaluate(stencil))[np.tile(rows, 3), np.arange(3 * rows.size)]
+        left, middle, right = seen.reshape(3, -1)
+        best = np.maximum(best, np.max(seen.reshape(3, -1), axis=0))
+        curvature = left - 2.0 * middle + right
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = np.where(curvature < 0.0, 0.5 * h * (left - right) / curvature, 0.0)
+        # A flat state (an orbit shrunk to a point) has no interior extremum: it stays at its sample.
+        at = at + np.clip(np.nan_to_num(shift), -h, h)
+        h /= 10.0
+    best = np.maximum(best, signs * np.asarray(evaluate(at))[rows, np.arange(rows.size)])
+    extremes = (signs * best).reshape(n, 2)
+    return {state: (float(low), float(high)) for state, (low, high) in zip(states, extremes)}
 
 
 # -- guesses -------------------------------------------------------------------------------------
