@@ -8,7 +8,6 @@ the parent can tell an answer from a process that died.
 
 from __future__ import annotations
 
-import os
 import pickle
 import sys
 
@@ -21,10 +20,13 @@ def main(argv: list[str]) -> int:
 
     result = run_request(request)
     result["peak_rss_mb"] = _peak_rss_mb()
-    partial = result_path + ".partial"
-    with open(partial, "wb") as handle:
-        pickle.dump(result, handle, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(partial, result_path)
+    from casbvp._atomic import write_atomically
+
+    def dump(partial):
+        with open(partial, "wb") as handle:
+            pickle.dump(result, handle, protocol=pickle.HIGHEST_PROTOCOL)
+
+    write_atomically({result_path: dump})
     return 0
 
 

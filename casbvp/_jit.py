@@ -9,7 +9,6 @@ of that structure rather than of the code itself.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import os
@@ -21,6 +20,8 @@ import time
 from pathlib import Path
 
 import casadi as ca
+
+from ._atomic import put_in_place, write_text_atomically
 
 # The generated maps are loops that gcc vectorizes for the machine it runs on: -O3 -march=native
 # runs the sensitivity sweeps of a 2-DOF problem 12 % (rk8) to 24 % (RK4) faster than -O2
@@ -122,18 +123,6 @@ def _digest(path: Path) -> str:
 
 def _digest_file(library: Path) -> Path:
     return library.with_name(library.name + ".sha256")
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(temporary)
-        raise
 
 
 class _Untrusted(Exception):
@@ -251,8 +240,8 @@ def _build(generate, stem, compiler, directory, library):
         # The hash first, then the library, each by an atomic rename: a concurrent run sees either
         # the old pair, or a hash that its library does not match yet (and builds again) -- never a
         # library taken for checked that is not.
-        _write_atomically(_digest_file(library), _digest(built) + "\n")
-        os.replace(built, library)
+        write_text_atomically(_digest_file(library), _digest(built) + "\n")
+        put_in_place({library: built})
     return flags, c_seconds
 
 

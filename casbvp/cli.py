@@ -834,7 +834,8 @@ def _continue(args) -> int:
 def _sweep(args) -> int:
     from pathlib import Path
 
-    from .sweep import SweepWriteError, plot_map, sweep, sweep_summary, write_atomically
+    from ._atomic import write_atomically
+    from .sweep import SweepWriteError, plot_map, sweep, sweep_summary
 
     started = time.perf_counter()
     out = Path(args.out)
@@ -1198,16 +1199,15 @@ def _written(write, out) -> dict:
 
 
 def _atomic_file(write, path) -> str:
-    """``write(partial)`` into a temporary file beside ``path`` (same suffix, so a figure keeps its
-    format), then rename it into place: an interrupted run leaves the old file or the new one."""
-    import os
+    """``write(partial)`` into a temporary file beside ``path``, renamed into place (an interrupted or
+    failed run leaves the old file or the new one, and no temporary); the path written."""
     from pathlib import Path
+
+    from ._atomic import write_atomically
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
-    write(partial)
-    os.replace(partial, path)
+    write_atomically({path: write})
     return str(path)
 
 

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._atomic import write_atomically, write_text_atomically
 from ._time_limit import deadline_of, expired, local, wall
 from .errors import CasbvpError, InputError
 
@@ -827,51 +828,12 @@ def _prepare_out(out: Path | None, identity: dict, resume: bool) -> set:
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        _atomic_write(meta, json.dumps(identity, indent=2) + "\n")
+        write_text_atomically(meta, json.dumps(identity, indent=2) + "\n")
     except OSError:
         if created:  # nothing evaluated, nothing left behind
             out.rmdir()
         raise
     return set()
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    write_atomically({path: lambda partial: Path(partial).write_text(text)})
-
-
-def write_atomically(writers: dict) -> None:
-    """``write(partial)`` for each ``path: write``, each into a temporary file beside its path (same
-    suffix, so a figure keeps its format; a leading dot, which Parquet readers skip), and all renamed
-    into place only once every one is written.  A failure while writing (a full disk) leaves every
-    old file as it was and removes the temporaries; no file in place is ever half-written, not even
-    after a kill (which may leave a hidden temporary)."""
-    partials = {}
-    try:
-        for path, write in writers.items():
-            path = Path(path)
-            partial = _new_file(path.parent, f".{path.stem}.", path.suffix)
-            partials[path] = partial
-            write(partial)
-        for path, partial in partials.items():
-            os.replace(partial, path)
-    finally:
-        for partial in partials.values():
-            if os.path.exists(partial):
-                os.unlink(partial)
-
-
-def _new_file(folder: Path, prefix: str, suffix: str) -> str:
-    """A new empty file of a name nobody else has, with the permissions the umask gives a file
-    (mkstemp's are 0600: the results would be readable by their owner alone)."""
-    import secrets
-
-    while True:
-        name = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
-        try:
-            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-            return name
-        except FileExistsError:
-            continue
 
 
 def _write_part(out: Path, chunk_id: int, frame) -> None:

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._atomic import write_text_atomically
 from ._time_limit import deadline_of, describe, expired, local, wall
 
 from .errors import CasbvpError, InputError
@@ -595,10 +596,9 @@ def _store_row(out: Path, row: dict, stored_guesses: bool, accuracy: float | Non
 
     directory = out / ".rows"
     directory.mkdir(exist_ok=True)
-    partial = directory / f".{row['case']}.json.partial"
     plain = lambda value: value.item() if hasattr(value, "item") else str(value)  # numpy scalars  # noqa: E731
-    partial.write_text(json.dumps({"key": _row_key(row["case"], stored_guesses, accuracy), "row": row}, default=plain))
-    os.replace(partial, directory / f"{row['case']}.json")
+    write_text_atomically(directory / f"{row['case']}.json",
+                          json.dumps({"key": _row_key(row["case"], stored_guesses, accuracy), "row": row}, default=plain))
     return row
 
 

@@ -5,12 +5,11 @@ atomically.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .._atomic import write_atomically, write_text_atomically
 from ..errors import InputError
 from .engine import _Point
 
@@ -19,17 +18,11 @@ def _save_state(directory: Path, rows, point: _Point, index: int, start_value: f
     import pandas as pd
 
     directory.mkdir(parents=True, exist_ok=True)
-    for name, write in (("branch.csv", lambda path: pd.DataFrame(rows).to_csv(path, index=False, float_format="%.17g")),
-                        ("branch-state.npz", lambda path: np.savez(path, x=point.x, tangent=point.tangent,
-                                                                   ds=point.ds, index=index, start=start_value))):
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=Path(name).suffix)
-        os.close(fd)
-        try:
-            write(tmp)
-            os.replace(tmp, directory / name)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+    # In this order (see _load_state): the table, then the state it is resumed from.
+    write_atomically({
+        directory / "branch.csv": lambda path: pd.DataFrame(rows).to_csv(path, index=False, float_format="%.17g"),
+        directory / "branch-state.npz": lambda path: np.savez(path, x=point.x, tangent=point.tangent, ds=point.ds,
+                                                              index=index, start=start_value)})
 
 
 def _load_state(directory: Path, family, x0):
@@ -56,9 +49,4 @@ def _write_events(directory: Path, frame) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     text = json.dumps({"events": frame.attrs["events"], "stop": frame.attrs["stop"], "param": frame.attrs["param"],
                        "kind": frame.attrs["kind"]}, indent=2)
-
-
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".events.", suffix=".json")
-    with os.fdopen(fd, "w") as handle:
-        handle.write(text + "\n")
-    os.replace(tmp, directory / "events.json")
+    write_text_atomically(directory / "events.json", text + "\n")
