@@ -854,6 +854,7 @@ def write_comparison(frame, directory) -> dict:
     earlier comparison's files are removed just before, so a run killed between the renames leaves
     some of its own files, never a mixture of two comparisons.  Returns name -> path.
     """
+    from ._atomic import put_in_place
     from .plotting import plot_comparison
     from .solution import work_folder, written
 
@@ -870,9 +871,9 @@ def write_comparison(frame, directory) -> dict:
         for name in COMPARISON_FILES:
             with contextlib.suppress(FileNotFoundError):
                 (directory / name).unlink()
-        for item in written(work):
-            os.replace(item, directory / item.name)
-            paths[item.name] = str(directory / item.name)
+        files = {directory / item.name: item for item in written(work)}
+        put_in_place(files)
+        paths.update({path.name: str(path) for path in files})
     return paths
 
 

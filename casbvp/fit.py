@@ -1124,27 +1124,23 @@ class FitResult:
         """Write ``trajectory.csv``, ``residuals.csv``, ``fit.png`` and, last, ``summary.json`` into
         ``directory`` (each renamed into place whole, the verdict only beside complete results)."""
         import contextlib
-        import tempfile
 
-        from .solution import WORK_PREFIX, _claimed, _write_csv, remove_stale_work
+        from ._atomic import put_in_place
+        from .solution import _write_csv, work_folder
 
         directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        remove_stale_work(directory)
         paths = {}
-        with tempfile.TemporaryDirectory(dir=directory, prefix=WORK_PREFIX) as work, _claimed(Path(work)):
-            work = Path(work)
+        with work_folder(directory) as work:
             _write_csv(self.trajectory, work / "trajectory.csv")
             _write_csv(self.residuals, work / "residuals.csv")
             self.plot(work / "fit.png")
             summary = json.dumps(self.summary(), indent=2) + "\n"
             with contextlib.suppress(FileNotFoundError):
                 (directory / "summary.json").unlink()
-            for name in ("trajectory.csv", "residuals.csv", "fit.png"):
-                os.replace(work / name, directory / name)
-                paths[Path(name).stem] = str(directory / name)
+            put_in_place({directory / name: work / name for name in ("trajectory.csv", "residuals.csv", "fit.png")})
+            paths.update({Path(name).stem: str(directory / name) for name in ("trajectory.csv", "residuals.csv", "fit.png")})
             (work / "summary.json").write_text(summary)
-            os.replace(work / "summary.json", directory / "summary.json")
+            put_in_place({directory / "summary.json": work / "summary.json"})
             paths["summary"] = str(directory / "summary.json")
         return paths
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import tempfile
 import time
 from enum import Enum
 from pathlib import Path
 
 import numpy as np
+
+from ._atomic import put_in_place
 
 
 class Status(Enum):
@@ -343,11 +344,11 @@ class Solution:
             summary = json.dumps(self.summary(), indent=2) + "\n"
             with contextlib.suppress(FileNotFoundError):
                 (directory / "summary.json").unlink()
-            for item in written(work):
-                os.replace(item, directory / item.name)
-                paths[item.stem] = str(directory / item.name)
+            files = {directory / item.name: item for item in written(work)}
+            put_in_place(files)
+            paths.update({path.stem: str(path) for path in files})
             (work / "summary.json").write_text(summary)
-            os.replace(work / "summary.json", directory / "summary.json")
+            put_in_place({directory / "summary.json": work / "summary.json"})
             paths["summary"] = str(directory / "summary.json")
         # A figure an earlier save wrote but this one does not (a model without phase planes)
         # would otherwise sit beside results it does not belong to.

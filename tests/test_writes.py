@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+import casbvp
 from casbvp._atomic import write_atomically, write_text_atomically
 from casbvp.cli import main
 
@@ -72,6 +73,15 @@ def _flushed_before_renamed(calls, target: Path) -> None:
 def test_the_helper_flushes_the_file_before_the_rename_and_the_folder_after(tmp_path, flushes):
     write_text_atomically(tmp_path / "a.json", "{}\n")
     _flushed_before_renamed(flushes, tmp_path / "a.json")
+
+
+def test_solution_save_flushes_every_file_it_renames(tmp_path, flushes):
+    model = casbvp.Model(["x", "v"], {"x": "v", "v": "-x"})
+    bvp = casbvp.BVP(model, (0.0, 1.0), casbvp.LinearBC.from_values(model, {"x": 0.0}, {"x": 0.5}))
+    paths = casbvp.solve(bvp, segments=2, step=0.05, accuracy=1e-6).save(tmp_path / "out")
+    assert {"trajectory", "summary", "xt", "phase"} <= set(paths)
+    for path in paths.values():
+        _flushed_before_renamed(flushes, Path(path))
 
 
 def test_the_cli_keeps_the_old_file_when_writing_its_summary_fails(tmp_path, capsys, monkeypatch):
