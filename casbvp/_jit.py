@@ -9,6 +9,7 @@ of that structure rather than of the code itself.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -133,6 +134,55 @@ class NotCached(RuntimeError):
     """No usable library in the cache, where the caller asked not to compile one."""
 
 
+class FailedBefore(NotCached):
+    """Not compiled: the same build failed recently with the same compiler (see ``_compile``)."""
+
+
+# How long a failed build is remembered (when the compiler itself does not change).  A failure
+# may come from outside the compiler -- missing headers, a full disk, a broken linker -- that is
+# mended without the compiler changing: a day bounds what a mended machine goes on missing, and
+# a machine that stays broken pays one failed compile per model a day instead of one per run.
+REMEMBER_FAILURE_SECONDS = 86400.0
+
+
+def _failure_file(library: Path) -> Path:
+    return library.with_suffix(".failed")
+
+
+def _compiler_identity(compiler: list[str]) -> str:
+    """The compiler binary as it is now (its path, size and modification time): an upgraded or
+    replaced compiler is another one, whose builds have not failed yet."""
+    found = shutil.which(compiler[0])
+    if found is None:
+        return "missing"
+    found = os.path.realpath(found)
+    info = os.stat(found)
+    return f"{found} {info.st_size} {info.st_mtime_ns}"
+
+
+def _remembered_failure(library: Path, compiler: list[str]) -> str | None:
+    """The message of the last failed build of ``library``, while it still counts."""
+    import json
+
+    try:
+        failure = json.loads(_failure_file(library).read_text())
+        age = time.time() - float(failure["time"])
+        if failure["compiler"] != _compiler_identity(compiler) or not 0 <= age < REMEMBER_FAILURE_SECONDS:
+            return None
+        return str(failure["message"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _remember_failure(library: Path, compiler: list[str], message: str) -> None:
+    import json
+
+    # Best effort: a failure that cannot be remembered (a full disk) is paid again next time.
+    with contextlib.suppress(OSError):
+        write_text_atomically(_failure_file(library), json.dumps(
+            {"compiler": _compiler_identity(compiler), "time": time.time(), "message": message}) + "\n")
+
+
 def _check_trusted(library: Path) -> None:
     """Raises _Untrusted unless ``library`` has the sha256 that casbvp recorded when it built it
     (nothing else is ever loaded: loading runs the library's code)."""
@@ -187,7 +237,10 @@ def _casadi_source(functions, stem: str) -> str:
     return generator.dump()
 
 
-def _compile(generate, load, stem, identity, started, build_missing=True):
+def _compile(generate, load, stem, identity, started, build_missing=True, retry_failed=True):
+    """(compiled, report) as for `compile_functions`.  A build that fails is remembered beside the
+    library it would have made; with ``retry_failed`` False that build is not tried again (raising
+    ``FailedBefore``) until the compiler changes or ``REMEMBER_FAILURE_SECONDS`` have passed."""
     compiler = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or ""]
     if not compiler[0]:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
@@ -206,11 +259,23 @@ def _compile(generate, load, stem, identity, started, build_missing=True):
                               "path": str(library), "flags": None, "c_seconds": None, "rebuilt": None}
     if not build_missing:
         raise NotCached(f"no compiled library in the cache{f' ({rebuilt})' if rebuilt else ''}")
-    flags, c_seconds = _build(generate, stem, compiler, directory, library)
+    if not retry_failed:
+        failure = _remembered_failure(library, compiler)
+        if failure is not None:
+            raise FailedBefore(f"{failure} (an earlier build with this compiler; tried again once "
+                               f"{REMEMBER_FAILURE_SECONDS / 3600:g} h have passed or the compiler changes, or "
+                               f"now with jit=True or by removing {_failure_file(library)})")
     try:
-        compiled = load(library)
-    except _Untrusted as why:
-        raise RuntimeError(f"the library just built, {library.name}, was not loaded: {why}") from None
+        flags, c_seconds = _build(generate, stem, compiler, directory, library)
+        try:
+            compiled = load(library)
+        except _Untrusted as why:
+            raise RuntimeError(f"the library just built, {library.name}, was not loaded: {why}") from None
+    except RuntimeError as err:
+        _remember_failure(library, compiler, str(err))
+        raise
+    with contextlib.suppress(FileNotFoundError):
+        _failure_file(library).unlink()
     # seconds: code generation and C compilation (or loading); c_seconds: the C compiler alone.
     report = {"compiled": True, "cached": False, "seconds": time.perf_counter() - started, "path": str(library),
               "flags": " ".join(flags), "c_seconds": c_seconds, "rebuilt": rebuilt}
@@ -378,13 +443,14 @@ class Stepper:
 
 
 def compile_stepper(build, kinds: tuple[str, ...], stem: str, identity: str,
-                    build_missing: bool = True) -> tuple[Stepper, dict]:
+                    build_missing: bool = True, retry_failed: bool = True) -> tuple[Stepper, dict]:
     """The compiled step functions ``build()`` ({kind: CasADi function (state, q, h) -> state} for
     each of ``kinds``) in one library, repeated by a C loop with run-time counts (see ``Stepper``),
     and a report like `compile_functions`' (the same cache and trust rules).  ``identity`` describes
     everything the step functions depend on; ``build`` is called only when the library is built.
     With ``build_missing`` False nothing is compiled: ``NotCached`` when the cache has no trusted
-    library for them."""
+    library for them; with ``retry_failed`` False a build that failed recently is not tried again
+    (``FailedBefore``)."""
     started = time.perf_counter()
 
     def generate():
@@ -405,6 +471,6 @@ def compile_stepper(build, kinds: tuple[str, ...], stem: str, identity: str,
 
     try:
         return _compile(generate, load, stem, f"{identity}|{kinds}|stepper {_STEPPER_DIGEST}", started,
-                        build_missing)
+                        build_missing, retry_failed)
     except OSError as err:
         raise RuntimeError(f"{err.__class__.__name__}: {err}") from None

@@ -524,7 +524,7 @@ class _Problem:
         if steps is not None:
             step = H / steps
         key = ("fit", self.integrator, self.grid.tobytes(), step, tuple(self.param_index), omega)
-        flow, note, _, _ = _flow_for(self.model, key, lambda: make_flow(
+        flow, note, _, _, _ = _flow_for(self.model, key, lambda: make_flow(
             self.model, self.grid, self.integrator, step=step, sens_index=tuple(self.param_index), omega_max=omega),
             False)
         return flow, note

@@ -156,7 +156,7 @@ class FlowMap:
         """The mapped flow as a CasADi graph (differentiable), even after ``jit``."""
         return getattr(self, "_symbolic_flow_map", self._flow_map)
 
-    def jit(self, build_missing: bool = True) -> None:
+    def jit(self, build_missing: bool = True, retry_failed: bool = True) -> None:
         raise RuntimeError(f"jit applies to the fixed-step rk4 integrator; {self.name} runs in CasADi's own code")
 
     def cheap_to_compile(self) -> bool:
@@ -299,17 +299,18 @@ class RK4Flow(FlowMap):
         count, the segments): the key of the NLP residual compiled for IPOPT."""
         return "|".join([self._step_identity(), repr(self.h), str(self.steps_per_segment), str(self.n_segments)])
 
-    def jit(self, build_missing: bool = True) -> None:
+    def jit(self, build_missing: bool = True, retry_failed: bool = True) -> None:
         """Evaluate the flow and its sensitivities with compiled steps (one library per model, for
         every step and segment count), bit for bit the numbers of CasADi's virtual machine.  With
-        ``build_missing`` False only a library already in the cache is used (``NotCached`` otherwise)."""
+        ``build_missing`` False only a library already in the cache is used (``NotCached`` otherwise);
+        with ``retry_failed`` False a build that failed recently is not tried again (``FailedBefore``)."""
         from ._jit import compile_stepper
 
         # Serial loops: generated OpenMP maps from this CasADi build crashed when called (the work
         # memory it reports is sized for one thread).
         self._stepper, self.compile_report = compile_stepper(
             lambda: {"flow": self._graphs["step"], "sens": self._sens_step}, ("flow", "sens"), f"casbvp_{self.name}",
-            self._step_identity(), build_missing)
+            self._step_identity(), build_missing, retry_failed)
         self._jitted = True
 
     # The dense sensitivity step of a 2-DOF chain compiles in 0.4 s (RK4) to 1 s (rk8)

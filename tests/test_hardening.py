@@ -130,6 +130,61 @@ def test_a_truncated_library_is_rebuilt_once(cache, tmp_path):
         assert recorded == hashlib.sha256((folder / name).read_bytes()).hexdigest()
 
 
+def _compiler(path: Path, calls: Path, works: bool) -> None:
+    """A C compiler that logs each call to ``calls``, and refuses every source unless it ``works``."""
+    run = 'exec gcc "$@"' if works else 'echo "fatal error: the assembler ran out of room" >&2; exit 1'
+    path.write_text(f'#!/bin/sh\necho call >> "{calls}"\n{run}\n')
+    path.chmod(0o755)
+
+
+def test_a_failed_compile_is_remembered_by_jit_auto_until_the_compiler_changes(tmp_path, monkeypatch, capsys):
+    from casbvp import _jit
+
+    calls, compiler, cache = tmp_path / "calls", tmp_path / "cc", tmp_path / "cache"
+    _compiler(compiler, calls, works=False)
+    monkeypatch.setenv("CC", str(compiler))
+    monkeypatch.setenv("CASBVP_CACHE", str(cache))
+    problem = tmp_path / "vdp.toml"
+    problem.write_text(PROBLEM)
+
+    def compiler_calls():
+        return len(calls.read_text().splitlines()) if calls.exists() else 0
+
+    # The command line's default is jit="auto": the failure costs this run one compile (the native
+    # flags, then the portable ones), not one per flow map of the run.
+    assert main(["solve", str(problem), "-v"]) == 0
+    first = capsys.readouterr().err
+    assert compiler_calls() == 2
+    assert first.count("the assembler ran out of room") == 1, first
+    assert len(list((cache / "jit").glob("*.failed"))) == 1
+    # A later run of the same model does not compile, and says so once.
+    assert main(["solve", str(problem), "-v"]) == 0
+    second = capsys.readouterr().err
+    assert compiler_calls() == 2
+    assert second.count("not compiled") == 1 and second.count("the assembler ran out of room") == 1, second
+    plain = casbvp.solve(casbvp.load(str(problem)), jit=False)
+    remembered = casbvp.solve(casbvp.load(str(problem)), jit="auto")
+    assert not remembered.stats["jit"] and compiler_calls() == 2
+    np.testing.assert_array_equal(remembered.y_nodes, plain.y_nodes)
+    # Asked for explicitly, it is tried again, and the error reported as before.
+    explicit = casbvp.solve(casbvp.load(str(problem)), jit=True)
+    assert compiler_calls() > 2 and "jit not used: C compilation failed: fatal error" in explicit.message
+    tried = compiler_calls()
+    # The memory expires ...
+    day = _jit.REMEMBER_FAILURE_SECONDS
+    monkeypatch.setattr(_jit, "REMEMBER_FAILURE_SECONDS", 0.0)
+    casbvp.solve(casbvp.load(str(problem)), jit="auto")
+    assert compiler_calls() > tried
+    tried = compiler_calls()
+    monkeypatch.setattr(_jit, "REMEMBER_FAILURE_SECONDS", day)
+    # ... and ends when the compiler changes: the next build succeeds and the failure is forgotten.
+    _compiler(compiler, calls, works=True)
+    fixed = casbvp.solve(casbvp.load(str(problem)), jit="auto")
+    assert fixed.stats["jit"] and compiler_calls() == tried + 1  # one build, loaded by every flow
+    assert not list((cache / "jit").glob("*.failed"))
+    np.testing.assert_allclose(fixed.y_nodes, plain.y_nodes, rtol=0, atol=1e-12)
+
+
 # --- guess files --------------------------------------------------------------------------------
 
 PROBLEM = ('[model]\nkind = "van_der_pol"\n[interval]\na = 0.0\nb = 1.0\n'

@@ -89,7 +89,10 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
         Generate C for the rk4 / rk8 flow map, compile it and cache the library on disk.
         ``"auto"`` (the command line's default) compiles it only where that is cheap (at most 6
         states, a few seconds at most) and otherwise uses a library already in the cache; where neither
-        applies, or no compiler is usable, CasADi's virtual machine evaluates it without a note.
+        applies, or no compiler is usable, CasADi's virtual machine evaluates it without a note
+        (verbose output says why where a compile was tried).  A failed build is remembered in the
+        cache: "auto" does not try it again until the compiler changes or a day has passed
+        (``True`` always tries).
         The compiled code gives the virtual machine's numbers bit for bit (casbvp/_jit.py).
     throw : bool
         Raise :class:`SolveError` (carrying the Solution) when not solved.
@@ -261,6 +264,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
     if verbose:
         import sys
 
+        if solution.stats.get("jit_auto_note"):
+            print(f"{name}: {solution.stats['jit_auto_note']}", file=sys.stderr)
         print(f"{name}: {solution.status.value}: {solution.message}", file=sys.stderr)
         growth = solution.stats.get("log10_growth")
         if growth is not None:
@@ -544,6 +549,8 @@ def _make_solution(tr, result, method, tol, started, build_done, solve_done, est
         "compile_flags": tr.compile_report.get("flags") if tr.compile_report else None,
         "compile_c_seconds": tr.compile_report.get("c_seconds") if tr.compile_report else None,
         "jit": tr.compile_report is not None,
+        # Why jit="auto" left the flow map interpreted, where it tried (verbose output says it).
+        "jit_auto_note": tr.jit_auto_note,
         "solve_seconds": solve_done - build_done,
         "wall_time": time.perf_counter() - started,
         **flow.describe(),

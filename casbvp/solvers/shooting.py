@@ -48,28 +48,37 @@ _FLOWS_PER_MODEL = 8
 
 
 def _flow_for(model, key, build, jit):
-    """(flow, step note, jit note, compile report of this solve) from the cache or built anew."""
+    """(flow, step note, jit note, why "auto" compiled nothing, compile report of this solve) from
+    the cache or built anew."""
+    from .._jit import FailedBefore, NotCached
+
     cache = model.__dict__.setdefault("_flow_cache", OrderedDict())
     if key in cache:
         cache.move_to_end(key)
-        flow, note, jit_note = cache[key]
+        flow, note, jit_note, auto_note = cache[key]
         report = None
         if flow.compile_report is not None:
             report = {"compiled": False, "cached": True, "seconds": 0.0, "path": flow.compile_report["path"]}
-        return flow, note, jit_note, report
+        return flow, note, jit_note, auto_note, report
     flow, note = build()
-    jit_note = None
+    jit_note = auto_note = None
     if jit:
-        auto = isinstance(jit, str)  # "auto" asks for compiled code only where it comes cheap: no note
+        # "auto" asks for compiled code only where it comes cheap: no note in the message, and a
+        # build that failed in an earlier run is not paid for again (jit=True tries it every time).
+        auto = isinstance(jit, str)
         try:
-            flow.jit(build_missing=not auto or flow.cheap_to_compile())
+            flow.jit(build_missing=not auto or flow.cheap_to_compile(), retry_failed=not auto)
         except RuntimeError as err:
             if not auto:
                 jit_note = f"jit not used: {err}"
-    cache[key] = (flow, note, jit_note)
+            elif isinstance(err, FailedBefore):
+                auto_note = f"flow map not compiled (interpreted instead): compiling it failed: {err}"
+            elif not isinstance(err, NotCached):
+                auto_note = f"flow map not compiled (interpreted instead): {err}"
+    cache[key] = (flow, note, jit_note, auto_note)
     while len(cache) > _FLOWS_PER_MODEL:
         cache.popitem(last=False)
-    return flow, note, jit_note, flow.compile_report
+    return flow, note, jit_note, auto_note, flow.compile_report
 
 
 @functools.lru_cache(maxsize=64)
@@ -141,7 +150,7 @@ class Transcription:
         # parameter value, as a continuation's points need (their T·f changes ω_max at every one).
         key = (integrator, self.t_nodes.tobytes(), step, rtol, atol, self.unknown_index,
                omega if step is None else None, jit, h_omega)
-        self.flow, self.step_note, self.jit_note, self.compile_report = _flow_for(
+        self.flow, self.step_note, self.jit_note, self.jit_auto_note, self.compile_report = _flow_for(
             model, key, lambda: make_flow(model, self.t_nodes, integrator, step=step, rtol=rtol, atol=atol,
                                           sens_index=self.unknown_index, omega_max=omega, h_omega=h_omega), jit)
         if step is not None and integrator != "cvodes":
