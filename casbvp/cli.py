@@ -1082,8 +1082,6 @@ def _control_problem(args, system, report) -> dict:
                                 for k, v in search.items() if k != "probes"}
         summary["bisection"]["probes"] = search["probes"].to_dict(orient="records")
         if args.out:
-            from pathlib import Path
-
             files.update(_written(lambda: {"bisection": _atomic_csv(search["probes"], Path(args.out) / "bisection.csv")},
                                   args.out))
         if not args.json:

@@ -1136,12 +1136,6 @@ def test_a_continuation_killed_between_its_two_saves_resumes_without_a_duplicate
     assert list(whole["point"]) == list(range(len(whole)))  # point 3 once, not twice
 
 
-def pd_read(path):
-    import pandas as pd
-
-    return pd.read_csv(path)
-
-
 def test_a_chain_beyond_the_size_cap_is_refused_with_what_limits_n():
     from casbvp.models.chain import MAX_MASSES
 

@@ -249,7 +249,6 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                 solution.stats["fallback_limit"] = second.stats["fallback_limit"]
     if estimate_error and solution.discretely_solved:
         fixed = {key for key in ("step", "rtol", "atol") if settings[key] is not None}
-        afresh = None
         if fallback == "auto" and name == "newton":
             def afresh(finer):
                 """A solve from the caller's guess, fallback and all, at finer settings: the coarse
@@ -258,6 +257,8 @@ def solve(bvp: BVP, method: str | None = None, *, segments: int | None = None, i
                 if first.discretely_solved:
                     return first
                 return run_fallback_within_budget(first, finer)
+        else:
+            afresh = None
         solution = _refine_to_accuracy(bvp, name, solution, attempt, fixed, started, afresh)
     if deadline is not None:
         report_solve(solution, time_limit)
