@@ -96,6 +96,32 @@ def integral_phase_model(model: Model, harmonics: int = INTEGRAL_PHASE_HARMONICS
     return extended
 
 
+def poincare_phase_model(model: Model) -> Model:
+    """The time-scaled model with the Poincaré plane ⟨n, y(0)⟩ = c of a branch's reference orbit as
+    parameters (``phase_normal[1..n]``, ``phase_level``) and the reference's continuation value
+    (``phase_reference``, for the placeholder row): a new reference changes values, not the problem,
+    so a branch renews its phase condition at every point without building anything."""
+    cached = model.__dict__.get("_poincare_phase")
+    if cached is not None:
+        return cached
+    scaled = time_scaled(model)
+    n_p = len(scaled.param_names)
+    reference = {**{f"phase_normal[{i + 1}]": 0.0 for i in range(model.n_states)}, "phase_level": 0.0,
+                 "phase_reference": 0.0}
+    clash = set(reference) & (set(scaled.param_names) | set(model.states) | set(model.inputs))
+    if clash:
+        raise InputError(f"the model's names {sorted(clash)} are taken by a periodic branch's phase condition")
+
+    def rhs(t, y, p, u):
+        return scaled.rhs_function(t, y.vector, p.vector[:n_p], u.vector)
+
+    extended = Model(model.states, rhs, {**scaled.defaults, **reference}, model.inputs,
+                     name=f"{model.name}_periodic_plane", pairs=model.pairs, aliases=model.aliases,
+                     units=model.units, positive=scaled.positive)
+    model.__dict__["_poincare_phase"] = extended
+    return extended
+
+
 def reference_coefficients(model: Model, shape, T: float, p, u, harmonics: int = INTEGRAL_PHASE_HARMONICS):
     """Fourier coefficients of the reference derivative ŷ'(τ) = T·f(ŷ(τ)), scaled to unit RMS, in
     the layout of :func:`integral_phase_model` (column-major (n, 2K): cos, sin per harmonic)."""

@@ -122,6 +122,25 @@ class BVP:
         scale = bc.scale() if isinstance(bc, LinearBC) else bc.scale(expected_rows)
         set_(self, "_bc_scale", scale)
 
+    def at_values(self, values: Mapping[str, float]) -> "BVP":
+        """The same problem with other values of some fixed parameters.  Its CasADi functions take
+        the parameters as inputs, so they are shared, not built again (a continuation renews the
+        values in its conditions at every point)."""
+        p = self._p.copy()
+        for name, value in values.items():
+            if name in self.unknowns or name not in self.params:
+                raise InputError(f"`{name}` is not a fixed parameter of this problem (its fixed parameters: "
+                                 f"{', '.join(k for k in self.params if k not in self.unknowns)})")
+            p[self.model.param_names.index(name)] = float(value)
+        p.setflags(write=False)
+        copy = object.__new__(type(self))
+        for slot in self.__slots__:
+            if slot not in ("_horizon_rates", "_affine") and hasattr(self, slot):
+                object.__setattr__(copy, slot, getattr(self, slot))
+        object.__setattr__(copy, "_p", p)
+        object.__setattr__(copy, "params", MappingProxyType(dict(zip(self.model.param_names, p.tolist()))))
+        return copy
+
     def bc_derivatives(self) -> ca.Function:
         """``(ya, yb, p) -> (g, dg/dya, dg/dyb, dg/dp_unknown)``, built once per BVP."""
         try:

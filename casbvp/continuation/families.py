@@ -15,7 +15,8 @@ from ..errors import InputError
 from ..models.ode import Model
 from ..problem import BVP
 from ..periodic import (_conditions, _forced_verdict, _integral_conditions, integral_phase_model, period_name,
-                        reference_coefficients, refined_extremes, time_scaled, trace_integral)
+                        poincare_phase_model, reference_coefficients, refined_extremes, time_scaled,
+                        trace_integral)
 from ..solvers.accuracy import estimate, residual_error, state_scales
 from ..solvers.shooting import segment_blocks, Transcription
 from ..stability import (eigen_verdict, first_lyapunov_coefficient, floquet_multipliers, hopf_criticality,
@@ -478,18 +479,29 @@ class PeriodicFamily(_ShootingFamily):
                 return ca.vertcat(base.residual(ya.vector, yb.vector, p_.vector, (states, names)), p_[lam_name] - lam)
             params = {**self.params, **values}
         else:
-            model = self.scaled
             y0 = Y[:n, 0]
             direction = T * np.array(self.model.rhs_function(0.0, y0, p, u)).reshape(-1)
             direction /= max(float(np.linalg.norm(direction)), 1e-300)
-            row, value = direction, float(direction @ y0)
+            plane = {**{f"phase_normal[{i + 1}]": float(c) for i, c in enumerate(direction)},
+                     "phase_level": float(direction @ y0), "phase_reference": lam}
+            # The plane is in the parameters: while nothing else changed, the transcription is kept.
+            settings = (tuple(sorted(self.params.items())), tuple(sorted(self.inputs.items())), self.segments,
+                        self.integrator, self.step, self.rtol, self.atol, self.jit, type(self))
+            if getattr(self, "_plane_settings", None) == settings:
+                self.tr = self.tr.at_values(plane)
+                return
+            model = poincare_phase_model(self.model)
 
             def g(ya, yb, p_):
-                return ca.vertcat(ya.vector - yb.vector, ca.dot(ca.DM(row), ya.vector) - value, p_[lam_name] - lam)
-            params = self.params
+                normal = ca.vertcat(*[p_[f"phase_normal[{i + 1}]"] for i in range(n)])
+                return ca.vertcat(ya.vector - yb.vector, ca.dot(normal, ya.vector) - p_["phase_level"],
+                                  p_[lam_name] - p_["phase_reference"])
+            params = {**self.params, **plane}
         bvp = BVP(model, (0.0, 1.0), NonlinearBC(g), params=params, unknowns={self.T_name: T, self.name: lam},
                   inputs=self.inputs, title=f"{self.model.name}: periodic orbits in {self.name}")
         self._build(bvp)
+        if self.phase != "integral":
+            self._plane_settings = settings
 
     def accept(self, x):
         """Renew the phase condition against the orbit x; returns x consistent with it (for the

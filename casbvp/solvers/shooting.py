@@ -165,6 +165,18 @@ class Transcription:
         self.n_jacobian_evaluations = 0
         self._last_residual = None
 
+    def at_values(self, values) -> "Transcription":
+        """This transcription at other values of fixed parameters the step choice does not depend on
+        (those of the conditions only, e.g. a reference orbit's phase plane): the flow map, the
+        conditions' functions and the Jacobian's layout are shared."""
+        import copy
+
+        other = copy.copy(self)
+        other.bvp = self.bvp.at_values(values)
+        other.q_base = np.concatenate([other.bvp.param_vector, other.bvp.input_vector])
+        other._last_residual = None
+        return other
+
     @property
     def affine(self) -> bool:
         """Whether the shooting equations are affine (see BVP.affine); worked out when first asked."""
