@@ -188,10 +188,12 @@ def _parser() -> argparse.ArgumentParser:
                                       "a trajectory CSV over one period (no simulation); default: the file's")
     cont.add_argument("--switch", choices=["branch_point", "period_doubling"],
                       help="then follow the other branch through the first such point of the branch, to --to")
-    cont.add_argument("--curve", choices=["hopf", "fold", "period_doubling"],
+    cont.add_argument("--curve", choices=["hopf", "fold", "period_doubling", "neimark_sacker"],
                       help="then follow the first Hopf point (or fold) of the equilibrium branch, or the first fold "
-                           "(cyclic fold) or period doubling of the orbit branch, in two parameters: --param free, "
-                           "--along varied to --along-to (the stability boundary itself)")
+                           "(cyclic fold), period doubling or Neimark-Sacker (torus) point of the orbit branch, in "
+                           "two parameters: --param free, --along varied to --along-to (the stability boundary "
+                           "itself; a Neimark-Sacker curve's rows carry kappa = cos(theta), theta and the rotation "
+                           "number, and it ends at a 1:1 or 1:2 resonance)")
     cont.add_argument("--along", metavar="PARAM", help="the varied parameter of --curve")
     cont.add_argument("--along-to", type=float, dest="along_to", metavar="VALUE", help="where --along goes")
     cont.add_argument("--map", metavar="SWEEP", help="a `casbvp sweep` output (Parquet) of the same plane: "
@@ -678,6 +680,9 @@ def _continue(args) -> int:
         raise InputError("--curve hopf follows Hopf points of equilibria: it goes with --of equilibrium")
     if args.curve == "period_doubling" and what != "periodic":
         raise InputError("--curve period_doubling follows period doublings of orbits: it goes with --of periodic")
+    if args.curve == "neimark_sacker" and what != "periodic":
+        raise InputError("--curve neimark_sacker follows Neimark-Sacker (torus) points of orbits: it goes with "
+                         "--of periodic")
     if args.curve is not None and what == "bvp":
         raise InputError("--curve goes with --of equilibrium or --of periodic")
     if args.curve is not None and args.along not in system.model.param_names:

@@ -431,8 +431,8 @@ def plot_bifurcation(branches, path=None, *, state=None, title=None):
 
 
 def plot_boundary(curves, path=None, *, sweep=None, title=None):
-    """Curves of Hopf points and folds of equilibria in two parameters (the stability boundary
-    itself), over the stability map of a sweep of the same plane when ``sweep`` is given; a Hopf
+    """Curves of Hopf points and folds of equilibria, or of special points of orbits, in two
+    parameters (the stability boundary itself), over the stability map of a sweep of the same plane when ``sweep`` is given; a Hopf
     curve solid where it is supercritical (soft), dashed where subcritical (hard); codimension-two
     points marked."""
     import pandas as pd
@@ -456,14 +456,17 @@ def plot_boundary(curves, path=None, *, sweep=None, title=None):
         fig, ax = plt.subplots(figsize=(7.5, 5.5))
         x, y = vary, free
     # Apart from the black contour a sweep map draws: the continued curve lies on it where both agree.
-    colors = {"hopf_curve": "tab:green", "fold_curve": "tab:purple"}
+    colors = {"hopf_curve": "tab:green", "fold_curve": "tab:purple", "neimark_sacker_curve": "tab:cyan"}
+    names = {"hopf_curve": "Hopf curve", "cyclic_fold_curve": "cyclic fold curve",
+             "period_doubling_curve": "period-doubling curve", "neimark_sacker_curve": "Neimark-Sacker curve"}
     markers = {"bautin": ("o", "tab:red"), "bogdanov_takens": ("s", "tab:orange"), "zero_hopf": ("^", "tab:green"),
-               "cusp": ("D", "tab:blue")}
+               "cusp": ("D", "tab:blue"), "resonance_1_1": ("s", "tab:red"), "resonance_1_2": ("D", "tab:red"),
+               "resonance_1_3": ("^", "tab:orange"), "resonance_1_4": ("v", "tab:orange")}
     seen = set()
     for curve in curves:
         kind = curve.attrs.get("kind")
         color = colors.get(kind, "k")
-        name = "Hopf curve" if kind == "hopf_curve" else "fold curve"
+        name = names.get(kind, "fold curve")
         if kind == "hopf_curve" and "criticality" in curve:
             frame = curve.rename(columns={"criticality": "stability"})
             for criticality, xs, ys in _runs(frame, x, y):
@@ -479,7 +482,7 @@ def plot_boundary(curves, path=None, *, sweep=None, title=None):
         for event in curve.attrs.get("events", []):
             if event["kind"] in markers and x in event and y in event:
                 marker, c = markers[event["kind"]]
-                label = event["kind"].replace("_", "-")
+                label = event["kind"].replace("resonance_1_", "resonance 1:").replace("_", "-")
                 ax.plot([event[x]], [event[y]], marker, ms=9, color=c, zorder=6, label=None if label in seen else label)
                 seen.add(label)
     if sweep is None:

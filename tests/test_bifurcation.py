@@ -556,7 +556,7 @@ def test_period_doubling_curve_is_exact_on_the_twisted_band():
 def test_orbit_curve_bad_input(capsys, tmp_path):
     model = twisted_band_model()
     orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8", step=0.05)
-    with pytest.raises(casbvp.InputError, match="starts at a fold or period-doubling event"):
+    with pytest.raises(casbvp.InputError, match="starts at a fold, period-doubling or Neimark-Sacker event"):
         casbvp.continuation(orbit, ("mu", "nu"), start={"kind": "hopf"}, to=1.0)
     with pytest.raises(casbvp.InputError, match="unknown parameter 'eta'"):
         casbvp.continuation(orbit, ("eta", "nu"), start={"kind": "period_doubling", "nodes": [], "nu": 0.0}, to=1.0)

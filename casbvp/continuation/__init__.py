@@ -9,7 +9,8 @@ models, conditions, stability, the shooting transcription, the error estimate, t
   control of every point, the events and their location;
 * ``families``: what is followed (equilibria, BVP solutions, orbits, forced responses): F(x) = 0
   with λ last, its Jacobian, test functions and what a point reports;
-* ``curves``: Hopf and fold curves of equilibria in two parameters;
+* ``curves``: Hopf and fold curves of equilibria, and curves of cyclic folds, period doublings and
+  Neimark-Sacker points of orbits, in two parameters;
 * ``switching``: the other branch through a branch point or a period doubling;
 * ``persistence``: the branch on disk, to resume from;
 * this module: :func:`continuation`, the entry point.
@@ -113,8 +114,10 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         continuation of ``problem`` (a Model), whose curve in the two parameters is followed as
         ``vary`` goes to ``to`` (the stability boundary itself).  Codimension-two points on it are
         events: Bautin (l₁ changes sign), Bogdanov-Takens, zero-Hopf; cusp on a fold curve.  With
-        ``problem`` a PeriodicSolution: a fold (cyclic fold) or period-doubling event of its
-        branch, whose curve of orbits is followed the same way, every point to ``accuracy``.
+        ``problem`` a PeriodicSolution: a fold (cyclic fold), period-doubling or Neimark-Sacker
+        (torus) event of its branch, whose curve of orbits is followed the same way, every point
+        to ``accuracy``; a Neimark-Sacker curve's rows carry κ = cos θ, θ and θ/2π of the
+        multipliers e^(±iθ), and it ends at a 1:1 or 1:2 resonance (κ = ±1), past 1:3 and 1:4.
     switch : dict, optional
         A ``branch_point`` event (of equilibria: ``problem`` the Model; of orbits: a
         PeriodicSolution of that branch) or a ``period_doubling`` event: follow the other branch
@@ -258,15 +261,16 @@ def _fixed_settings(integrator, step, rtol, atol) -> frozenset:
 
 
 def _orbit_curve(orbit, param, start, *, segments, integrator, step, rtol, atol, jit, phase):
-    """The curve of cyclic folds or period doublings through ``start``, an event of a branch of
-    ``orbit``'s family in one of the two parameters; the family and its first point."""
+    """The curve of cyclic folds, period doublings or Neimark-Sacker points through ``start``, an
+    event of a branch of ``orbit``'s family in one of the two parameters; the family and its first
+    point."""
     from .curves import ForcedCurveFamily, OrbitCurveFamily
 
     vary, free = param
-    kinds = ("fold", "period_doubling")
+    kinds = ("fold", "period_doubling", "neimark_sacker")
     if not (isinstance(start, dict) and start.get("kind") in kinds and "nodes" in start):
-        raise InputError("a two-parameter curve of orbits starts at a fold or period-doubling event of an orbit "
-                         "branch (from continuation of this PeriodicSolution): give it as `start`")
+        raise InputError("a two-parameter curve of orbits starts at a fold, period-doubling or Neimark-Sacker event "
+                         "of an orbit branch (from continuation of this PeriodicSolution): give it as `start`")
     for name in (vary, free):
         if name not in orbit.params:
             raise InputError(f"unknown parameter {name!r}; expected one of: {', '.join(orbit.params)}")
@@ -285,6 +289,10 @@ def _orbit_curve(orbit, param, start, *, segments, integrator, step, rtol, atol,
                    rtol=rtol or getattr(flow, "rtol", None), atol=atol or getattr(flow, "atol", None), jit=jit)
     inputs = dict(orbit.bvp.inputs) if orbit.bvp is not None else None
     curve_of = start["kind"]
+    kappa = None
+    if curve_of == "neimark_sacker":
+        kappa = _cos_theta(start)
+        options["kappa"] = kappa
     if not is_autonomous(orbit.model):
         rule = forcing_period_rule(orbit.model, vary, values, inputs, float(start["period"]))
         family = ForcedCurveFamily(orbit.model, vary, free, values[free], nodes, float(start["period"]), values, inputs,
@@ -296,8 +304,23 @@ def _orbit_curve(orbit, param, start, *, segments, integrator, step, rtol, atol,
         family = OrbitCurveFamily(orbit.model, vary, free, values[free], nodes, float(start["period"]), values, inputs,
                                   curve_of=curve_of, phase=phase, **options)
         unknowns = [float(start["period"]), values[free], values[vary]]
+    if kappa is not None:
+        unknowns.insert(len(unknowns) - 2, kappa)  # x = (nodes, [T], κ, μ, λ)
     family.fixed = _fixed_settings(integ, step, rtol, atol)
     return family, family.polish(family.tr.pack(family.start_nodes, np.array(unknowns)))
+
+
+def _cos_theta(event) -> float:
+    """κ = cos θ of a Neimark-Sacker event's multiplier pair e^(±iθ), or InputError."""
+    try:
+        multiplier = complex(*event["multiplier"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError("a Neimark-Sacker event carries its `multiplier` (re, im): give the event of an orbit "
+                         "branch") from None
+    if not (math.isfinite(abs(multiplier)) and abs(multiplier.imag) > 1e-8 * abs(multiplier)):
+        raise InputError(f"the event's multiplier {multiplier.real:.6g}{multiplier.imag:+.6g}i is real: a "
+                         "Neimark-Sacker point has a complex pair e^(±iθ) on the unit circle")
+    return multiplier.real / abs(multiplier)
 
 
 def _family(problem, param, *, guess, segments, integrator, step, rtol, atol, tol, params, inputs, jit, phase=None,

@@ -1,6 +1,6 @@
 """Curves of special points in two parameters: Hopf points and folds of equilibria, with their
-codimension-two points (Bautin, Bogdanov-Takens, zero-Hopf, cusp) as events; cyclic folds and
-period doublings of periodic orbits.
+codimension-two points (Bautin, Bogdanov-Takens, zero-Hopf, cusp) as events; cyclic folds, period
+doublings and Neimark-Sacker (torus) points of periodic orbits, with the strong resonances on the last.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from ..models.ode import Model
 from ..solvers.accuracy import estimate, state_scales
 from ..stability import first_lyapunov_coefficient, hopf_criticality, _multilinear_forms
 from .engine import _augmented
-from .families import ForcedFamily, PeriodicFamily, _param_index
+from .families import ForcedFamily, PeriodicFamily, _param_index, spare_parameter
 
 
 class _CurveFamily:
@@ -217,11 +217,38 @@ class FoldCurveFamily(_CurveFamily):
         return row
 
 
+# The strong resonances a Neimark-Sacker curve can meet: κ = cos(2π/q) at 1:q.  At 1:1 and 1:2 the
+# multipliers e^{±iθ} meet on the real axis and go on as a real pair μ, 1/μ (a neutral saddle, which
+# solves the same equations): the curve ends there; 1:3 and 1:4 are events on the way.
+RESONANCES = {"resonance_1_1": 1.0, "resonance_1_2": -1.0, "resonance_1_3": -0.5, "resonance_1_4": 0.0}
+ENDING_RESONANCES = ("resonance_1_1", "resonance_1_2")
+
+
+def _angle(kappa: float) -> float:
+    """θ = arccos κ in [0, π]; NaN for a neutral saddle's κ.  A curve's last point, at a 1:1 or 1:2
+    resonance, has κ = ±1 to within the corrector's tolerance and the discretization's error, on
+    either side: that much past ±1 is the resonance itself."""
+    if abs(kappa) > 1.0 + RESONANCE_SLACK:
+        return math.nan
+    return math.acos(min(1.0, max(-1.0, kappa)))
+
+
+RESONANCE_SLACK = 1e-6
+
+
+def _orthonormal(V):
+    """An orthonormal basis of the columns of V, each column turned towards V's own (so the
+    borders stay continuous along the curve)."""
+    Q, R = np.linalg.qr(V)
+    return Q * np.where(np.diag(R) < 0, -1.0, 1.0)
+
+
 class _OrbitCurve:
-    """Cyclic folds or period doublings of periodic orbits in two parameters: the orbit's shooting
-    system with the second parameter μ free, x = (nodes, T, μ, λ), and one more equation g(x) = 0,
-    the minimally augmented test of the discrete Jacobian (Govaerts, *Numerical Methods for
-    Bifurcations of Dynamical Equilibria*, 2000; MATCONT's LPC and PD curves): g from
+    """Cyclic folds, period doublings or Neimark-Sacker (torus) points of periodic orbits in two
+    parameters: the orbit's shooting system with the second parameter μ free, x = (nodes, T, μ, λ),
+    and one more equation g(x) = 0, the minimally augmented test of the discrete Jacobian
+    (Govaerts, *Numerical Methods for Bifurcations of Dynamical Equilibria*, 2000; MATCONT's LPC
+    and PD curves): g from
 
         [A  b] [v]   [0]
         [cᵀ 0] [g] = [1],
@@ -231,42 +258,89 @@ class _OrbitCurve:
     -1), and b, c the last point's null vectors.  Its gradient -wᵀA_x v (w from the transposed
     system) is the derivative of the shooting Jacobian along v, by central differences: one more
     pair of sensitivity sweeps per Newton step, and g itself exact.  The point's error estimate
-    includes how a finer flow moves g (so the curve, not only the orbit, meets the accuracy)."""
+    includes how a finer flow moves g (so the curve, not only the orbit, meets the accuracy).
+
+    **Neimark-Sacker.**  Multipliers e^{±iθ} make M² − 2κM + I singular, κ = cos θ one more unknown
+    (Govaerts, Kuznetsov & Dhooge, SIAM J. Sci. Comput. 27, 2005; MATCONT's NS curve):
+    x = (nodes, T, κ, μ, λ) and two equations.  In shooting form, over two periods, with S_i the
+    segment blocks of the orbit's Jacobian (the model's states; a phase quadrature state aside),
+
+        A(κ) v:  S_{i mod M} v_i − v_{i+1}  (i = 0 … 2M−1),   v_2M − 2κ v_M + v_0,
+
+    a sparse matrix of size n(2M+1), each block used twice (the orbit's node i carries both
+    periods' segment i).  Its null space is two-dimensional at the point (v_0 in the real span of
+    the multiplier's eigenvector, v_M = M v_0, v_2M = M² v_0), so the border has two columns each
+    side and G is 2×2:
+
+        [A  B] [V]   [0 ]
+        [Cᵀ 0] [G] = [I₂],       ∂G_ij = −w_iᵀ (∂A) v_j  (W from the transposed system).
+
+    G vanishes on the curve.  There A restricted to the pair's invariant plane commutes with the
+    quarter turn J, so dG = P(dα·I + dβ·J)Q with P, Q fixed by the borders: of G's four entries
+    only two are independent, and any one column of G is a regular pair (a rotation-scaling of a
+    nonzero vector determines it).  The first column (g₁₁, g₂₁) is used: its gradient needs the
+    derivative along v₁ alone — each period's copy of the segments perturbed along its own part of
+    v₁ (two central differences of the sweep, four sweeps in all, where the two-entry choice of
+    MATCONT's diagonal would need eight) — and ∂A/∂κ = −2I in the last rows, exactly.  The
+    borders are the last point's orthonormalized V and W.  κ through ±1 is a strong resonance
+    (1:1, 1:2): the curve ends on it (beyond, the equations go on as a neutral saddle's, real
+    multipliers μ, 1/μ); κ = −1/2, 0 (1:3, 1:4) are events."""
 
     def _check_curve(self, model, vary: str, free: str, curve_of: str, phase=None):
         if free == vary:
             raise InputError(f"a two-parameter curve needs two different parameters, got {free!r} twice")
         _param_index(model, free)
-        if curve_of not in ("fold", "period_doubling"):
-            raise InputError(f"a curve of orbits follows a 'fold' or a 'period_doubling', got {curve_of!r}")
+        if curve_of not in ("fold", "period_doubling", "neimark_sacker"):
+            raise InputError("a curve of orbits follows a 'fold', a 'period_doubling' or a 'neimark_sacker', got "
+                             f"{curve_of!r}")
         if curve_of == "period_doubling" and phase == "integral":
             raise InputError("a curve of period doublings follows orbits with the Poincaré phase condition "
                              "(phase='poincare')")
 
+    def _setup(self, free, free_value, curve_of, kappa):
+        """What _build reads (it runs inside the orbit family's constructor)."""
+        if curve_of == "neimark_sacker" and not (kappa is not None and -1.0 < kappa < 1.0):
+            raise InputError(f"a Neimark-Sacker curve starts from multipliers e^(±iθ) with κ = cos θ in (-1, 1), got "
+                             f"κ = {kappa!r}: a real pair (a neutral saddle) is no torus bifurcation")
+        self.free, self.free_value, self.curve_of, self._border = free, float(free_value), curve_of, None
+        self.kappa_value = None if kappa is None else float(kappa)
+        self.n_tests = 2 if curve_of == "neimark_sacker" else 1
+
+    def _curve_kind(self) -> str:
+        return f"{'cyclic_fold' if self.curve_of == 'fold' else self.curve_of}_curve"
+
     def _build(self, bvp):
-        """The orbit's problem with μ an unknown too, its placeholder row before λ's."""
+        """The orbit's problem with μ an unknown too (and κ, for a Neimark-Sacker curve, on a spare
+        parameter), their placeholder rows before λ's."""
         from ..bc import NonlinearBC
         from ..problem import BVP
 
-        free, value = self.free, self.free_value
         base = bvp.bc
+        model = bvp.model
+        placeholders = {self.free: self.free_value}
+        if self.curve_of == "neimark_sacker":
+            model = spare_parameter(model, "kappa", "torus")
+            placeholders = {model.param_names[-1]: self.kappa_value, **placeholders}
         states, names = bvp.model.states, bvp.model.param_names
 
         def g(ya, yb, p_):
-            rows = base.residual(ya.vector, yb.vector, p_.vector, (states, names))
-            return ca.vertcat(rows[: rows.numel() - 1], p_[free] - value, rows[rows.numel() - 1])
+            rows = base.residual(ya.vector, yb.vector, p_.vector[: len(names)], (states, names))
+            return ca.vertcat(rows[: rows.numel() - 1], *[p_[k] - v for k, v in placeholders.items()],
+                              rows[rows.numel() - 1])
 
         unknowns = dict(bvp.unknowns)
         lam = unknowns.pop(self.name)
-        unknowns.update({free: value, self.name: lam})
+        unknowns.update({**placeholders, self.name: lam})
         params = {k: v for k, v in bvp.params.items() if k not in unknowns}
-        super()._build(BVP(bvp.model, bvp.interval, NonlinearBC(g), params=params, unknowns=unknowns,
+        super()._build(BVP(model, bvp.interval, NonlinearBC(g), params=params, unknowns=unknowns,
                            inputs=dict(bvp.inputs), title=bvp.title))
 
     # -- the test function and its gradient -------------------------------------------------------
-    def _matrix(self, J):
-        """A (square, sparse) from the shooting Jacobian: its first rows and columns (_matrix_size)."""
+    def _matrix(self, J, x):
+        """A (square, sparse) from the shooting Jacobian."""
         n, M = self.tr.n, self.tr.M
+        if self.curve_of == "neimark_sacker":
+            return self._two_periods(J, float(x[-3]))
         size = self._matrix_size()
         if self.curve_of == "fold":
             return J[:size, :size].tocsc()
@@ -274,56 +348,93 @@ class _OrbitCurve:
         A[n * M:, n * M:] = -A[n * M:, n * M:]  # periodicity y_0 - y_M becomes y_0 + y_M
         return A.tocsc()
 
+    def _model_rows(self):
+        """Rows (= node columns) of the model's states in the continuity defects, nodes 0 … M (a
+        phase quadrature state, which no multiplier of the orbit belongs to, left out)."""
+        n, M, m = self.tr.n, self.tr.M, self.answer_states
+        return (np.arange(M + 1)[:, None] * n + np.arange(m)[None, :]).reshape(-1)
+
+    def _two_periods(self, J, kappa):
+        """A(κ) of the Neimark-Sacker condition (see the class docstring), size m(2M+1)."""
+        from scipy.sparse import coo_matrix
+
+        M, m = self.tr.M, self.answer_states
+        index = self._model_rows()
+        D = J[index[: m * M], :][:, index].tocoo()  # S_i v_i - v_{i+1}, one period
+        k = np.arange(m)
+        last = 2 * m * M + k
+        size = m * (2 * M + 1)
+        rows = np.concatenate([D.row, D.row + m * M, last, last, last])
+        cols = np.concatenate([D.col, D.col + m * M, k, m * M + k, 2 * m * M + k])
+        data = np.concatenate([D.data, D.data, np.ones(m), np.full(m, -2.0 * kappa), np.ones(m)])
+        return coo_matrix((data, (rows, cols)), shape=(size, size)).tocsc()
+
     def _bordered(self, A):
         from scipy.sparse import bmat, csc_matrix
 
-        b, c = self._border
-        return bmat([[A, csc_matrix(b[:, None])], [csc_matrix(c[None, :]), None]]).tocsc()
+        B, C = self._border
+        return bmat([[A, csc_matrix(B)], [csc_matrix(C.T), None]]).tocsc()
 
     def _initial_border(self, A):
-        """Approximate right and left null vectors of A by two steps of inverse iteration."""
+        """Approximate right and left null vectors of A (n_tests of each) by two steps of inverse
+        iteration."""
+        from scipy.sparse import identity
         from scipy.sparse.linalg import splu
 
-        size = A.shape[0]
+        size, k = A.shape[0], self.n_tests
         rng = np.random.default_rng(7)  # fixed: the result must not depend on chance
-        v, w = rng.standard_normal(size), rng.standard_normal(size)
+        V, W = rng.standard_normal((size, k)), rng.standard_normal((size, k))
         shift = 1e-10 * max(1.0, float(abs(A).max()))
-        from scipy.sparse import identity
-
         lu = splu((A + shift * identity(size, format="csc")).tocsc())
         for _ in range(2):
-            v = lu.solve(v)
-            v /= np.linalg.norm(v)
-            w = lu.solve(w, trans="T")
-            w /= np.linalg.norm(w)
-        self._border = (w, v)
+            V = _orthonormal(lu.solve(V))
+            W = _orthonormal(lu.solve(W, trans="T"))
+        self._border = (W, V)
 
-    def _test(self, J):
-        """(g, v, w) at the Jacobian J."""
+    def _test(self, J, x):
+        """(g, V, W) at the Jacobian J: the tests (one, or the first column of G), the right
+        and left solutions (a column each per test)."""
         from scipy.sparse.linalg import splu
 
-        A = self._matrix(J)
+        A = self._matrix(J, x)
         if self._border is None:
             self._initial_border(A)
         B = self._bordered(A)
+        k = self.n_tests
         lu = splu(B)
-        rhs = np.zeros(B.shape[0])
-        rhs[-1] = 1.0
-        vg = lu.solve(rhs)
-        wh = lu.solve(rhs, trans="T")
-        return float(vg[-1]), vg[:-1], wh[:-1]
+        rhs = np.zeros((B.shape[0], k))
+        rhs[-k:, :] = np.eye(k)
+        VG = lu.solve(rhs)
+        WH = lu.solve(rhs, trans="T")
+        return VG[-k:, 0].copy(), VG[:-k, :], WH[:-k, :]
 
-    def _gradient(self, x, v, w):
-        """∇_x g = -wᵀ(∂A/∂x)v, from the Jacobian's derivative along v (central differences)."""
-        size = self._matrix_size()
-        direction = np.zeros(x.size)
-        direction[:size] = v
-        eps = 1e-5 * (1.0 + float(np.max(np.abs(x)))) / max(float(np.max(np.abs(v))), 1e-300)
-        _, J_plus = self.tr.residual_and_jacobian(x + eps * direction, flow=self.tr.flow)
-        _, J_minus = self.tr.residual_and_jacobian(x - eps * direction, flow=self.tr.flow)
-        weights = np.zeros(J_plus.shape[0])
-        weights[:size] = w
-        return -((J_plus - J_minus).T @ weights) / (2.0 * eps)
+    def _gradient(self, x, V, W):
+        """∇_x g_i = -w_iᵀ(∂A/∂x)v₁, from the Jacobian's derivative along v₁ (central differences):
+        one direction per copy of the segments in A (a Neimark-Sacker curve's two periods)."""
+        if self.curve_of != "neimark_sacker":
+            size = self._matrix_size()
+            parts = [(np.arange(size), V[:, 0], np.arange(size), W)]
+        else:
+            M, m = self.tr.M, self.answer_states
+            index = self._model_rows()
+            # Period c's copy: its nodes are v₁'s entries m·cM … m·(cM + M + 1), its rows W's m·cM … m·(c + 1)M.
+            parts = [(index, V[c * m * M: c * m * M + m * (M + 1), 0], index[: m * M], W[c * m * M: (c + 1) * m * M])
+                     for c in (0, 1)]
+        gradient = np.zeros((W.shape[1], x.size))
+        for columns, v, rows, w in parts:
+            direction = np.zeros(x.size)
+            direction[columns] = v
+            eps = 1e-5 * (1.0 + float(np.max(np.abs(x)))) / max(float(np.max(np.abs(v))), 1e-300)
+            _, J_plus = self.tr.residual_and_jacobian(x + eps * direction, flow=self.tr.flow)
+            _, J_minus = self.tr.residual_and_jacobian(x - eps * direction, flow=self.tr.flow)
+            weights = np.zeros((J_plus.shape[0], W.shape[1]))
+            weights[rows] = w
+            gradient -= ((J_plus - J_minus).T @ weights).T / (2.0 * eps)
+        if self.curve_of == "neimark_sacker":
+            # ∂A/∂κ: -2I on v_M in the last rows.
+            M, m = self.tr.M, self.answer_states
+            gradient[:, x.size - 3] += 2.0 * W[2 * m * M:, :].T @ V[m * M: m * (M + 1), 0]
+        return gradient
 
     def _matrix_size(self) -> int:
         """A fold: the orbit's equations in (nodes, T) -- all but the two placeholders; a period
@@ -335,46 +446,74 @@ class _OrbitCurve:
     def residual(self, x):
         _, J = self.tr.residual_and_jacobian(x)
         r = self.tr.residual(x)
-        return np.append(r[:-2], self._test(J)[0])
+        return np.append(r[: -1 - self.n_tests], self._test(J, x)[0])
 
     def jacobian(self, x):
         from scipy.sparse import csr_matrix, vstack
 
         r, J = self.tr.residual_and_jacobian(x)
         self._last_jacobian = (x.tobytes(), J)
-        g, v, w = self._test(J)
-        gradient = self._gradient(x, v, w)
-        return np.append(r[:-2], g), vstack([J[:-2, :], csr_matrix(gradient[None, :])]).tocsc()
+        g, V, W = self._test(J, x)
+        gradient = self._gradient(x, V, W)
+        return np.append(r[: -1 - self.n_tests], g), vstack([J[: -1 - self.n_tests, :], csr_matrix(gradient)]).tocsc()
 
     def row_weights(self, x):
-        return np.append(self.tr.weights(x)[:-2], 1.0)
+        return np.append(self.tr.weights(x)[: -1 - self.n_tests], np.ones(self.n_tests))
 
     branch_end = None  # a curve's orbits shrink only at a codimension-two point, which is not checked
 
     def tests(self, x):
-        return {}
+        if self.curve_of != "neimark_sacker":
+            return {}
+        return {key: float(x[-3]) - value for key, value in RESONANCES.items()}
+
+    def locate(self, engine, key, old, new, value_old, value_new):
+        """A strong resonance on a Neimark-Sacker curve; at 1:1 and 1:2 the curve ends on it."""
+        x = engine.locate(key, old, new, value_old, value_new)
+        q = key.rsplit("_", 1)[1]
+        kappa = float(x[-3])
+        where = f"{self.name} = {x[-1]:.10g}, {self.free} = {x[-2]:.10g}"
+        point = engine._special_point(x)
+        point.pop("multiplier", None)  # the one nearest +1 (a fold's): not the pair that resonates
+        angle = {"1": "0", "2": "π", "3": "2π/3", "4": "π/2"}[q]
+        detail = f"1:{q} resonance at {where}: the multipliers e^(±iθ) reach θ = {angle} (κ = {kappa:.10g})"
+        event = {"kind": key, self.name: float(x[-1]), self.free: float(x[-2]), "kappa": kappa,
+                 "theta": _angle(kappa), **self.event_state(x), **point}
+        if key in ENDING_RESONANCES:
+            detail += (f": they meet at {'+' if q == '1' else '-'}1 and go on as a real pair μ, 1/μ (a neutral saddle, "
+                       "no torus bifurcation); the Neimark-Sacker curve ends here")
+            if q == "1" and not self.forced:
+                # κ = 1 with the trivial multiplier solves the same equations along the curve of
+                # cyclic folds (a double multiplier 1), which crosses this one here.
+                detail += " (the curve of cyclic folds crosses it: the branch point reported with it)"
+            event["end_point"] = x  # read (and removed) by the engine: the branch ends on this point
+        event["detail"] = detail
+        return event
 
     def accept(self, x):
         self.free_value = float(x[-2])
         self.params[self.free] = self.free_value  # the phase condition is renewed at this μ
+        if self.curve_of == "neimark_sacker":
+            self.kappa_value = float(x[-3])
         x = super().accept(x)
         _, J = self.tr.residual_and_jacobian(x)
-        _, v, w = self._test(J)
-        self._border = (w / np.linalg.norm(w), v / np.linalg.norm(v))
+        _, V, W = self._test(J, x)
+        self._border = (_orthonormal(W), _orthonormal(V))
         return x
 
     def error(self, x, lu, accuracy):
         Y, pu = self.tr.unpack(x)
         scale = state_scales(self.tr, Y, self.tr.q_of(pu))
         scale[self.answer_states:] = np.inf
-        g_here = self._test(self.tr.residual_and_jacobian(x)[1])[0]
-        n_rows = self.tr.n_rows_bc
+        n_rows, k = self.tr.n_rows_bc, self.n_tests
 
         def extra_rows(flow):
+            # The tests with the other flow, whole: what they leave at x counts like the defects'
+            # residual does (the corrector's tolerance on g can leave κ 1e-8 off on its own).
             rows = np.zeros(n_rows)
             with np.errstate(all="ignore"):
-                rows[-2] = self._test(self.tr.residual_and_jacobian(x, flow=self._with_sensitivities(flow))[1])[0] \
-                    - g_here
+                rows[-1 - k:-1] = self._test(self.tr.residual_and_jacobian(x, flow=self._with_sensitivities(flow))[1],
+                                             x)[0]
             return rows
 
         return estimate(self.tr, x, lu, accuracy, scale, extra_rows=extra_rows)
@@ -394,7 +533,12 @@ class _OrbitCurve:
 
     def describe(self, x):
         row = super().describe(x)
-        return {self.name: row.pop(self.name), self.free: float(x[-2]), **row}
+        out = {self.name: row.pop(self.name), self.free: float(x[-2])}
+        if self.curve_of == "neimark_sacker":
+            kappa = float(x[-3])
+            theta = _angle(kappa)
+            out.update(period=row.pop("period"), kappa=kappa, theta=theta, rotation_number=theta / (2 * math.pi))
+        return {**out, **row}
 
     def event_state(self, x) -> dict:
         return {}
@@ -414,26 +558,34 @@ class _OrbitCurve:
             x = x - splu(_augmented(J, row)).solve(np.append(r, 0.0))
         if not np.max(np.abs(self.residual(x) * self.row_weights(x))) <= 1e-9:
             raise InputError(f"the {self.kind.replace('_', ' ')} does not start at the given point: its extended "
-                             "system is not solved there (give a fold or period-doubling event of this orbit's branch)")
+                             "system is not solved there (give a fold, period-doubling or Neimark-Sacker event of this orbit's "
+                             "branch)")
+        if self.curve_of == "neimark_sacker" and not -1.0 < x[-3] < 1.0:
+            raise InputError(f"the Neimark-Sacker curve does not start at the given point: its equations are solved "
+                             f"there by κ = {x[-3]:.6g}, real multipliers μ, 1/μ (a neutral saddle, no torus "
+                             "bifurcation)")
         return self.accept(x)
 
 
 class OrbitCurveFamily(_OrbitCurve, PeriodicFamily):
-    """A curve of cyclic folds or period doublings of autonomous orbits (see _OrbitCurve)."""
+    """A curve of cyclic folds, period doublings or Neimark-Sacker points of autonomous orbits (see
+    _OrbitCurve; ``kappa``: the starting cos θ of a Neimark-Sacker curve)."""
 
     def __init__(self, model, vary, free, free_value, y_nodes, period, params, inputs=None, *, curve_of,
-                 phase="poincare", **options):
+                 phase="poincare", kappa=None, **options):
         self._check_curve(model, vary, free, curve_of, phase)
-        self.free, self.free_value, self.curve_of, self._border = free, float(free_value), curve_of, None
+        self._setup(free, free_value, curve_of, kappa)
         super().__init__(model, vary, y_nodes, period, params, inputs, phase=phase, **options)
-        self.kind = f"{'cyclic_fold' if curve_of == 'fold' else 'period_doubling'}_curve"
+        self.kind = self._curve_kind()
 
 
 class ForcedCurveFamily(_OrbitCurve, ForcedFamily):
-    """A curve of cyclic folds or period doublings of forced responses (see _OrbitCurve)."""
+    """A curve of cyclic folds, period doublings or Neimark-Sacker points of forced responses (see
+    _OrbitCurve)."""
 
-    def __init__(self, model, vary, free, free_value, y_nodes, period, params, inputs=None, *, curve_of, **options):
+    def __init__(self, model, vary, free, free_value, y_nodes, period, params, inputs=None, *, curve_of, kappa=None,
+                 **options):
         self._check_curve(model, vary, free, curve_of)
-        self.free, self.free_value, self.curve_of, self._border = free, float(free_value), curve_of, None
+        self._setup(free, free_value, curve_of, kappa)
         super().__init__(model, vary, y_nodes, period, params, inputs, **options)
-        self.kind = f"{'cyclic_fold' if curve_of == 'fold' else 'period_doubling'}_curve"
+        self.kind = self._curve_kind()

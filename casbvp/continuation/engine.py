@@ -361,6 +361,28 @@ class Engine:
             new = _Point(x_new, t_new, min(s.ds_max, ds * grow), sign_new)
             found = self._events(current, new, tests, tests_new, index)
             events.extend(found)
+            ends = [(e, e.pop("end_point")) for e in found if "end_point" in e]
+            if ends:
+                # The family ends at this special point (beyond it its points are not what it follows:
+                # a Neimark-Sacker curve's past a strong resonance are neutral saddles): its last row
+                # is the point itself, brought to the accuracy like any other.
+                end, x_end = ends[0]
+                t_end, sign_end = self.tangent(x_end, previous=current.tangent)
+                if t_end is not None:
+                    x_end, t_end, sign_end, error, reason = self.controlled(x_end, t_end, sign_end, coarsen=False)
+                if t_end is None or reason is not None:
+                    stop = f"{end['detail']} (its point not brought to the accuracy: {reason or 'no tangent'})"
+                else:
+                    new = _Point(x_end, t_end, new.ds, sign_end)
+                    info = {**self.family.describe(x_end), **self._accuracy_columns(error)}
+                    info.update(ds=ds, corrector_iterations=iterations, event=end["kind"])
+                    if on_point:
+                        on_point(index, new, info)
+                    current = new
+                    stop = end["detail"]
+                events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]),
+                               "detail": stop})
+                break
             info = {**self.family.describe(x_new), **self._accuracy_columns(error)}
             info.update(ds=ds, corrector_iterations=iterations,
                         event=",".join(e["kind"] for e in found if e["index"] == index) or "")

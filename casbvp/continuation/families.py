@@ -44,13 +44,13 @@ def homotopy_model(model: Model, kind: str) -> Model:
     * ``"nonlinear"``: ``f(0) + J₀·y + s·(f(y) - f(0) - J₀·y)`` with J₀ the Jacobian at y = 0 — the
       linear problem at s = 0, the model at s = 1 (for a chain: k3, c3 and gamma scaled by s).
     """
+    if kind == "bc":
+        return spare_parameter(model, "homotopy", "bc_homotopy")
     key = f"_homotopy_{kind}"
     cached = model.__dict__.get(key)
     if cached is not None:
         return cached
-    name = "homotopy"
-    while name in model.param_names or name in model.states or name in model.inputs:
-        name += "_"
+    name = _unused_name(model, "homotopy")
     n_p = len(model.param_names)
     zero = ca.DM.zeros(model.n_states)
 
@@ -58,14 +58,38 @@ def homotopy_model(model: Model, kind: str) -> Model:
         s = p[name]
         base = p.vector[:n_p]
         f = model.rhs_function(t, y.vector, base, u.vector)
-        if kind == "bc":
-            return f
         f0 = model.rhs_function(t, zero, base, u.vector)
         J0 = ca.substitute(ca.jacobian(model.rhs_function(t, y.vector, base, u.vector), y.vector), y.vector, zero)
         linear = f0 + ca.mtimes(J0, y.vector)
         return linear + s * (f - linear)
 
     wrapped = Model(model.states, rhs, {**model.defaults, name: 1.0}, model.inputs, name=f"{model.name}_{kind}_homotopy",
+                    pairs=model.pairs, aliases=model.aliases, units=model.units, positive=model.positive)
+    model.__dict__[key] = wrapped
+    return wrapped
+
+
+def _unused_name(model: Model, name: str) -> str:
+    while name in model.param_names or name in model.states or name in model.inputs:
+        name += "_"
+    return name
+
+
+def spare_parameter(model: Model, name: str, suffix: str) -> Model:
+    """The model with one more parameter (``name``, or ``name_`` … if taken, the last of
+    ``param_names``) that its right-hand side does not use: an unknown of the shooting system
+    that only the conditions read (a boundary value's λ, a Neimark-Sacker curve's κ)."""
+    key = f"_spare_{name}"
+    cached = model.__dict__.get(key)
+    if cached is not None:
+        return cached
+    name = _unused_name(model, name)
+    n_p = len(model.param_names)
+
+    def rhs(t, y, p, u):
+        return model.rhs_function(t, y.vector, p.vector[:n_p], u.vector)
+
+    wrapped = Model(model.states, rhs, {**model.defaults, name: 1.0}, model.inputs, name=f"{model.name}_{suffix}",
                     pairs=model.pairs, aliases=model.aliases, units=model.units, positive=model.positive)
     model.__dict__[key] = wrapped
     return wrapped
