@@ -586,3 +586,182 @@ def test_an_orbit_branch_that_runs_into_its_hopf_point_ends_there():
     hopf = float(branch.attrs["stop"].split("≈")[1].split(";")[0])
     assert abs(hopf) <= 1e-3 and branch["b1"].iloc[-1] < 0
     assert not [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+
+
+# -- curves of Neimark-Sacker (torus) points -----------------------------------------------------------
+# Plane 1 carries the unit circle (period 2π, multipliers 1 and e^{-4π}); plane 2 at rest turns at the
+# rate ω and grows at ν - μ², so the other multipliers are e^{2π(ν - μ²)}e^{±2πiω}: a Neimark-Sacker
+# curve ν = μ² with θ = 2πω along it.  ω = √2/6 puts θ near π/2, where θ = arccos κ is as accurate
+# as κ (its error is κ's divided by sin θ).
+OMEGA_CURVE = math.sqrt(2) / 6
+TORUS_FILE = f"""title = "circle times a rotation"
+[model]
+kind = "ode"
+states = ["x1", "y1", "x2", "y2"]
+[model.rhs]
+x1 = "-y1 + x1*(1 - x1^2 - y1^2)"
+y1 = "x1 + y1*(1 - x1^2 - y1^2)"
+x2 = "(nu - mu^2)*x2 - omega*y2 - x2*(x2^2 + y2^2)"
+y2 = "omega*x2 + (nu - mu^2)*y2 - y2*(x2^2 + y2^2)"
+[params]
+nu = -0.3
+mu = 0.0
+omega = {OMEGA_CURVE!r}
+[periodic]
+guess = [1.0, 0.0, 0.0, 0.0]
+period = 6.283185307179586
+"""
+
+
+def _theta_bound(kappa, accuracy=1e-8):
+    """How far θ = arccos κ may be off when κ meets the accuracy (relative to 1 + |κ|)."""
+    return accuracy * (1 + np.abs(kappa)) / np.sqrt(1 - np.asarray(kappa) ** 2)
+
+
+def test_neimark_sacker_curve_of_a_cycle_times_a_rotation_from_the_command_line(tmp_path, capsys):
+    import pandas as pd
+
+    from casbvp.cli import main
+
+    path = tmp_path / "torus.toml"
+    path.write_text(TORUS_FILE)
+    out = tmp_path / "out"
+    code = main(["continue", str(path), "--of", "periodic", "--param", "nu", "--to", "0.3", "--curve",
+                 "neimark_sacker", "--along", "mu", "--along-to", "0.8", "--out", str(out), "-q"])
+    assert code == 0
+    (event,) = [e for e in pd.read_json(out / "events.json", typ="series")["events"] if e["kind"] == "neimark_sacker"]
+    assert abs(event["nu"]) <= 1e-9  # located to a tenth of the accuracy
+    curve = pd.read_csv(out / "curve" / "branch.csv")
+    assert len(curve) >= 5 and curve["mu"].iloc[-1] == pytest.approx(0.8, abs=1e-12)
+    # ν and κ are unknowns of the curve: each within the accuracy relative to 1 + |value|.
+    assert np.max(np.abs(curve["nu"] - curve["mu"] ** 2) / (1 + curve["nu"])) <= 1e-8
+    kappa = math.cos(2 * math.pi * OMEGA_CURVE)
+    assert np.max(np.abs(curve["kappa"] - kappa)) <= 1e-8 * (1 + abs(kappa))
+    assert np.max(np.abs(curve["theta"] - 2 * math.pi * OMEGA_CURVE)) <= _theta_bound(kappa)  # 1.1e-8
+    assert np.max(np.abs(curve["rotation_number"] - OMEGA_CURVE)) <= _theta_bound(kappa) / (2 * math.pi)
+    assert np.max(np.abs(curve["period"] - 2 * np.pi)) <= 1e-8 * 2 * np.pi
+    assert (curve["error_estimate"] <= 1e-8).all()
+    assert not [e for e in pd.read_json(out / "curve" / "events.json", typ="series")["events"]
+                if e["kind"].startswith("resonance")]  # θ is constant: no resonance on the way
+    assert (out / "boundary.png").exists()
+    printed = capsys.readouterr().out
+    assert "neimark sacker curve branch in (mu, nu)" in printed and "target reached" in printed
+
+
+def twisted_torus_model(twist=True, beta=0.3, mu_resonance=0.5):
+    """Plane 1's unit circle with plane 2 linear in a frame that turns half a turn per period (``twist``)
+    or not: w' = K/2·w + R(φ/2)·C·R(-φ/2)·w, C = [[a, -1], [c, a]], a = ν - μ², c = β²(1 - μ/μ_R), φ the
+    angle on the circle (cos φ = x1, sin φ = y1 on it).  Its monodromy is -exp(2πC) (twisted) or
+    exp(2πC), with eigenvalues ∓e^{2πa}e^{±2πi√c}: a Neimark-Sacker curve ν = μ² with θ = π - 2π√c
+    (twisted) or 2π√c, which reaches a 1:2 (1:1) resonance at μ = μ_R, where C is a Jordan block, and
+    beyond it real multipliers (a neutral saddle) on ν = μ²."""
+    def f(t, y, p):
+        r2 = y["x1"] ** 2 + y["y1"] ** 2
+        a = p["nu"] - p["mu"] ** 2
+        c = beta ** 2 * (1 - p["mu"] / mu_resonance)
+        P, Q = (c - 1) / 2, (c + 1) / 2  # C = aI + P·[[0, 1], [1, 0]] + Q·[[0, -1], [1, 0]]
+        cos, sin, turn = (y["x1"], y["y1"], 0.5) if twist else (1.0, 0.0, 0.0)
+        return [-y["y1"] + y["x1"] * (1 - r2), y["x1"] + y["y1"] * (1 - r2),
+                (a - P * sin) * y["x2"] + (P * cos - Q - turn) * y["y2"],
+                (Q + turn + P * cos) * y["x2"] + (a + P * sin) * y["y2"]]
+    return casbvp.Model(["x1", "y1", "x2", "y2"], f, {"nu": -0.1, "mu": 0.0})
+
+
+def _torus_curve(model, **options):
+    orbit = casbvp.periodic(model, guess=_unit_circle(2))
+    branch = casbvp.continuation(orbit, "nu", to=0.1)
+    (event,) = [e for e in branch.attrs["events"] if e["kind"] == "neimark_sacker"]
+    return orbit, event, casbvp.continuation(orbit, ("mu", "nu"), start=event, to=0.8, **options)
+
+
+def test_neimark_sacker_curve_ends_at_its_one_to_two_resonance():
+    beta, mu_r = 0.3, 0.5
+    _, _, curve = _torus_curve(twisted_torus_model(beta=beta, mu_resonance=mu_r))
+    assert curve.attrs["kind"] == "neimark_sacker_curve"
+    stop = curve.attrs["stop"]
+    assert stop.startswith("1:2 resonance at mu = 0.5, nu = 0.25") and "ends here" in stop
+    events = {e["kind"]: e for e in curve.attrs["events"]}
+    # 1:q where θ = π - 2π√c reaches 2π/q: √c = 1/2 - 1/q, at μ = μ_R(1 - (1/2 - 1/q)²/β²).  Along the
+    # curve |dκ/dμ| > 2, so an event's μ is off by at most half κ's error (the accuracy, 2e-8 at |κ| = 1).
+    for q in (4, 3, 2):
+        event = events[f"resonance_1_{q}"]
+        exact = mu_r * (1 - (0.5 - 1 / q) ** 2 / beta ** 2)
+        assert abs(event["mu"] - exact) <= 1e-8
+        assert abs(event["nu"] - exact ** 2) <= 1e-8 * (1 + exact ** 2)
+        assert abs(event["kappa"] - math.cos(2 * math.pi / q)) <= 1e-8 * (1 + abs(event["kappa"]))
+    # The curve ends on the resonance: its last row is that point, and no row is a neutral saddle.
+    last = curve.iloc[-1]
+    assert last["event"] == "resonance_1_2" and last["mu"] == pytest.approx(events["resonance_1_2"]["mu"], abs=1e-9)
+    assert abs(last["kappa"] + 1) <= 2e-8
+    assert abs(last["theta"] - math.pi) <= math.sqrt(2 * 2e-8)  # θ ≈ π - √(2(1 + κ)) there
+    assert (curve["kappa"] >= -1 - 2e-8).all() and (curve["mu"] <= mu_r + 1e-8).all()
+    assert np.max(np.abs(curve["nu"] - curve["mu"] ** 2) / (1 + curve["nu"])) <= 1e-8
+    inner = curve.iloc[:-1]
+    exact = math.pi - 2 * math.pi * np.sqrt(beta ** 2 * (1 - inner["mu"] / mu_r))
+    assert np.all(np.abs(inner["theta"] - exact) <= _theta_bound(inner["kappa"]))
+    assert (curve["error_estimate"] <= 1e-8).all()
+
+
+def test_neimark_sacker_curve_ends_at_its_one_to_one_resonance():
+    # Untwisted: the pair meets at +1, where the trivial multiplier is too (and the curve of cyclic
+    # folds, κ = 1, crosses the curve: a branch point of its equations).
+    beta, mu_r = 0.3, 0.5
+    _, _, curve = _torus_curve(twisted_torus_model(twist=False, beta=beta, mu_resonance=mu_r))
+    assert curve.attrs["stop"].startswith("1:1 resonance at mu = 0.5, nu = 0.25")
+    events = {e["kind"]: e for e in curve.attrs["events"]}
+    assert "resonance_1_3" not in events  # θ = 2π√c runs from 0.6π down to 0
+    exact = mu_r * (1 - (1 / 4) ** 2 / beta ** 2)  # 1:4: √c = 1/4
+    assert abs(events["resonance_1_4"]["mu"] - exact) <= 1e-8
+    assert abs(events["resonance_1_1"]["mu"] - mu_r) <= 1e-8
+    assert abs(curve["kappa"].iloc[-1] - 1) <= 2e-8 and (curve["kappa"] <= 1 + 2e-8).all()
+    assert "the curve of cyclic folds crosses it" in curve.attrs["stop"] and "branch_point" in events
+    inner = curve.iloc[:-1]
+    exact = 2 * math.pi * np.sqrt(beta ** 2 * (1 - inner["mu"] / mu_r))
+    assert np.all(np.abs(inner["theta"] - exact) <= _theta_bound(inner["kappa"]))
+
+
+def test_neimark_sacker_curve_of_a_forced_response():
+    # x' = -x + cos t has the response (cos t + sin t)/2 (multiplier e^{-2π}); beside it plane 2 at rest,
+    # e^{2π(ν - μ²)}e^{±2πiω}: the forced response's Neimark-Sacker curve ν = μ², θ = 2πω.
+    def f(t, y, p):
+        a = p["nu"] - p["mu"] ** 2
+        return [-y["x"] + ca.cos(t), a * y["x2"] - OMEGA_CURVE * y["y2"], OMEGA_CURVE * y["x2"] + a * y["y2"]]
+    model = casbvp.Model(["x", "x2", "y2"], f, {"nu": -0.2, "mu": 0.0})
+    orbit = casbvp.periodic(model, period=2 * math.pi)
+    branch = casbvp.continuation(orbit, "nu", to=0.2)
+    (event,) = [e for e in branch.attrs["events"] if e["kind"] == "neimark_sacker"]
+    curve = casbvp.continuation(orbit, ("mu", "nu"), start=event, to=-0.6, max_steps=30)
+    assert curve.attrs["stop"] == "target reached" and curve.attrs["forced"]
+    assert np.max(np.abs(curve["nu"] - curve["mu"] ** 2) / (1 + curve["nu"])) <= 1e-8
+    kappa = math.cos(2 * math.pi * OMEGA_CURVE)
+    assert np.max(np.abs(curve["kappa"] - kappa)) <= 1e-8 * (1 + abs(kappa))
+    assert np.max(np.abs(curve["theta"] - 2 * math.pi * OMEGA_CURVE)) <= _theta_bound(kappa)
+    assert np.max(np.abs(curve["amplitude_x"] - math.sqrt(0.5))) <= 1e-8  # |(cos t + sin t)/2| peaks at 1/√2
+    assert (curve["error_estimate"] <= 1e-8).all()
+
+
+def test_neimark_sacker_curve_bad_input(capsys, tmp_path):
+    model = twisted_torus_model()
+    orbit, event, _ = _torus_curve(model, max_steps=1)
+    with pytest.raises(casbvp.InputError, match="two different parameters"):
+        casbvp.continuation(orbit, ("nu", "nu"), start=event, to=0.5)
+    real = {**event, "multiplier": [-1.0, 0.0]}
+    with pytest.raises(casbvp.InputError, match="is real: a Neimark-Sacker point has a complex pair"):
+        casbvp.continuation(orbit, ("mu", "nu"), start=real, to=0.5)
+    # At μ = 0.6 the multipliers on ν = μ² are real, -e^{±2π·0.3464}: the equations are solved there by
+    # a neutral saddle (κ = -cosh(2.177)), which is no torus bifurcation.
+    saddle = casbvp.periodic(model, guess=_unit_circle(2), params={"mu": 0.6, "nu": 0.36})
+    fake = {**event, "nodes": saddle.y_nodes.tolist(), "nu": 0.36, "mu": 0.6}
+    with pytest.raises(casbvp.InputError, match="neutral saddle"):
+        casbvp.continuation(saddle, ("mu", "nu"), start={k: v for k, v in fake.items() if k != "mu"}, to=0.7)
+    from casbvp.cli import main
+
+    path = tmp_path / "torus.toml"
+    path.write_text(TORUS_FILE)
+    for args, message in ((["--of", "equilibrium"], "goes with --of periodic"),
+                          (["--of", "periodic", "--along", "nu"], "--along must be another parameter")):
+        argv = ["continue", str(path), "--param", "nu", "--to", "0.3", "--curve", "neimark_sacker", "--along", "mu",
+                "--along-to", "0.8", *args]
+        code = main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0], err

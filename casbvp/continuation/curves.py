@@ -552,14 +552,15 @@ class _OrbitCurve:
         for _ in range(max_iter):
             r, J = self.jacobian(x)
             if np.max(np.abs(r * self.row_weights(x))) <= 1e-12:
-                return self.accept(x)
+                break
             row = np.zeros(x.size)
             row[-1] = 1.0
             x = x - splu(_augmented(J, row)).solve(np.append(r, 0.0))
-        if not np.max(np.abs(self.residual(x) * self.row_weights(x))) <= 1e-9:
-            raise InputError(f"the {self.kind.replace('_', ' ')} does not start at the given point: its extended "
-                             "system is not solved there (give a fold, period-doubling or Neimark-Sacker event of this orbit's "
-                             "branch)")
+        else:
+            if not np.max(np.abs(self.residual(x) * self.row_weights(x))) <= 1e-9:
+                raise InputError(f"the {self.kind.replace('_', ' ')} does not start at the given point: its extended "
+                                 "system is not solved there (give a fold, period-doubling or Neimark-Sacker event of "
+                                 "this orbit's branch)")
         if self.curve_of == "neimark_sacker" and not -1.0 < x[-3] < 1.0:
             raise InputError(f"the Neimark-Sacker curve does not start at the given point: its equations are solved "
                              f"there by κ = {x[-3]:.6g}, real multipliers μ, 1/μ (a neutral saddle, no torus "

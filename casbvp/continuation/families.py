@@ -605,8 +605,9 @@ class ForcedFamily(PeriodicFamily):
         self.segments, self.integrator, self.step, self.rtol, self.atol, self.jit = \
             segments, integrator, step, rtol, atol, jit
         self.value0 = float(dict(params)[param])
-        self.constant = {"fixed": float(period), "inverse": float(period) * self.value0,
-                         "proportional": float(period) / self.value0}[rule]
+        # Only the rule's own constant: the others may divide by a λ that starts at 0.
+        self.constant = {"fixed": lambda: float(period), "inverse": lambda: float(period) * self.value0,
+                         "proportional": lambda: float(period) / self.value0}[rule]()
         self.start_nodes = np.asarray(y_nodes, dtype=float)
         self.answer_states = model.n_states
         self.scaled, self._constant_name = _forced_scaled(model, param, rule)
