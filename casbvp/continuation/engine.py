@@ -375,7 +375,8 @@ class Engine:
                 else:
                     new = _Point(x_end, t_end, new.ds, sign_end)
                     info = {**self.family.describe(x_end), **self._accuracy_columns(error)}
-                    info.update(ds=ds, corrector_iterations=iterations, event=end["kind"])
+                    info.update(ds=ds, corrector_iterations=iterations,
+                                event=",".join(e["kind"] for e in found if e["index"] == index))
                     if on_point:
                         on_point(index, new, info)
                     current = new
