@@ -590,7 +590,9 @@ def _trace_map(model, segments: int):
     t0s, dts = ca.SX.sym("t0s", size), ca.SX.sym("dts", size)
     ode = ca.vertcat(*[rate(ys[i * (n + 1):(i + 1) * (n + 1)], tau, p, u, t0s[i], dts[i]) for i in range(size)])
     dae = {"x": ys, "p": ca.vertcat(p, u, t0s, dts), "t": tau, "ode": ode}
-    options = {"abstol": 1e-12, "reltol": 1e-12, "max_num_steps": 100000}
+    # Adams: half BDF's time on van der Pol from mu = 1 to 10 (the relaxation cycle included), the
+    # same integral to 1e-13.
+    options = {"abstol": 1e-12, "reltol": 1e-12, "max_num_steps": 100000, "linear_multistep_method": "adams"}
     integrator = ca.integrator("liouville_trace", "cvodes", dae, 0.0, 1.0, options)
     x0, q = ca.MX.sym("x0", size * (n + 1)), ca.MX.sym("q", n_p + n_u + 2 * size)
     group = ca.Function("liouville_group", [x0, q], [integrator(x0=x0, p=q)["xf"]])

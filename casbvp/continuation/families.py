@@ -508,11 +508,17 @@ class PeriodicFamily(_ShootingFamily):
             direction /= max(float(np.linalg.norm(direction)), 1e-300)
             plane = {**{f"phase_normal[{i + 1}]": float(c) for i, c in enumerate(direction)},
                      "phase_level": float(direction @ y0), "phase_reference": lam}
-            # The plane is in the parameters: while nothing else changed, the transcription is kept.
-            settings = (tuple(sorted(self.params.items())), tuple(sorted(self.inputs.items())), self.segments,
-                        self.integrator, self.step, self.rtol, self.atol, self.jit, type(self))
-            if getattr(self, "_plane_settings", None) == settings:
-                self.tr = self.tr.at_values(plane)
+            # The plane is in the parameters: while the problem is the same, it is kept (and its
+            # conditions' functions); while the discretization is the same too, the transcription.
+            problem = (tuple(sorted(self.params.items())), tuple(sorted(self.inputs.items())), type(self))
+            discretization = (self.segments, self.integrator, self.step, self.rtol, self.atol, self.jit)
+            kept = getattr(self, "_plane_kept", None)
+            if kept is not None and kept[0] == problem:
+                if kept[1] == discretization:
+                    self.tr = self.tr.at_values(plane)
+                else:
+                    self._build(kept[2].at_values(plane))
+                    self._plane_kept = (problem, discretization, kept[2])
                 return
             model = poincare_phase_model(self.model)
 
@@ -525,7 +531,7 @@ class PeriodicFamily(_ShootingFamily):
                   inputs=self.inputs, title=f"{self.model.name}: periodic orbits in {self.name}")
         self._build(bvp)
         if self.phase != "integral":
-            self._plane_settings = settings
+            self._plane_kept = (problem, discretization, bvp)
 
     def accept(self, x):
         """Renew the phase condition against the orbit x; returns x consistent with it (for the
