@@ -3,7 +3,8 @@
 Two tasks, each asked of both codes at a period error of 1e-10 (relative):
 
 1. van der Pol, the orbit branch from mu = 0.1 to 10, with the period at mu = 1, 2, 5 and 10
-   (casbvp: ``periodic(van_der_pol(mu=0.1), accuracy=1e-10)`` then ``continuation(orbit, "mu",
+   (casbvp: ``periodic(van_der_pol(mu=0.1), guess=(2 cos t, 2π), accuracy=1e-10)`` -- AUTO's
+   guess -- then ``continuation(orbit, "mu",
    to=10, accuracy=1e-10, at=[1, 2, 5])``; AUTO: a periodic-orbit run from the orbit guess
    2 cos 2πτ at mu = 0.1 with the user values UZR mu = 1, 2, 5 and UZSTOP mu = 10);
 2. the Brusselator (A = 1): the rest state continued in B to 3 with its Hopf point, then the
@@ -163,9 +164,18 @@ def landed(point, values):
 
 
 # -- task 1: van der Pol ---------------------------------------------------------------------------
-def casbvp_van_der_pol(jit: bool = False):
+def _mu_zero_cycle(t):
+    """x = 2 cos t, the mu -> 0 cycle: the guess AUTO starts from, given to casbvp too."""
+    t = np.asarray(t, dtype=float)
+    return np.vstack([2.0 * np.cos(t), -2.0 * np.sin(t)])
+
+
+def casbvp_van_der_pol(jit: bool = False, simulated: bool = False):
+    """The task; ``simulated``: the first orbit from periodic()'s default guess (a simulation from
+    0.1 in every state until the motion repeats) instead of AUTO's."""
     started = time.perf_counter()
-    orbit = casbvp.periodic(casbvp.van_der_pol(mu=MU_START), accuracy=ACCURACY, jit=jit)
+    guess = None if simulated else (_mu_zero_cycle, 2 * math.pi)
+    orbit = casbvp.periodic(casbvp.van_der_pol(mu=MU_START), guess=guess, accuracy=ACCURACY, jit=jit)
     orbit_seconds = time.perf_counter() - started
     branch = casbvp.continuation(orbit, "mu", to=MU_END, accuracy=ACCURACY, at=list(MU_LABELS), jit=jit)
     periods = {}
@@ -303,7 +313,14 @@ def main() -> int:
     for jit in (False, True) if args.jit else (False,):
         name = "casbvp (jit)" if jit else "casbvp"
         first, warm, out = twice(lambda: casbvp_van_der_pol(jit))
-        runs["vdp"].append((name, first, warm, f"first orbit {seconds(out['orbit_seconds'])}",
+        # The first orbit from periodic()'s own default guess, simulated (warm: its second call).
+        casbvp.periodic(casbvp.van_der_pol(mu=MU_START), accuracy=ACCURACY, jit=jit)
+        started = time.perf_counter()
+        simulated = casbvp.periodic(casbvp.van_der_pol(mu=MU_START), accuracy=ACCURACY, jit=jit)
+        out["simulated_orbit_seconds"] = time.perf_counter() - started
+        out["simulated_orbit_period"] = simulated.period
+        runs["vdp"].append((name, first, warm, f"first orbit {seconds(out['orbit_seconds'])} (simulated guess: "
+                            f"{seconds(out['simulated_orbit_seconds'])})",
                             f"{out['points']} ({out['steps']} steps tried)", out))
         print(f"{name} van der Pol: first run {first:.2f} s, second {warm:.2f} s ({out['stop']})", flush=True)
         first, warm, out = twice(lambda: casbvp_brusselator(jit))
