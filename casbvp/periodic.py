@@ -749,7 +749,8 @@ class _SampledStretch:
         y, tau, start, span = ca.SX.sym("y", n), ca.SX.sym("tau"), ca.SX.sym("t0"), ca.SX.sym("dt")
         dae = {"x": y, "p": ca.vertcat(start, span), "t": tau,
                "ode": span * model.rhs_function(start + span * tau, y, p, u)}
-        options = {"abstol": 1e-12, "reltol": 1e-10, "linear_multistep_method": "adams", "max_num_steps": 100000}
+        options = {"abstol": 1e-12, "reltol": 1e-10, "linear_multistep_method": "adams", "max_num_steps": 100000,
+                   "show_eval_warnings": False}
         from .integrators import _native_stderr_silenced
 
         try:
@@ -757,9 +758,9 @@ class _SampledStretch:
                 states = np.array(ca.integrator("orbit_guess_simulation", "cvodes", dae, 0.0, grid, options)(
                     x0=np.asarray(y0, dtype=float), p=ca.vertcat(t0, length))["xf"])
         except RuntimeError as error:
-            raise _NotSampled(str(error)) from None
+            raise _Failed(_failure(dae, options, t0, length, y0, str(error))) from None
         if not np.all(np.isfinite(states)):
-            raise _NotSampled("a non-finite state")
+            raise _Failed(_failure(dae, options, t0, length, y0, "a state is not finite"))
         t = t0 + length * grid[coarse - 1:]
         Y = states[:, coarse - 1:]
         rhs = ca.Function("orbit_guess_rhs", [model.t, model.y], [model.rhs_function(model.t, model.y, p, u)])
@@ -778,7 +779,50 @@ class _SampledStretch:
 
 
 class _NotSampled(Exception):
-    """CVODES could not give the stretch: LSODA simulates it (and reports why it fails, if it does)."""
+    """The stretch's samples would be too many: LSODA simulates it."""
+
+
+class _Failed(Exception):
+    """CVODES gave up on the stretch; ``args[0]``: where and why, shaped like solve_ivp's failure."""
+
+
+# What CVODES's return codes mean for a simulation (its documentation's wording, shortened).
+_CVODES_FAILURES = {"CV_TOO_MUCH_WORK": "too many steps: the motion blows up or becomes very stiff there",
+                    "CV_ERR_FAILURE": "the error test failed repeatedly: the motion blows up or is not smooth there",
+                    "CV_CONV_FAILURE": "the corrector failed to converge repeatedly"}
+
+
+def _failure(dae, options, t0, length, y0, message):
+    """Where a simulation CVODES gave up on fails, by bisection on the length of its stretch (the
+    failing call returns no states): a solve_ivp-like failed result at the last time reached."""
+    import re
+    from types import SimpleNamespace
+
+    from .integrators import _native_stderr_silenced
+
+    # Few steps a probe: a blow-up's last steps overflow the right-hand side, and CVODES retries
+    # each of them with a smaller step up to its step limit, printing a warning every time.
+    end = ca.integrator("orbit_guess_probe", "cvodes", dae, 0.0, 1.0,
+                        {**options, "max_num_steps": 5000, "show_eval_warnings": False})
+    y0 = np.asarray(y0, dtype=float)
+    good, bad, state = 0.0, float(length), y0
+    with _native_stderr_silenced():
+        for _ in range(40):
+            if bad - good <= 1e-6 * (1.0 + abs(t0) + bad):
+                break
+            middle = 0.5 * (good + bad)
+            try:
+                reached = np.array(end(x0=y0, p=ca.vertcat(t0, middle))["xf"]).reshape(-1)
+            except RuntimeError:
+                reached = None
+            if reached is not None and np.all(np.isfinite(reached)):
+                good, state = middle, reached
+            else:
+                bad = middle
+    code = re.search(r'CVode returned "(\w+)"', message)
+    what = f"CVODES: {code.group(1)}, {_CVODES_FAILURES.get(code.group(1), 'see its documentation')}" if code \
+        else f"CVODES: {message}"
+    return SimpleNamespace(success=False, t=np.array([t0, t0 + good]), y=np.column_stack([y0, state]), message=what)
 
 
 class _TooCoarse(Exception):
@@ -787,13 +831,16 @@ class _TooCoarse(Exception):
 
 def _simulated_stretch(model, p, u, t0, length, y0, scale, rhs_and_jacobian, density):
     """One stretch of simulation from y0 at t0: CVODES sampled (_SampledStretch), or scipy's LSODA
-    when CVODES gives up or its samples would be too many or still too coarse.  ``density`` (a
+    when its samples would be too many or are still too coarse.  Where CVODES gives up, a failed
+    result says where (LSODA could spin for minutes on the same blow-up).  ``density`` (a
     dict) carries the samples per time scale found sufficient on to the next stretch."""
     for _ in range(3):
         try:
             return _SampledStretch(model, p, u, t0, length, y0, scale, density.get("per_scale"))
         except _TooCoarse as coarse:
             density["per_scale"] = coarse.args[0]
+        except _Failed as failed:
+            return failed.args[0]
         except _NotSampled:
             break
     from scipy.integrate import solve_ivp

@@ -4,6 +4,7 @@ independent long simulations, exact linear responses, and CVODES against RK4."""
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -433,3 +434,26 @@ def test_a_status_changed_after_the_solve_is_the_verdict():
     assert orbit.success and orbit.status is casbvp.Status.SOLVED
     orbit.status = casbvp.Status.ACCURACY_NOT_REACHED
     assert not orbit.success and orbit.discretely_solved
+
+
+def test_the_simulated_guess_is_the_trajectory_and_its_failures_are_named():
+    """The orbit guess's simulation (CVODES, sampled and Hermite-interpolated) against scipy's
+    DOP853 at 1e-12 on the van der Pol cycle; a blow-up at t = π/2 - atan(0.1) (CVODES gives up; a
+    bisection finds where) and
+    unbounded growth are NotFoundError with what to do."""
+    periodic_module = sys.modules["casbvp.periodic"]
+    model = casbvp.van_der_pol(mu=1.0)
+    dense, start, period = periodic_module.simulated_orbit(model, np.full(2, 0.1), np.array([1.0]), np.zeros(0))
+    # Accepted when three spacings of the crossings agree to 1e-6: the period is that close.
+    assert abs(period - van_der_pol_cycle(1.0)["period"]) <= 1e-5
+    t = start + np.linspace(0.0, period, 37)
+    exact = solve_ivp(lambda s, y: [y[1], (1 - y[0] ** 2) * y[1] - y[0]], (0.0, t[-1]), [0.1, 0.1], method="DOP853",
+                      rtol=1e-12, atol=1e-12, dense_output=True).sol(t)
+    # CVODES at rtol 1e-10 over ~45 periods, and the interpolant within 1e-7 of the range (4 here).
+    assert np.max(np.abs(dense(t) - exact)) <= 1e-6
+    blow_up = casbvp.Model(["x", "y"], {"x": "1 + x^2", "y": "-y"})
+    with pytest.raises(casbvp.NotFoundError, match=r"simulation for the orbit guess failed at t = 1\.47\d* s \(CVODES: CV_TOO_MUCH_WORK"):
+        casbvp.periodic(blow_up)
+    spiral_out = casbvp.Model(["x", "y"], {"x": "0.5*x + y", "y": "-x + 0.5*y"})
+    with pytest.raises(casbvp.NotFoundError, match="grows without bound .* unstable orbit needs a guess"):
+        casbvp.periodic(spiral_out)
