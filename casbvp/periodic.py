@@ -657,16 +657,18 @@ def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
     if isinstance(guess, (str, os.PathLike)) or is_dataframe(guess):
         guess = StoredGuess(guess, model, label="`guess`")
     if isinstance(guess, StoredGuess):
-        # A trajectory over one period (an orbit's saved trajectory.csv): its span is the period
-        # guess, and Newton starts from its states, with no simulation (so an unstable orbit too).
-        T = float(period) if period is not None else guess.span
+        # A trajectory over one period (an orbit's saved trajectory.csv) or several (a simulation):
+        # the period guess is where it repeats, and Newton starts from its states, with no
+        # simulation (so an unstable orbit too).
+        T = float(period) if period is not None else trajectory_period(guess)
         trajectory, span = guess, guess.span
-        offset = _phase_start(lambda t: trajectory(trajectory.t[0] + t), model, min(T, span), phase)
+        loop = min(T, span)
+        offset = _phase_start(lambda t: trajectory(trajectory.t[0] + t), model, loop, phase)
 
         def along(tau):
             s = offset + np.asarray(tau) * T
             # Past the trajectory's end (a point phase condition starts inside it): round the orbit again.
-            return trajectory(trajectory.t[0] + np.where(s > span, s - span, s))
+            return trajectory(trajectory.t[0] + np.where(s > span, s - loop, s))
         return along, T
     if isinstance(guess, tuple) and len(guess) == 2 and callable(guess[0]):
         function, T = guess
@@ -693,6 +695,35 @@ def _orbit_guess(model, guess, p, u, period, phase, transient, deadline=None):
         return _forced_guess(model, y0, p, u, float(period), transient)
     dense, t_start, T = simulated_orbit(model, y0, p, u, transient=transient, phase=phase, deadline=deadline)
     return (lambda tau: dense(t_start + np.asarray(tau) * T)), float(period or T)
+
+
+def trajectory_period(trajectory) -> float:
+    """The period a trajectory guess (StoredGuess) shows: its span when it covers about one period
+    (an orbit's saved trajectory.csv), else the shortest shift after which it repeats to
+    TRAJECTORY_REPEAT of its range -- a simulation over several periods, whose span is a multiple of
+    the period (or none).  The shifts tried are the spacings of the up-crossings of the middle of its
+    widest state's range, so a period-doubled orbit's two loops are not taken for one."""
+    t, values = trajectory.t, trajectory.values
+    ranges = np.ptp(values, axis=1)
+    widest = float(ranges.max(initial=0.0))
+    span = trajectory.span
+    if not widest > 0:
+        return span
+    k = int(np.argmax(ranges))
+    x = values[k] - 0.5 * (values[k].max() + values[k].min())
+    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    crossings = t[up] - x[up] * (t[up + 1] - t[up]) / (x[up + 1] - x[up])
+    for shift in crossings[1:] - crossings[0]:
+        if shift > span / 1.5:
+            break
+        s = np.linspace(t[0], t[-1] - shift, 400)
+        if float(np.max(np.abs(trajectory(s + shift) - trajectory(s)))) <= TRAJECTORY_REPEAT * widest:
+            return float(shift)
+    return span
+
+
+# How closely a trajectory guess must repeat (of its largest range) for the shift to be its period.
+TRAJECTORY_REPEAT = 0.02
 
 
 def _phase_start(orbit, model, T, phase):

@@ -457,3 +457,18 @@ def test_the_simulated_guess_is_the_trajectory_and_its_failures_are_named():
     spiral_out = casbvp.Model(["x", "y"], {"x": "0.5*x + y", "y": "-x + 0.5*y"})
     with pytest.raises(casbvp.NotFoundError, match="grows without bound .* unstable orbit needs a guess"):
         casbvp.periodic(spiral_out)
+
+
+def test_a_trajectory_guess_over_several_periods_gives_the_least_period():
+    """A simulation over 3.4 periods as the guess, no period given: its span is no period at all;
+    the shift after which it repeats is (it was taken as the span, and Newton found the orbit
+    three times round, "solved" at T = 19.99)."""
+    import pandas as pd
+
+    reference = van_der_pol_cycle(1.0)["period"]
+    settled = solve_ivp(lambda s, y: [y[1], (1 - y[0] ** 2) * y[1] - y[0]], (0.0, 200.0), [2.0, 0.0], rtol=1e-10,
+                        atol=1e-12, dense_output=True).sol
+    t = np.linspace(150.0, 150.0 + 3.4 * reference, 700)
+    frame = pd.DataFrame({"t": t - t[0], "x": settled(t)[0], "v": settled(t)[1]})
+    orbit = casbvp.periodic(casbvp.van_der_pol(mu=1.0), guess=frame)
+    assert abs(orbit.period - reference) <= 1e-8 * reference
