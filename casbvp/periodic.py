@@ -239,10 +239,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
     guess : None, state vector, PeriodicSolution, (callable of t, period), DataFrame or path
         None or a state vector: simulate from it (default: 0.1 in every state), drop the transient
         and take the period from successive crossings; a previous orbit; a function of time over
-        one period with its period; or a trajectory over one period, a DataFrame or a CSV file
-        with a ``t`` column and one column per state (the ``trajectory.csv`` that
-        :meth:`Solution.save` writes), whose time span is the period guess unless ``period`` is
-        given.  Only a start state is simulated: from the others Newton starts at once, which is
+        one period with its period; or a trajectory, a DataFrame or a CSV file with a ``t``
+        column and one column per state (the ``trajectory.csv`` that :meth:`Solution.save`
+        writes, or a simulation over several periods), whose period guess unless ``period`` is
+        given is where it repeats (see :func:`trajectory_period`).  Only a start state is simulated: from the others Newton starts at once, which is
         how an unstable orbit is reached.
     period : float, optional
         First guess of T for an autonomous model; the (fixed) forcing period for a model that
