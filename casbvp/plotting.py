@@ -461,7 +461,9 @@ def plot_boundary(curves, path=None, *, sweep=None, title=None):
              "period_doubling_curve": "period-doubling curve", "neimark_sacker_curve": "Neimark-Sacker curve"}
     markers = {"bautin": ("o", "tab:red"), "bogdanov_takens": ("s", "tab:orange"), "zero_hopf": ("^", "tab:green"),
                "cusp": ("D", "tab:blue"), "resonance_1_1": ("s", "tab:red"), "resonance_1_2": ("D", "tab:red"),
-               "resonance_1_3": ("^", "tab:orange"), "resonance_1_4": ("v", "tab:orange")}
+               "resonance_1_3": ("^", "tab:orange"), "resonance_1_4": ("v", "tab:orange"),
+               "fold_flip": ("P", "tab:brown"), "fold_neimark_sacker": ("X", "tab:pink"),
+               "flip_neimark_sacker": ("X", "tab:olive")}
     seen = set()
     for curve in curves:
         kind = curve.attrs.get("kind")

@@ -553,6 +553,42 @@ def test_period_doubling_curve_is_exact_on_the_twisted_band():
     assert (curve["error_estimate"] <= 1e-8).all()
 
 
+def test_fold_flip_points_on_curves_of_cyclic_folds_and_of_period_doublings():
+    """Codimension-two points where a second multiplier reaches the unit circle, exactly.  The
+    Bautin cycle (folds at b1 = -b2²/4) with the twisted band's transverse plane at rate b2 - 1.5:
+    a multiplier -e^{2π(b2 - 1.5)} passes -1 on the fold curve at b2 = 1.5, b1 = -0.5625.  The
+    twisted band (period doublings at nu = mu²) with q' = (mu - 0.5)q: a multiplier e^{2π(mu - 0.5)}
+    passes +1 on the period-doubling curve at mu = 0.5, nu = 0.25."""
+    r2, a = "(x^2 + y^2)", "(b2 - 1.5)"
+    c, s, g = f"(x/sqrt{r2})", f"(y/sqrt{r2})", f"(b1 + b2*{r2} - {r2}^2)"
+    flip = casbvp.Model(["x", "y", "u", "w"],
+                        {"x": f"x*{g} - y", "y": f"y*{g} + x",
+                         "u": f"0.5*(({a} - 1) + ({a} + 1)*{c})*u + 0.5*(-1 + ({a} + 1)*{s})*w",
+                         "w": f"0.5*(1 + ({a} + 1)*{s})*u + 0.5*(({a} - 1) - ({a} + 1)*{c})*w"},
+                        params={"b1": -0.2, "b2": 1.0})
+    orbit = casbvp.periodic(flip, guess=[0.85, 0.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8",
+                            step=0.05)
+    branch = casbvp.continuation(orbit, "b1", to=-0.3, max_steps=30)
+    fold = next(e for e in branch.attrs["events"] if e["kind"] == "fold")
+    curve = casbvp.continuation(orbit, ("b2", "b1"), start=fold, to=2.0, max_steps=40)
+    (point,) = [e for e in curve.attrs["events"] if e["kind"] == "fold_flip"]
+    # Located to a tenth of the accuracy, like every zero of a test function.
+    assert abs(point["b2"] - 1.5) <= 1e-9 * (1 + 1.5) and abs(point["b1"] + 0.5625) <= 1e-8
+    assert point["multiplier"][0] == pytest.approx(-1.0, abs=1e-8)
+
+    twisted = twisted_band_model()
+    with_fold = casbvp.Model(["x", "y", "z", "q"], {**twisted.equations, "q": "(mu - 0.5)*q"},
+                             params={"nu": -0.05, "mu": 0.0})
+    orbit = casbvp.periodic(with_fold, guess=[1.0, 0.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8",
+                            step=0.05)
+    branch = casbvp.continuation(orbit, "nu", to=0.05, max_steps=20)
+    (doubling,) = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
+    curve = casbvp.continuation(orbit, ("mu", "nu"), start=doubling, to=0.8, max_steps=40)
+    (point,) = [e for e in curve.attrs["events"] if e["kind"] == "fold_flip"]
+    assert abs(point["mu"] - 0.5) <= 1e-9 * (1 + 0.5) and abs(point["nu"] - 0.25) <= 1e-8
+    assert point["multiplier"][0] == pytest.approx(1.0, abs=1e-8)
+
+
 def test_orbit_curve_bad_input(capsys, tmp_path):
     model = twisted_band_model()
     orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8", step=0.05)

@@ -463,13 +463,86 @@ class _OrbitCurve:
     branch_end = None  # a curve's orbits shrink only at a codimension-two point, which is not checked
 
     def tests(self, x):
-        if self.curve_of != "neimark_sacker":
+        out = {} if self.curve_of != "neimark_sacker" else \
+            {key: float(x[-3]) - value for key, value in RESONANCES.items()}
+        out.update(self._codimension_two_tests(x))
+        return out
+
+    def _other_multipliers(self, x):
+        """The multipliers less the trivial one (an autonomous orbit's) and those the curve holds on
+        the unit circle (a fold's second 1, a period doubling's -1, a torus's pair); None when they
+        are not known."""
+        try:
+            values = np.asarray(self._multipliers(x), dtype=complex)
+        except InputError:
+            return None
+        if not np.all(np.isfinite(values)):
+            return None
+        values = list(values)
+
+        def drop_nearest(target):
+            values.pop(int(np.argmin([abs(v - target) for v in values])))
+        if not self.forced:
+            drop_nearest(1.0)
+        if self.curve_of == "fold":
+            drop_nearest(1.0)
+        elif self.curve_of == "period_doubling":
+            drop_nearest(-1.0)
+        else:
+            kappa = float(x[-3])
+            pair = complex(kappa, math.sqrt(max(0.0, 1.0 - kappa * kappa)))
+            drop_nearest(pair)
+            drop_nearest(pair.conjugate())
+        return np.array(values, dtype=complex)
+
+    def _codimension_two_tests(self, x) -> dict:
+        """Where a second multiplier reaches the unit circle along the curve: through -1 (a fold-flip
+        point on a curve of folds, a flip-Neimark-Sacker point on a torus curve), through +1 (a
+        fold-flip point on a curve of period doublings, a fold-Neimark-Sacker point on a torus
+        curve), or a complex pair across it (a fold- or flip-Neimark-Sacker point on the others):
+        Π(1 + μ), Π(μ - 1) and Π(|μ|² - 1) over the other multipliers change sign there."""
+        values = self._other_multipliers(x)
+        if values is None or not values.size:
             return {}
-        return {key: float(x[-3]) - value for key, value in RESONANCES.items()}
+        out = {}
+        if self.curve_of != "period_doubling":
+            out["fold_flip" if self.curve_of == "fold" else "flip_neimark_sacker"] = float(np.prod(1.0 + values).real)
+        if self.curve_of != "fold":
+            out["fold_flip" if self.curve_of == "period_doubling" else "fold_neimark_sacker"] = \
+                float(np.prod(values - 1.0).real)
+        pairs = values[values.imag > 1e-7 * np.maximum(1.0, np.abs(values))]
+        if pairs.size and self.curve_of != "neimark_sacker":
+            key = "fold_neimark_sacker" if self.curve_of == "fold" else "flip_neimark_sacker"
+            out[key] = float(np.prod(np.abs(pairs) ** 2 - 1.0))
+        return out
+
+    CODIMENSION_TWO = {"fold_flip": "fold-flip", "fold_neimark_sacker": "fold-Neimark-Sacker",
+                       "flip_neimark_sacker": "flip-Neimark-Sacker"}
 
     def locate(self, engine, key, old, new, value_old, value_new):
-        """A strong resonance on a Neimark-Sacker curve; at 1:1 and 1:2 the curve ends on it."""
+        """A strong resonance on a Neimark-Sacker curve (at 1:1 and 1:2 the curve ends on it), or a
+        codimension-two point where a second multiplier reaches the unit circle."""
         x = engine.locate(key, old, new, value_old, value_new)
+        if key in self.CODIMENSION_TWO:
+            values = self._other_multipliers(x)
+            # What crossed: a real multiplier through ±1, or (a torus branching off a fold or a
+            # period doubling) a complex pair across the unit circle.
+            real_target = {("fold_flip", "fold"): -1.0, ("fold_flip", "period_doubling"): 1.0,
+                           ("flip_neimark_sacker", "neimark_sacker"): -1.0,
+                           ("fold_neimark_sacker", "neimark_sacker"): 1.0}.get((key, self.curve_of))
+            if values is None or not values.size:
+                crossing = complex(math.nan, math.nan)
+            elif real_target is not None:
+                crossing = values[int(np.argmin(np.abs(values - real_target)))]
+            else:
+                crossing = values[int(np.argmin(np.abs(np.abs(values) - 1.0) + (values.imag <= 0)))]
+            where = f"{self.name} = {x[-1]:.10g}, {self.free} = {x[-2]:.10g}"
+            point = engine._special_point(x)
+            point.pop("multiplier", None)
+            detail = (f"{self.CODIMENSION_TWO[key]} point at {where}: a second multiplier reaches the unit circle on "
+                      f"the {self.kind.replace('_', ' ')} ({crossing.real:.6g}{crossing.imag:+.6g}i)")
+            return {"kind": key, self.name: float(x[-1]), self.free: float(x[-2]), **self.event_state(x), **point,
+                    "multiplier": [float(crossing.real), float(crossing.imag)], "detail": detail}
         q = key.rsplit("_", 1)[1]
         kappa = float(x[-3])
         where = f"{self.name} = {x[-1]:.10g}, {self.free} = {x[-2]:.10g}"
