@@ -540,25 +540,32 @@ def twisted_band_model():
 
 
 def test_period_doubling_curve_is_exact_on_the_twisted_band():
-    model = twisted_band_model()
+    # With q' = (mu - 0.5)q, a multiplier e^{2π(mu - 0.5)} passes +1 on the curve at mu = 0.5,
+    # nu = 0.25: a fold-flip point.
+    twisted = twisted_band_model()
+    model = casbvp.Model(["x", "y", "z", "q"], {**twisted.equations, "q": "(mu - 0.5)*q"},
+                         params={"nu": -0.05, "mu": 0.0})
     # sqrt(x² + y²) has no finite Jacobian at the origin, where the default step is chosen: give it.
-    orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8", step=0.05)
+    orbit = casbvp.periodic(model, guess=[1.0, 0.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8",
+                            step=0.05)
     branch = casbvp.continuation(orbit, "nu", to=0.05, max_steps=20)
     (event,) = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
     assert abs(event["nu"]) <= 1e-9  # located to a tenth of the accuracy (the bracket may decide it)
-    curve = casbvp.continuation(orbit, ("mu", "nu"), start=event, to=0.4, max_steps=40)
+    curve = casbvp.continuation(orbit, ("mu", "nu"), start=event, to=0.6, max_steps=40)
     assert curve.attrs["stop"] == "target reached" and curve.attrs["kind"] == "period_doubling_curve"
     assert np.max(np.abs(curve["nu"] - curve["mu"] ** 2)) <= 1e-8
     assert np.max(np.abs(curve["period"] - 2 * np.pi)) <= 1e-8 * 2 * np.pi
     assert (curve["error_estimate"] <= 1e-8).all()
+    (point,) = [e for e in curve.attrs["events"] if e["kind"] == "fold_flip"]
+    assert abs(point["mu"] - 0.5) <= 1e-9 * (1 + 0.5) and abs(point["nu"] - 0.25) <= 1e-8
+    assert point["multiplier"][0] == pytest.approx(1.0, abs=1e-8)
 
 
-def test_fold_flip_points_on_curves_of_cyclic_folds_and_of_period_doublings():
-    """Codimension-two points where a second multiplier reaches the unit circle, exactly.  The
-    Bautin cycle (folds at b1 = -b2²/4) with the twisted band's transverse plane at rate b2 - 1.5:
-    a multiplier -e^{2π(b2 - 1.5)} passes -1 on the fold curve at b2 = 1.5, b1 = -0.5625.  The
-    twisted band (period doublings at nu = mu²) with q' = (mu - 0.5)q: a multiplier e^{2π(mu - 0.5)}
-    passes +1 on the period-doubling curve at mu = 0.5, nu = 0.25."""
+def test_fold_flip_point_on_a_curve_of_cyclic_folds():
+    """A codimension-two point where a second multiplier reaches the unit circle, exactly: the
+    Bautin cycle (folds at b1 = -b2²/4) with the twisted band's transverse plane at the rate
+    b2 - 1.5, so that a multiplier -e^{2π(b2 - 1.5)} passes -1 on the fold curve at b2 = 1.5,
+    b1 = -0.5625 (the twisted band's own test below has the fold-flip of a period-doubling curve)."""
     r2, a = "(x^2 + y^2)", "(b2 - 1.5)"
     c, s, g = f"(x/sqrt{r2})", f"(y/sqrt{r2})", f"(b1 + b2*{r2} - {r2}^2)"
     flip = casbvp.Model(["x", "y", "u", "w"],
@@ -570,23 +577,11 @@ def test_fold_flip_points_on_curves_of_cyclic_folds_and_of_period_doublings():
                             step=0.05)
     branch = casbvp.continuation(orbit, "b1", to=-0.3, max_steps=30)
     fold = next(e for e in branch.attrs["events"] if e["kind"] == "fold")
-    curve = casbvp.continuation(orbit, ("b2", "b1"), start=fold, to=2.0, max_steps=40)
+    curve = casbvp.continuation(orbit, ("b2", "b1"), start=fold, to=1.6, max_steps=40)
     (point,) = [e for e in curve.attrs["events"] if e["kind"] == "fold_flip"]
     # Located to a tenth of the accuracy, like every zero of a test function.
     assert abs(point["b2"] - 1.5) <= 1e-9 * (1 + 1.5) and abs(point["b1"] + 0.5625) <= 1e-8
     assert point["multiplier"][0] == pytest.approx(-1.0, abs=1e-8)
-
-    twisted = twisted_band_model()
-    with_fold = casbvp.Model(["x", "y", "z", "q"], {**twisted.equations, "q": "(mu - 0.5)*q"},
-                             params={"nu": -0.05, "mu": 0.0})
-    orbit = casbvp.periodic(with_fold, guess=[1.0, 0.0, 0.0, 0.0], period=2 * np.pi, segments=20, integrator="rk8",
-                            step=0.05)
-    branch = casbvp.continuation(orbit, "nu", to=0.05, max_steps=20)
-    (doubling,) = [e for e in branch.attrs["events"] if e["kind"] == "period_doubling"]
-    curve = casbvp.continuation(orbit, ("mu", "nu"), start=doubling, to=0.8, max_steps=40)
-    (point,) = [e for e in curve.attrs["events"] if e["kind"] == "fold_flip"]
-    assert abs(point["mu"] - 0.5) <= 1e-9 * (1 + 0.5) and abs(point["nu"] - 0.25) <= 1e-8
-    assert point["multiplier"][0] == pytest.approx(1.0, abs=1e-8)
 
 
 def test_orbit_curve_bad_input(capsys, tmp_path):
