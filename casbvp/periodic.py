@@ -806,7 +806,7 @@ class _SampledStretch:
         self.t = np.concatenate([[t0], t])
         self.y = np.hstack([np.asarray(y0, dtype=float).reshape(-1, 1), Y])
         self.sol = CubicHermiteSpline(t, Y, F, axis=1)
-        self.success, self.message = True, ""
+        self.success, self.message, self.sampled = True, "", True
 
 
 class _NotSampled(Exception):
@@ -953,7 +953,12 @@ def _crossings(result, phase, model):
     level = 0.5 * (Y[k, keep].max() + Y[k, keep].min())
     if ranges[k] <= 1e-10 * (1.0 + np.max(np.abs(Y[:, -1]))):
         return None
-    tt = np.linspace(t[keep][0], t[-1], max(20000, 20 * int(keep.sum())))
+    # A sampled stretch's samples resolve the motion already (its interpolant is checked on them);
+    # LSODA's steps are 20 times subdivided.
+    if getattr(result, "sampled", False):
+        tt = t[keep]
+    else:
+        tt = np.linspace(t[keep][0], t[-1], max(20000, 20 * int(keep.sum())))
     x = result.sol(tt)[k] - level
     up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
     if up.size < 5:
