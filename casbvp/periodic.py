@@ -340,9 +340,44 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
                   accuracy=accuracy, max_iter=max_iter, guess=Y0, jit=jit, throw=False, verbose=verbose,
                   estimate_error=estimate_error, fallback=None, time_limit=time_limit, deadline=deadline)
     solution = _finish(model, inner, name, autonomous, phase_note, started)
+    turns = _turns(solution) if autonomous and solution.success else 1
+    if turns > 1:
+        # A guess k periods long converges to the orbit k times round, which is periodic too: the
+        # orbit asked for is the least period's.
+        once = periodic(model, guess=(solution, solution.period / turns), params=params, inputs=inputs,
+                        phase=phase, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol,
+                        method=method, tol=tol, accuracy=accuracy, max_iter=max_iter, jit=jit, throw=False,
+                        verbose=verbose, estimate_error=estimate_error, title=title, deadline=deadline)
+        once.message += (f"; the guess led to the orbit {turns} times round (T = {solution.period:.10g} s), solved "
+                         f"again at its least period")
+        once.stats["turns_of_the_first_solve"] = turns
+        solution = once
     if throw and not solution.success:
         raise SolveError(solution)
     return solution
+
+
+# Up to this many turns are looked for; a trajectory is taken to repeat after T/k where it does to
+# this multiple of the accuracy.
+MAX_TURNS = 8
+TURNS_TOLERANCE = 10.0
+
+
+def _turns(solution) -> int:
+    """How many times round the orbit ``solution`` goes in its period: the largest k ≤ MAX_TURNS
+    with y(t + T/k) = y(t) to TURNS_TOLERANCE times the accuracy (per state, relative to its
+    amplitude), else 1."""
+    T = solution.period
+    scale = np.array([solution.amplitude.get(state, 0.0) for state in solution.states], dtype=float)
+    scale = np.maximum(scale, 1e-6 * float(scale.max(initial=0.0)) or 1.0)
+    limit = TURNS_TOLERANCE * float(solution.stats.get("accuracy") or 1e-8)
+    for k in range(MAX_TURNS, 1, -1):
+        s = np.linspace(0.0, T - T / k, 64 * k)
+        with np.errstate(all="ignore"):
+            mismatch = np.max(np.abs(solution(s + T / k) - solution(s)) / scale[:, None])
+        if mismatch <= limit:
+            return k
+    return 1
 
 
 def _check_grid(segments, step) -> None:

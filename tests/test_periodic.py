@@ -472,3 +472,12 @@ def test_a_trajectory_guess_over_several_periods_gives_the_least_period():
     frame = pd.DataFrame({"t": t - t[0], "x": settled(t)[0], "v": settled(t)[1]})
     orbit = casbvp.periodic(casbvp.van_der_pol(mu=1.0), guess=frame)
     assert abs(orbit.period - reference) <= 1e-8 * reference
+
+
+def test_a_guess_several_periods_long_is_solved_again_at_the_least_period(vdp1):
+    """(the orbit, 3T) as the guess converges to the orbit three times round, which is periodic
+    too; casbvp sees that it repeats after T/3 and solves again there, saying so."""
+    reference = van_der_pol_cycle(1.0)["period"]
+    orbit = casbvp.periodic(casbvp.van_der_pol(mu=1.0), guess=(vdp1, 3 * vdp1.period))
+    assert abs(orbit.period - reference) <= 1e-8 * reference
+    assert orbit.stats["turns_of_the_first_solve"] == 3 and "3 times round" in orbit.message
