@@ -242,8 +242,10 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
         one period with its period; or a trajectory, a DataFrame or a CSV file with a ``t``
         column and one column per state (the ``trajectory.csv`` that :meth:`Solution.save`
         writes, or a simulation over several periods), whose period guess unless ``period`` is
-        given is where it repeats (see :func:`trajectory_period`).  Only a start state is simulated: from the others Newton starts at once, which is
-        how an unstable orbit is reached.
+        given is where it repeats (see :func:`trajectory_period`).  Only a start state is
+        simulated: from the others Newton starts at once, which is how an unstable orbit is
+        reached.  An orbit found k times round (a guess k periods long) is solved again at its
+        least period.
     period : float, optional
         First guess of T for an autonomous model; the (fixed) forcing period for a model that
         depends on t, whose periodic response then needs no phase condition.
