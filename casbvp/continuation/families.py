@@ -80,20 +80,9 @@ def spare_parameter(model: Model, name: str, suffix: str) -> Model:
     """The model with one more parameter (``name``, or ``name_`` … if taken, the last of
     ``param_names``) that its right-hand side does not use: an unknown of the shooting system
     that only the conditions read (a boundary value's λ, a Neimark-Sacker curve's κ)."""
-    key = f"_spare_{name}"
-    cached = model.__dict__.get(key)
-    if cached is not None:
-        return cached
-    name = _unused_name(model, name)
-    n_p = len(model.param_names)
+    from ..models.ode import with_unused_parameters
 
-    def rhs(t, y, p, u):
-        return model.rhs_function(t, y.vector, p.vector[:n_p], u.vector)
-
-    wrapped = Model(model.states, rhs, {**model.defaults, name: 1.0}, model.inputs, name=f"{model.name}_{suffix}",
-                    pairs=model.pairs, aliases=model.aliases, units=model.units, positive=model.positive)
-    model.__dict__[key] = wrapped
-    return wrapped
+    return with_unused_parameters(model, {_unused_name(model, name): 1.0}, suffix)
 
 
 # -- families ---------------------------------------------------------------------------------------

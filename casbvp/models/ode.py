@@ -265,6 +265,25 @@ class Model:
         return f"Model({self.name!r}, states={list(self.states)}, params={self.defaults})"
 
 
+def with_unused_parameters(model: Model, parameters: dict, suffix: str) -> Model:
+    """``model`` with more parameters (names and defaults) that its right-hand side does not read:
+    unknowns or values of a shooting system that only its conditions use.  Built once per model
+    and suffix (kept on the model)."""
+    key = f"_unused_parameters_{suffix}"
+    cached = model.__dict__.get(key)
+    if cached is not None:
+        return cached
+    n_p = len(model.param_names)
+
+    def rhs(t, y, p, u):
+        return model.rhs_function(t, y.vector, p.vector[:n_p], u.vector)
+
+    extended = Model(model.states, rhs, {**model.defaults, **parameters}, model.inputs, name=f"{model.name}_{suffix}",
+                     pairs=model.pairs, aliases=model.aliases, units=model.units, positive=model.positive)
+    model.__dict__[key] = extended
+    return extended
+
+
 def _takes_inputs(function) -> bool:
     """Whether a callable rhs takes (t, y, p, u) rather than (t, y, p); decided once, so an error
     raised inside user code is never mistaken for the wrong signature."""
