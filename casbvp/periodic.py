@@ -101,25 +101,15 @@ def poincare_phase_model(model: Model) -> Model:
     parameters (``phase_normal[1..n]``, ``phase_level``) and the reference's continuation value
     (``phase_reference``, for the placeholder row): a new reference changes values, not the problem,
     so a branch renews its phase condition at every point without building anything."""
-    cached = model.__dict__.get("_poincare_phase")
-    if cached is not None:
-        return cached
+    from .models.ode import with_unused_parameters
+
     scaled = time_scaled(model)
-    n_p = len(scaled.param_names)
     reference = {**{f"phase_normal[{i + 1}]": 0.0 for i in range(model.n_states)}, "phase_level": 0.0,
                  "phase_reference": 0.0}
     clash = set(reference) & (set(scaled.param_names) | set(model.states) | set(model.inputs))
     if clash:
         raise InputError(f"the model's names {sorted(clash)} are taken by a periodic branch's phase condition")
-
-    def rhs(t, y, p, u):
-        return scaled.rhs_function(t, y.vector, p.vector[:n_p], u.vector)
-
-    extended = Model(model.states, rhs, {**scaled.defaults, **reference}, model.inputs,
-                     name=f"{model.name}_periodic_plane", pairs=model.pairs, aliases=model.aliases,
-                     units=model.units, positive=scaled.positive)
-    model.__dict__["_poincare_phase"] = extended
-    return extended
+    return with_unused_parameters(scaled, reference, "plane")
 
 
 def reference_coefficients(model: Model, shape, T: float, p, u, harmonics: int = INTEGRAL_PHASE_HARMONICS):
@@ -350,8 +340,8 @@ def periodic(model: Model, *, guess=None, params=None, inputs=None, period: floa
                         phase=phase, segments=segments, integrator=integrator, step=step, rtol=rtol, atol=atol,
                         method=method, tol=tol, accuracy=accuracy, max_iter=max_iter, jit=jit, throw=False,
                         verbose=verbose, estimate_error=estimate_error, title=title, deadline=deadline)
-        once.message += (f"; the guess led to the orbit {turns} times round (T = {solution.period:.10g} s), solved "
-                         f"again at its least period")
+        once.message += (f"; this solve is at the least period: the guess had led to the orbit {turns} times round "
+                         f"(T = {solution.period:.10g} s)")
         once.stats["turns_of_the_first_solve"] = turns
         solution = once
     if throw and not solution.success:
@@ -365,18 +355,22 @@ MAX_TURNS = 8
 TURNS_TOLERANCE = 10.0
 
 
+# Samples of one period for the check: a multiple of every k up to MAX_TURNS (840 = lcm(1..8)),
+# so that a shift by T/k is a shift by whole samples.
+TURNS_SAMPLES = 840
+
+
 def _turns(solution) -> int:
     """How many times round the orbit ``solution`` goes in its period: the largest k ≤ MAX_TURNS
     with y(t + T/k) = y(t) to TURNS_TOLERANCE times the accuracy (per state, relative to its
     amplitude), else 1."""
-    T = solution.period
     scale = np.array([solution.amplitude.get(state, 0.0) for state in solution.states], dtype=float)
     scale = np.maximum(scale, 1e-6 * float(scale.max(initial=0.0)) or 1.0)
     limit = TURNS_TOLERANCE * float(solution.stats.get("accuracy") or 1e-8)
+    Y = solution(np.arange(TURNS_SAMPLES) * (solution.period / TURNS_SAMPLES)) / scale[:, None]
     for k in range(MAX_TURNS, 1, -1):
-        s = np.linspace(0.0, T - T / k, 64 * k)
         with np.errstate(all="ignore"):
-            mismatch = np.max(np.abs(solution(s + T / k) - solution(s)) / scale[:, None])
+            mismatch = np.max(np.abs(np.roll(Y, -TURNS_SAMPLES // k, axis=1) - Y))
         if mismatch <= limit:
             return k
     return 1
@@ -747,9 +741,7 @@ def trajectory_period(trajectory) -> float:
     if not widest > 0:
         return span
     k = int(np.argmax(ranges))
-    x = values[k] - 0.5 * (values[k].max() + values[k].min())
-    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
-    crossings = t[up] - x[up] * (t[up + 1] - t[up]) / (x[up + 1] - x[up])
+    crossings = _upward_crossings(t, values[k] - 0.5 * (values[k].max() + values[k].min()))
     for shift in crossings[1:] - crossings[0]:
         if shift > span / 1.5:
             break
@@ -772,12 +764,17 @@ def _phase_start(orbit, model, T, phase):
     k = model.state_index(state)
     t = np.linspace(0.0, T, 4001)
     x = orbit(t)[k] - value
-    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
-    if up.size == 0:
+    crossings = _upward_crossings(t, x)
+    if crossings.size == 0:
         raise InputError(f"the phase condition {state} = {value:g} is never met on the guess orbit "
                          f"(its range is [{x.min() + value:.4g}, {x.max() + value:.4g}])")
-    j = up[0]
-    return float(t[j] - x[j] * (t[j + 1] - t[j]) / (x[j + 1] - x[j]))
+    return float(crossings[0])
+
+
+def _upward_crossings(t, x) -> np.ndarray:
+    """Times where the samples ``x(t)`` pass 0 upward, interpolated linearly between samples."""
+    up = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    return t[up] - x[up] * (t[up + 1] - t[up]) / (x[up + 1] - x[up])
 
 
 def _ivp_functions(model, p, u):

@@ -480,4 +480,4 @@ def test_a_guess_several_periods_long_is_solved_again_at_the_least_period(vdp1):
     reference = van_der_pol_cycle(1.0)["period"]
     orbit = casbvp.periodic(casbvp.van_der_pol(mu=1.0), guess=(vdp1, 3 * vdp1.period))
     assert abs(orbit.period - reference) <= 1e-8 * reference
-    assert orbit.stats["turns_of_the_first_solve"] == 3 and "3 times round" in orbit.message
+    assert orbit.stats["turns_of_the_first_solve"] == 3 and "the orbit 3 times round" in orbit.message
