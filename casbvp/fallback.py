@@ -11,7 +11,8 @@ applies only when the caller sets one:
 3. pseudo-arclength continuation (on at least the default number of segments, then on four times as
    many) in the conditions' values, C → s·C from s = 0 -- valid where
    y ≡ 0 solves the s = 0 problem: an autonomous model with f(0) = 0 (an equilibrium at the
-   origin, zero inputs);
+   origin, zero inputs); where casbvp picks the step, every point of the path is kept within
+   ``PATH_ACCURACY`` of the ODE's solutions (the step refined and coarsened along it);
 4. pseudo-arclength continuation in the nonlinear terms, from the linear problem at s = 0.
 
 A continuation that reaches s = 1 hands its last point to a final direct solve of the original
@@ -78,6 +79,11 @@ def _applicable_nonlinear_homotopy(bvp) -> str | None:
 # room for harder problems while bounding an unsolvable one (a few minutes of continuation).
 MAX_STEPS = 20_000
 
+# The error every point of a continuation path is kept within, where casbvp picks the step (see
+# _continue): loose, since the path only leads to the final solve's guess, which is controlled to
+# the requested accuracy.
+PATH_ACCURACY = 1e-4
+
 
 def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_steps: int, started: float,
                  solve_once):
@@ -113,11 +119,11 @@ def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_
         solution.message += f" (direct newton failed: {first.status.value}; solved by the fallback step '{step}')"
         return solution
 
-    def run(step, segments, guess_):
+    def run(step, segments, guess_, discretization=None):
         t0 = time.perf_counter()
         # The fallback's own budget too, not only the solve's time limit, stops the solve's
         # iterations: a time limit kept to within one Newton iteration.
-        options = {**attempt, "segments": segments, "deadline": deadline}
+        options = {**attempt, "segments": segments, "deadline": deadline, **(discretization or {})}
         try:
             solution = solve_once(bvp, "newton", guess_, **options)
         except InputError as err:
@@ -198,12 +204,28 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent
     # For an odd model (f(-y) = -f(y)) and linear conditions, (y, s) -> (-y, -s) maps the branch onto
     # itself: reaching s = -1 gives the solution -y, and the branch may wander to either side.
     symmetric = param == "homotopy:bc" and not bvp.unknowns and _odd(bvp)
+    free = attempt["estimate_error"] and all(attempt[key] is None for key in ("step", "rtol", "atol"))
+
+    def path(accuracy):
+        return continuation(bvp, param, to=1.0, segments=M, integrator=attempt["integrator"], step=attempt["step"],
+                            rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
+                            max_steps=max_steps - spent["steps"], ds=0.01, deadline=deadline,
+                            mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5),
+                            accuracy=accuracy, estimate_error=accuracy is not None)
+
     try:
-        branch = continuation(bvp, param, to=1.0, segments=M, integrator=attempt["integrator"], step=attempt["step"],
-                              rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
-                              max_steps=max_steps - spent["steps"], ds=0.01, deadline=deadline,
-                              mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5),
-                              estimate_error=False)  # a path to the guess of the final solve, which is error-controlled
+        # A path to the guess of the final solve, which is error-controlled.  Where the step is
+        # casbvp's to choose, the path's points are kept within PATH_ACCURACY of the ODE's solutions:
+        # at a step too long for the large solutions on the way, the discrete branch is another
+        # curve (table12-comb4-a: 925 folds and no end in 20 000 steps at rk8's first step; 39
+        # folds and s = 1 in 1 165 steps when its points are kept to 1e-4), and where the solutions
+        # are smooth the path coarsens the step below the final solve's.
+        branch = path(max(attempt["accuracy"], PATH_ACCURACY) if free else None)
+        if free and branch.attrs.get("limit") == "accuracy":
+            # The estimate cannot be met somewhere on the way (a rounding floor, the step limit):
+            # the discrete branch alone, as a path, may still reach s = 1.
+            spent["steps"] += branch.attrs["steps"]
+            branch = path(None)
     except InputError as err:
         record(step, "failed", t0, detail=str(err))
         return None
@@ -222,7 +244,11 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent
     nodes = -branch.attrs["last_nodes"] if mirrored else branch.attrs["last_nodes"]
     unknowns = branch.attrs["last_unknowns"]
     guess = _NodeGuess(nodes, unknowns)
-    return run(f"{step}: final solve", M, guess)
+    # At the step the path ended on, where its last point is a solution (the first step may be far
+    # too long for it: table12-comb4-b's is, whose final solve there gave non-finite values); the
+    # error control goes on from there.
+    controlled = branch.attrs.get("accuracy") is not None
+    return run(f"{step}: final solve", M, guess, branch.attrs.get("last_discretization") if controlled else None)
 
 
 class _NodeGuess:

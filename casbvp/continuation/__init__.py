@@ -229,6 +229,11 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         Y, pu = family.tr.unpack(engine.last.x)
         names = list(family.tr.bvp.unknowns)
         frame.attrs.update(last_nodes=Y, last_unknowns={k: float(v) for k, v in zip(names, pu) if k != family.lam_name})
+        flow = family.tr.flow
+        # The discretization the last point was computed with (the accuracy control refines and
+        # coarsens it along the branch): a solve from that point starts at it.
+        frame.attrs["last_discretization"] = ({"rtol": float(flow.rtol), "atol": float(flow.atol)} if flow.name == "cvodes"
+                                              else {"step": float(flow.h)} if hasattr(flow, "h") else {})
     if out_dir is not None:
         _write_events(out_dir, frame)
     return frame
