@@ -287,6 +287,50 @@ def test_a_fixed_step_is_kept_and_the_verdict_still_applies():
     assert loose.success and loose.error_estimate <= 1e-3
 
 
+def _segment_defects(sol) -> float:
+    """The largest defect of the solution's nodes under DOP853 (rtol 1e-13) over each segment,
+    relative to each state's largest value: an independent check that the nodes lie on one
+    solution of the ODE (a solution within the accuracy has defects of at most about that size)."""
+    bvp = sol.bvp
+    f, p, u = bvp.model.rhs_function, bvp.param_vector, bvp.input_vector
+    scale = np.abs(sol.y_nodes).max(axis=1)
+    worst = 0.0
+    for i in range(len(sol.t_nodes) - 1):
+        run = solve_ivp(lambda t, y: np.asarray(f(t, y, p, u)).reshape(-1), (sol.t_nodes[i], sol.t_nodes[i + 1]),
+                        sol.y_nodes[:, i], method="DOP853", rtol=1e-13, atol=1e-13 * scale)
+        worst = max(worst, float(np.max(np.abs(run.y[:, -1] - sol.y_nodes[:, i + 1]) / scale)))
+    return worst
+
+
+# Slow (about 20 s each with compiled flow maps).  By default the fallback's accuracy-controlled
+# path is exercised by every fallback test (tests/test_failures.py, tests/test_continuation.py).
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["table12-comb4-a", "table12-comb4-b"])
+def test_a_large_3dof_solution_is_reached_by_the_first_path(case):
+    """At rk8's first step these solutions (velocities of 1e3 m/s) lie beyond what the step
+    resolves; the fallback's path, kept to 1e-4 of the ODE's solutions, reaches them at rk8 itself
+    (before, table12-comb4-a needed 10 000 steps and the rk4 retry, table12-comb4-b a fresh solve at
+    a finer step)."""
+    sol = casbvp.solve(casbvp.load(case), jit=True, throw=False)
+    assert sol.success, sol.message
+    assert sol.stats["integrator"] == "rk8" and "solved with rk4" not in sol.message
+    assert not sol.stats.get("solved_afresh")
+    assert [e["step"] for e in sol.stats["fallback"]][-2] == "continuation in the conditions' values"
+    assert _segment_defects(sol) <= 1e-8
+    assert np.abs(sol.bvp.bc.A @ sol.y_a + sol.bvp.bc.B @ sol.y_b - sol.bvp.bc.C).max() <= 1e-9
+
+
+# Slow (about 10 s).  The rule that two refinements in a row that do not halve the estimate are the
+# verdict is exercised by default by every problem without a solution above.
+@pytest.mark.slow
+def test_a_refinement_short_of_the_asymptotic_range_is_not_the_verdict():
+    """Van der Pol (mu = 3) over 100 s: one refinement may barely move the error (rk8 from 0.088 to
+    0.055: 1.03e-8 to 8.8e-9), which alone once ended the solve as 'the estimate does not decrease'."""
+    sol = casbvp.solve(casbvp.load("table1-mu300"), jit=True, throw=False)
+    assert sol.success, sol.message
+    assert _segment_defects(sol) <= 1e-8
+
+
 @pytest.mark.parametrize("value, message", [
     (0.0, "between 0 and 1"), (-1e-3, "between 0 and 1"), (float("nan"), "between 0 and 1"), (1.0, "between 0 and 1"),
     (1e-16, "cannot be certified in double precision"), ("1e-8", "between 0 and 1"), (True, "between 0 and 1"),

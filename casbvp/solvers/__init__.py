@@ -313,6 +313,7 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
     first = solution
     history = [_refinement_record(solution, started)]
     limit = before = None
+    stalled = False  # the last refinement did not halve the estimate
     while solution.status is Status.ACCURACY_NOT_REACHED:
         if expired(attempt["deadline"]):
             limit = TIME_LIMIT_REACHED
@@ -343,12 +344,18 @@ def _refine_to_accuracy(bvp, name, solution: Solution, attempt: dict, fixed: set
             attempt = {**attempt, "tol": tighter}
             settings = _current_discretization(solution)
         else:
-            if before is not None:
-                if error is not None and math.isfinite(before) and not error < 0.5 * before:
-                    limit = ("the estimate does not decrease as the step is refined: the problem may have no "
-                             "solution, one that blows up inside the interval, or one its conditions do not determine")
-                    break
-            settings = refined_settings(solution._flow, error if error is not None else math.inf, accuracy)
+            decreased = before is None or error is None or not math.isfinite(before) or error < 0.5 * before
+            if not decreased and stalled:
+                limit = ("the estimate does not decrease as the step is refined: the problem may have no "
+                         "solution, one that blows up inside the interval, or one its conditions do not determine")
+                break
+            # One refinement that does not halve the estimate may be short of the asymptotic range
+            # (table1-mu300, van der Pol over 100 s: the true error 1.03e-8 at rk8's step 0.088 and
+            # 8.8e-9 at 0.055, then 2.9e-10 at 0.034): the next one at least halves the step, and a
+            # second such refinement in a row is the verdict.
+            stalled = not decreased
+            settings = refined_settings(solution._flow, error if error is not None else math.inf, accuracy,
+                                        at_most=0.5 if stalled else 0.7)
             if settings is None:
                 limit = "the step limit: a finer step would exceed the total number of steps allowed"
                 break

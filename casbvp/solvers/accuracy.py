@@ -261,9 +261,10 @@ def rounding_floor(conditioning: float, residual_error: float, flow) -> float:
     return residual_error + conditioning * EPS * math.sqrt(steps)
 
 
-def refined_settings(flow, error: float, accuracy: float) -> dict | None:
+def refined_settings(flow, error: float, accuracy: float, at_most: float = 0.7) -> dict | None:
     """Settings of the next solve: a step (fixed-step flows) or CVODES tolerances aimed at TARGET
-    times the accuracy by the method's order, or None when the flow cannot be refined any further."""
+    times the accuracy by the method's order, or None when the flow cannot be refined any further;
+    a fixed step becomes at most ``at_most`` times what it was."""
     from ..integrators import MAX_TOTAL_STEPS
 
     p = order_of(flow)
@@ -275,7 +276,7 @@ def refined_settings(flow, error: float, accuracy: float) -> dict | None:
             return None
         return {"rtol": rtol, "atol": atol}
     factor = (TARGET * accuracy / error) ** (1.0 / p) if math.isfinite(error) and error > 0 else 0.5
-    factor = min(0.7, max(1.0 / 16.0, factor))
+    factor = min(at_most, max(1.0 / 16.0, factor))
     per_segment = math.ceil(_steps(flow) / factor - 1e-9)
     per_segment += per_segment % 2  # even: the check against half as many steps is then exactly 2^p
     if per_segment * flow.n_segments > MAX_TOTAL_STEPS:
