@@ -71,20 +71,17 @@ def _det_sign(lu) -> float:
 
 
 def _parity(perm: np.ndarray) -> float:
+    """Sign of a permutation, (-1)^(n - its number of cycles).  Each index is labelled with the
+    smallest index of its cycle by pointer doubling (log2 n array passes, not a Python loop over
+    the indices, which cost a third of a millisecond per factorization of a 300-unknown system)."""
     perm = np.asarray(perm)
-    seen = np.zeros(perm.size, dtype=bool)
-    sign = 1.0
-    for i in range(perm.size):
-        if seen[i]:
-            continue
-        j, length = i, 0
-        while not seen[j]:
-            seen[j] = True
-            j = perm[j]
-            length += 1
-        if length % 2 == 0:
-            sign = -sign
-    return sign
+    label = np.arange(perm.size)
+    jump = perm.copy()
+    for _ in range(max(1, perm.size.bit_length())):
+        label = np.minimum(label, label[jump])
+        jump = jump[jump]
+    cycles = int(np.count_nonzero(label == np.arange(perm.size)))
+    return -1.0 if (perm.size - cycles) % 2 else 1.0
 
 
 def _augmented(J, row):
