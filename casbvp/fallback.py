@@ -217,9 +217,9 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent
         # A path to the guess of the final solve, which is error-controlled.  Where the step is
         # casbvp's to choose, the path's points are kept within PATH_ACCURACY of the ODE's solutions:
         # at a step too long for the large solutions on the way, the discrete branch is another
-        # curve (table12-comb4-a: 925 folds and no end in 20 000 steps at rk8's first step; 39
-        # folds and s = 1 in 1 165 steps when its points are kept to 1e-4), and where the solutions
-        # are smooth the path coarsens the step below the final solve's.
+        # curve (table12-comb4-a: no end in 10 000 steps at rk8's first step; 39 folds and s = 1
+        # in 1 165 steps when its points are kept to 1e-4), and where the solutions are smooth the
+        # path lengthens the step beyond the final solve's.
         branch = path(max(attempt["accuracy"], PATH_ACCURACY) if free else None)
         if free and branch.attrs.get("limit") == "accuracy":
             # The estimate cannot be met somewhere on the way (a rounding floor, the step limit):
