@@ -440,6 +440,7 @@ def _check_out(path):
 
 def _solve(args) -> int:
     from . import load, solve
+    from ._linear import CLI_DENSE_UP_TO, dense_below
 
     started = time.perf_counter()
     _check_out(args.out)
@@ -447,12 +448,14 @@ def _solve(args) -> int:
     # A repeated run loads the library the first one compiled: the interpreter's start-up is then
     # most of the time.  A problem file's own `jit` is kept.
     jit = args.jit if args.jit is not None or "jit" in bvp.solver_options else "auto"
-    solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
-                     rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy, max_iter=args.max_iter,
-                     guess=_guess(args.guess, bvp.model),
-                     jit=jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
-                     fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps,
-                     time_limit=args.time_limit)
+    # One small problem solved once: dense linear algebra spares loading SciPy's sparse LU (0.3 s).
+    with dense_below(CLI_DENSE_UP_TO):
+        solution = solve(bvp, args.method, segments=args.segments, integrator=args.integrator, step=args.step,
+                         rtol=args.rtol, atol=args.atol, tol=args.tol, accuracy=args.accuracy,
+                         max_iter=args.max_iter, guess=_guess(args.guess, bvp.model),
+                         jit=jit, throw=False, verbose=args.verbose, fallback=None if args.no_fallback else "auto",
+                         fallback_budget=args.fallback_budget, fallback_max_steps=args.fallback_steps,
+                         time_limit=args.time_limit)
     changed = solution.stats.get("settings_changed")
     if changed:
         print(f"casbvp: note: {_changed_settings(changed)} (solved by the fallback; see stats.fallback)",

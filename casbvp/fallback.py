@@ -83,6 +83,11 @@ MAX_STEPS = 20_000
 # _continue): loose, since the path only leads to the final solve's guess, which is controlled to
 # the requested accuracy.
 PATH_ACCURACY = 1e-4
+# At most this many times the first steps per segment on a path: the large 3-DOF solutions of the
+# thesis need 9 (table12-comb4-a: 104 against 12), and a path to no solution (tests/test_accuracy.py)
+# must not refine towards the total step limit at every point, as it did (minutes and gigabytes of
+# flow maps); past it the discrete path alone is tried.
+PATH_MAX_REFINEMENT = 16
 
 
 def run_fallback(bvp, first, attempt: dict, guess, *, budget: float | None, max_steps: int, started: float,
@@ -211,7 +216,8 @@ def _continue(bvp, param, not_applicable, attempt, M, deadline, max_steps, spent
                             rtol=attempt["rtol"], atol=attempt["atol"], jit=attempt["jit"], tol=attempt["tol"],
                             max_steps=max_steps - spent["steps"], ds=0.01, deadline=deadline,
                             mirror=-1.0 if symmetric else None, window=(-1.5, 2.0) if not symmetric else (-1.5, 1.5),
-                            accuracy=accuracy, estimate_error=accuracy is not None)
+                            accuracy=accuracy, estimate_error=accuracy is not None,
+                            max_refinement=PATH_MAX_REFINEMENT if accuracy is not None else None)
 
     try:
         # A path to the guess of the final solve, which is error-controlled.  Where the step is

@@ -48,3 +48,58 @@ def test_jacobian_layout_is_scipy_canonical_csc(shape):
     np.testing.assert_array_equal(indptr, index.indptr)
     assert indices.dtype == index.indices.dtype and indptr.dtype == index.indptr.dtype
     assert minus_ones.shape == (n * M,)
+
+
+def test_the_command_line_solve_of_a_small_problem_loads_no_scipy():
+    # Dense linear algebra below casbvp._linear.CLI_DENSE_UP_TO unknowns: SciPy's sparse LU alone
+    # costs 0.3 s to load, more than the few dense factorizations of one solve.
+    code = ("import contextlib, io\n"
+            "from casbvp.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    assert main(['solve', 'table4-set1-fdv', '--json', '--no-jit']) == 0")
+    assert _loaded_after(code) == []
+
+
+@pytest.mark.parametrize("problem", ["table4-set1-fdv", "table4-set2-fv", "thesis/table10-set1-comb1-a"])
+def test_dense_and_sparse_linear_algebra_give_the_same_solve(problem):
+    """The same verdict, discretization, solution and estimates whether the shooting system is
+    solved densely (the command line, small systems) or by SuperLU: they differ by rounding only."""
+    import casbvp
+    from casbvp._linear import dense_below
+
+    bvp = casbvp.load(problem)
+    sparse = casbvp.solve(bvp, throw=False)
+    with dense_below(10_000):
+        dense = casbvp.solve(bvp, throw=False)
+    assert sparse.success and dense.status is sparse.status and dense.stats["step"] == sparse.stats["step"]
+    assert len(dense.t_nodes) == len(sparse.t_nodes)
+    scale = np.abs(sparse.y_nodes).max(axis=1, keepdims=True)
+    # Both solve the same discrete equations to tol; their nodes agree to the conditioning times
+    # the residual, far below the accuracy.
+    assert np.max(np.abs(dense.y_nodes - sparse.y_nodes) / scale) <= 1e-10
+    # The estimate is a correction of about 1e-9 computed through rounding of about conditioning x
+    # machine precision (1e-12 here): a per mille apart.
+    assert dense.error_estimate == pytest.approx(sparse.error_estimate, rel=1e-2)
+    # Hager's estimate takes the same path through the same numbers up to rounding.
+    assert dense.conditioning == pytest.approx(sparse.conditioning, rel=1e-6)
+
+
+# Slow (about 30 s).  By default the dense path through the fallback runs in tests/test_cli.py,
+# whose `casbvp solve` commands solve small systems densely.
+@pytest.mark.slow
+def test_dense_linear_algebra_finds_a_fallback_solution_within_the_accuracy():
+    """Through the fallback (whose continuation stays sparse) the discrete choices along the way
+    may differ by rounding, but both answers are within the accuracy of the ODE's solution, so
+    within twice of each other."""
+    import casbvp
+    from casbvp._linear import dense_below
+
+    bvp = casbvp.load("table10-set1-comb3-d")
+    sparse = casbvp.solve(bvp, throw=False)
+    with dense_below(10_000):
+        dense = casbvp.solve(bvp, throw=False)
+    assert sparse.success and dense.success
+    t = np.linspace(bvp.a, bvp.b, 2001)
+    reference = sparse(t)
+    scale = np.abs(reference).max(axis=1, keepdims=True)
+    assert np.max(np.abs(dense(t) - reference) / scale) <= 2 * 1e-8

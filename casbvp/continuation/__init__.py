@@ -55,7 +55,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                  params=None, inputs=None, jit: bool = False, progress: bool = False, out=None,
                  resume: bool = False, deadline: float | None = None, grow: bool = False, window=None,
                  phase: str | None = None, mirror: float | None = None, accuracy: float | None = None,
-                 estimate_error: bool = True, at=None, start=None, switch=None, time_limit: float | None = None):
+                 estimate_error: bool = True, at=None, start=None, switch=None, time_limit: float | None = None,
+                 max_refinement: float | None = None):
     """Follow a branch of solutions in one parameter from its current value to ``to``.
 
     Parameters
@@ -122,6 +123,11 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
         A ``branch_point`` event (of equilibria: ``problem`` the Model; of orbits: a
         PeriodicSolution of that branch) or a ``period_doubling`` event: follow the other branch
         through it (at a period doubling, the orbit of twice the period) towards ``to``.
+    max_refinement : float, optional
+        The most the accuracy control may multiply the steps per segment of the branch's first
+        (fixed-step) discretization by; a branch that needs more stops there with ``limit``
+        "accuracy" (default: none below the total step limit).  It bounds the cost of a branch that
+        runs into solutions the first step is far from resolving, as on a path to nowhere.
     at : sequence of float, optional
         Parameter values to land on exactly on the way (every time the branch passes one: on
         both sides of a fold, as often as it crosses), marked in the ``label`` column.
@@ -152,6 +158,9 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
     if resume and out is None:
         raise InputError("`resume` needs `out`, the directory of the branch to resume")
     labels = _labels(at)
+    if max_refinement is not None and (isinstance(max_refinement, bool) or not isinstance(max_refinement, (int, float))
+                                       or not math.isfinite(max_refinement) or max_refinement < 1):
+        raise InputError(f"`max_refinement` must be a number of at least 1, got {max_refinement!r}")
     for name, value in (("ds", ds), ("ds_min", ds_min), ("ds_max", ds_max)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
                                   or not math.isfinite(value) or value <= 0):
@@ -193,7 +202,8 @@ def continuation(problem, param: str, *, to: float, guess=None, arclength: bool 
                         ds_max=float(ds_max if ds_max is not None else 20 * ds), max_steps=int(max_steps),
                         arclength=bool(arclength), tol=tol, progress=progress, deadline=deadline,
                         window=(float(min(window)), float(max(window))),
-                        mirror=None if mirror is None else float(mirror), accuracy=accuracy, at=labels)
+                        mirror=None if mirror is None else float(mirror), accuracy=accuracy, at=labels,
+                        max_refinement=None if max_refinement is None else float(max_refinement))
     engine = Engine(family, settings)
 
     def on_point(index, point, info):

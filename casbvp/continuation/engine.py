@@ -61,6 +61,9 @@ class Settings:
     accuracy: float | None = None
     # Parameter values the branch lands on exactly on its way (labelled points).
     at: tuple = ()
+    # Largest factor by which the accuracy control may multiply the steps per segment of the
+    # branch's first discretization (None: up to the total step limit).
+    max_refinement: float | None = None
 
 
 def _det_sign(lu) -> float:
@@ -203,6 +206,8 @@ class Engine:
         """
         s = self.s
         self.steps = 0  # attempted steps, accepted or not: the work a run is budgeted in
+        flow = getattr(getattr(self.family, "tr", None), "flow", None)
+        self._first_steps = getattr(flow, "steps_per_segment", None)
         self.limit = None  # "steps" or "time" when max_steps or the deadline ended the run
         direction = 1.0 if s.to >= x0[-1] else -1.0
         x0 = self.family.accept(x0)
@@ -474,6 +479,12 @@ class Engine:
             settings = refined_settings(family.tr.flow, shown if math.isfinite(shown) else error["max"], accuracy)
             if settings is None:
                 return x, tangent, sign, None, "the step limit: a finer step would exceed the total number of steps allowed"
+            first = getattr(self, "_first_steps", None)
+            limit = self.s.max_refinement
+            if limit is not None and first and "step" in settings and \
+                    family.tr.flow.H / settings["step"] > limit * first * (1 + 1e-9):
+                return x, tangent, sign, None, (f"the step limit: the accuracy needs more than {limit:g} times the "
+                                                f"first {first} steps per segment")
             before = error["max"] if math.isfinite(error["max"]) else None
             try:
                 x = family.refine(settings, x)

@@ -184,8 +184,9 @@ class _ShootingFamily:
 
     def _build(self, bvp):
 
+        # Sparse always: the engine slices and borders its Jacobians as sparse matrices.
         self.tr = Transcription(bvp, segments=self.segments, integrator=self.integrator, step=self.step,
-                                rtol=self.rtol, atol=self.atol, jit=self.jit)
+                                rtol=self.rtol, atol=self.atol, jit=self.jit, dense=False)
 
     def residual(self, x):
         return self.tr.residual(x)[:-1]

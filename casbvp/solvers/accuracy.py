@@ -226,8 +226,7 @@ def conditioning_converges(tr, z: np.ndarray, conditioning: float, scale: np.nda
     discrete problem that is only nearly singular, by the discretization error, so its
     conditioning grows like h^-p.  Agreement within ``CONDITIONING_RATIO`` is required.
     """
-    from scipy.sparse.linalg import splu
-
+    from .._linear import all_finite, factor
     from .shooting import conditioning as conditioning_of
 
     coarse = tr.flow.__dict__.get("_coarsened")
@@ -235,7 +234,7 @@ def conditioning_converges(tr, z: np.ndarray, conditioning: float, scale: np.nda
         return {"coarse": None, "agrees": True}
     _, J = tr.residual_and_jacobian(z, flow=coarse)
     try:
-        value = conditioning_of(tr, z, lu=splu(J.tocsc()), scale=scale) if np.all(np.isfinite(J.data)) else math.inf
+        value = conditioning_of(tr, z, lu=factor(J), scale=scale) if all_finite(J) else math.inf
     except RuntimeError:
         value = math.inf
     agrees = math.isfinite(value) and math.isfinite(conditioning) and \

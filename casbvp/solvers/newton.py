@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._linear import all_finite, factor
 from .._time_limit import expired
 from ..solution import Status
 
@@ -57,8 +58,6 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     ``deadline`` (a ``time.perf_counter()`` value) no further iteration starts: the status is
     ``TIME_LIMIT`` and the last iterate is kept.
     """
-    from scipy.sparse.linalg import splu
-
     z = np.array(z0, dtype=float)
     log: list[dict] = []
     lam = 1.0
@@ -70,7 +69,7 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
     iteration = 0
     while True:
         scaled = np.abs(r * tr.weights(z))
-        if not np.all(np.isfinite(scaled)) or not np.all(np.isfinite(J.data)):
+        if not np.all(np.isfinite(scaled)) or not all_finite(J):
             return NewtonResult(z, Status.NON_FINITE, iteration, "non-finite residual or Jacobian at the current iterate", log)
         res = float(scaled.max())
         if iteration >= max_iter and res <= tol:
@@ -82,7 +81,7 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
                                 f"stopped after {iteration} iterations",
                                 log, lu, J)
         try:
-            lu = splu(J.tocsc())
+            lu = factor(J)
         except RuntimeError as err:
             return NewtonResult(z, Status.SINGULAR_JACOBIAN, iteration, str(err), log)
         dz = -lu.solve(r)

@@ -17,6 +17,7 @@ import numpy as np
 
 from .._time_limit import expired
 from ..errors import InputError
+from .._linear import all_finite, dense_for, factor
 from ..integrators import make_flow, step_count
 
 MAX_DEFAULT_SEGMENTS = 2000
@@ -119,7 +120,7 @@ class Transcription:
     """The multiple-shooting system of one BVP for one integrator and segment count."""
 
     def __init__(self, bvp, *, segments=None, integrator="rk4", step=None, rtol=None, atol=None, jit=False,
-                 h_omega=None):
+                 h_omega=None, dense=None):
         started = time.perf_counter()
         self.bvp = bvp
         model = bvp.model
@@ -159,6 +160,10 @@ class Transcription:
         self._bc_values = bvp.bc_numeric()
         self.n_rows_bc = self._bc.size1_out(0)
         self.size = n * (M + 1) + self.n_unknowns
+        # Dense Jacobians for a small system inside casbvp._linear.dense_below (see there); None:
+        # as that says, False: sparse whatever it says (a continuation's families slice and border
+        # sparse matrices).
+        self.dense = dense_for(self.size) if dense is None else bool(dense)
         self._pattern()
         self.build_seconds = time.perf_counter() - started
         self.n_residual_evaluations = 0
@@ -216,10 +221,8 @@ class Transcription:
         return np.concatenate([(end - Y[:, 1:]).T.reshape(-1), g])
 
     def residual_and_jacobian(self, z: np.ndarray, flow=None):
-        """Residual and sparse Jacobian at z; with ``flow``, those of another flow map on the same
-        segments (not counted, not kept)."""
-        from scipy.sparse import csc_matrix
-
+        """Residual and Jacobian at z (sparse; dense where ``self.dense``); with ``flow``, those of
+        another flow map on the same segments (not counted, not kept)."""
         other = flow is not None
         Y, pu = self.unpack(z)
         q = self.q_of(pu)
@@ -237,7 +240,13 @@ class Transcription:
             self._minus_ones,
             ga.reshape(-1), gb.reshape(-1), gp.reshape(-1),
         ])
-        J = csc_matrix((data[self._csc_order], self._csc_indices, self._csc_indptr), shape=(self.size, self.size))
+        if self.dense:
+            J = np.zeros((self.size, self.size))
+            J[self._rows, self._cols] = data
+        else:
+            from scipy.sparse import csc_matrix
+
+            J = csc_matrix((data[self._csc_order], self._csc_indices, self._csc_indptr), shape=(self.size, self.size))
         if other:
             return r, J
         self._blocks_of = (J, S[:, : self.n, :])  # read back by segment_blocks without slicing J
@@ -371,15 +380,13 @@ def verify(tr: Transcription, z: np.ndarray) -> dict:
 
 
 def factorize(tr: Transcription, z: np.ndarray, with_jacobian: bool = False):
-    """Sparse LU factors of the shooting Jacobian at z, or None when it is singular (with the
-    Jacobian itself, or None when not finite, if asked)."""
-    from scipy.sparse.linalg import splu
-
+    """LU factors of the shooting Jacobian at z, or None when it is singular (with the Jacobian
+    itself, or None when not finite, if asked)."""
     _, J = tr.residual_and_jacobian(z)
-    if not np.all(np.isfinite(J.data)):
+    if not all_finite(J):
         return (None, None) if with_jacobian else None
     try:
-        lu = splu(J.tocsc())
+        lu = factor(J)
     except RuntimeError:
         lu = None
     return (lu, J) if with_jacobian else lu
@@ -413,6 +420,8 @@ def segment_blocks(tr: Transcription, J) -> np.ndarray:
     if cached is not None and cached[0] is J:
         return cached[1]
     n, M = tr.n, tr.M
+    if isinstance(J, np.ndarray):
+        return np.stack([J[i * n:(i + 1) * n, i * n:(i + 1) * n] for i in range(M)], axis=2)
     J = J.tocsr()
     return np.stack([J[i * n:(i + 1) * n, i * n:(i + 1) * n].toarray() for i in range(M)], axis=2)
 
@@ -428,15 +437,13 @@ def conditioning(tr: Transcription, z: np.ndarray, lu=None, J=None, scale=None) 
     perturbed by up to its scale, a condition row by up to 1 + |C_j|, and unknowns relative to
     1 + |p|.  (Without it: the success test's weights, D = diag(1 + |z|), which call a
     near-singular problem whose solution is large well conditioned.)  Hager's estimator (as in
-    LAPACK's xLACON, deterministic) from a few solves with the sparse LU factors.
+    LAPACK's xLACON, deterministic) from a few solves with the LU factors.
     """
-    from scipy.sparse.linalg import splu
-
     try:
         if lu is None:
             if J is None:
                 _, J = tr.residual_and_jacobian(z)
-            lu = splu(J.tocsc())
+            lu = factor(J)
         if scale is None:
             w = tr.weights(z)
             d = tr.variable_scale(z)
