@@ -163,6 +163,9 @@ def test_continuation_bad_input(hopf_model):
         casbvp.continuation(hopf_model, "beta[1]", to=float("nan"))
     with pytest.raises(casbvp.InputError, match="`resume` needs `out`"):
         casbvp.continuation(hopf_model, "beta[1]", to=1.0, resume=True)
+    for bad in (0.5, float("nan"), True, "16"):
+        with pytest.raises(casbvp.InputError, match="`max_refinement` must be a number of at least 1"):
+            casbvp.continuation(hopf_model, "beta[1]", to=1.0, max_refinement=bad)
     with pytest.raises(casbvp.InputError, match="`fallback` must be 'auto' or None"):
         casbvp.solve(casbvp.load("table4-set1-fdv"), fallback="always")
 
