@@ -627,6 +627,20 @@ class _CasadiIntegratorFlow(FlowMap):
             out[:, order[begin:begin + count]] = values[:, row, :count]
         return out
 
+    def through(self, y0, t0: float, times, q) -> np.ndarray:
+        """The states at ``times`` (increasing, after t0) of one integration from y0 at t0 that
+        passes through them all, shape (n, len(times)): the integrator is not restarted at each
+        time, as dense output from the nodes restarts it (a sample every eighth of a period over
+        100 s of a 10 rad/s chain: 1280 restarts, seconds, against one run)."""
+        times = [float(value) for value in times]
+        if not times:
+            return np.zeros((self.n, 0))
+        y, t = ca.SX.sym("y", self.n), ca.SX.sym("t")
+        dae = {"x": y, "p": self._q, "t": t, "ode": self._rhs(t, y, self._q)}
+        run = ca.integrator(f"{self.plugin}_through", self.plugin, dae, float(t0), times, self.options)
+        return _nan_on_failure(lambda: np.array(run(x0=np.asarray(y0, dtype=float), p=q)["xf"]).reshape(self.n, -1),
+                               (self.n, len(times)))
+
     def _chain(self, K: int) -> ca.Function:
         """(y at the node, K start times, K spans, q) -> the K states, each from the one before."""
         cache = self.__dict__.setdefault("_chains", {})

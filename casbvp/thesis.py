@@ -479,11 +479,22 @@ def _long_time(model, bvp, y0, positions, horizon) -> str:
     omega, _ = bvp.horizon_rates()
     count = int(min(20001, max(2001, 8 * horizon * omega / (2 * math.pi) + 1)))
     t = np.linspace(bvp.a, bvp.a + horizon, count)
-    Y = ivp(t)[positions]
-    first = float(np.max(np.abs(Y[:, t <= bvp.a + 0.1 * horizon])))
-    last = float(np.max(np.abs(Y[:, t >= bvp.a + 0.9 * horizon])))
+    first = float(np.max(np.abs(_samples(ivp, t[t <= bvp.a + 0.1 * horizon])[positions])))
+    last = float(np.max(np.abs(_samples(ivp, t[t >= bvp.a + 0.9 * horizon])[positions])))
     ratio = last / first if first > 0 else math.inf
     return "decays" if ratio < 0.1 else ("grows" if ratio > 10 else "steady")
+
+
+def _samples(ivp, t) -> np.ndarray:
+    """The IVP's states at the increasing times t, in one integration from the node at or before
+    the first of them (dense output from every node restarts the integrator at every time)."""
+    k = int(np.searchsorted(ivp.t_nodes, t[0], side="right")) - 1
+    start = ivp.t_nodes[k]
+    after = t > start
+    Y = np.empty((ivp.y_nodes.shape[0], t.size))
+    Y[:, ~after] = ivp.y_nodes[:, [k]]
+    Y[:, after] = ivp._flow.through(ivp.y_nodes[:, k], start, t[after], ivp._q)
+    return Y
 
 
 def reproduce(out="results/thesis", only: str | None = None, workers: int | None = None, budget: float | None = None,
