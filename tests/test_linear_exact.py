@@ -201,3 +201,16 @@ def test_rk8_stagewise_sensitivities_of_large_chains_equal_the_dense_ones(monkey
     minus[0, 0] -= eps
     numeric = (stagewise.propagate(plus, q)[:, 0] - stagewise.propagate(minus, q)[:, 0]) / (2 * eps)
     np.testing.assert_allclose(S_s[:, 0, 0], numeric, rtol=0, atol=1e-7)
+
+
+def test_one_cvodes_run_through_many_times_is_the_exact_solution():
+    """CvodesFlow.through (reproduce's long-time samples): y'' = -y from (1, 0) is cos t; at
+    rtol 1e-10 over 10 s the global error stays near 1e-9."""
+    from casbvp.integrators import CvodesFlow
+
+    model = casbvp.Model(["y", "v"], {"y": "v", "v": "-y"})
+    flow = CvodesFlow(model, np.linspace(0.0, 10.0, 3), rtol=1e-10, atol=1e-12)
+    t = np.linspace(0.5, 10.0, 40)
+    Y = flow.through([1.0, 0.0], 0.0, t, np.zeros(0))
+    assert Y.shape == (2, 40)
+    assert np.max(np.abs(Y[0] - np.cos(t))) <= 1e-8 and np.max(np.abs(Y[1] + np.sin(t))) <= 1e-8
