@@ -15,9 +15,9 @@ from collections import OrderedDict
 
 import numpy as np
 
+from .._linear import all_finite, dense_for, factor
 from .._time_limit import expired
 from ..errors import InputError
-from .._linear import all_finite, dense_for, factor
 from ..integrators import make_flow, step_count
 
 MAX_DEFAULT_SEGMENTS = 2000
