@@ -315,7 +315,9 @@ def test_a_large_3dof_solution_is_reached_by_the_first_path(case):
     assert sol.success, sol.message
     assert sol.stats["integrator"] == "rk8" and "solved with rk4" not in sol.message
     assert not sol.stats.get("solved_afresh")
-    assert [e["step"] for e in sol.stats["fallback"]][-2] == "continuation in the conditions' values"
+    # By a path in the conditions' values (on the default segments or four times as many: which one
+    # a 39-fold path ends on may turn on rounding), not by the rk4 retry or a fresh solve.
+    assert [e["step"] for e in sol.stats["fallback"]][-2].startswith("continuation in the conditions' values")
     assert _segment_defects(sol) <= 1e-8
     assert np.abs(sol.bvp.bc.A @ sol.y_a + sol.bvp.bc.B @ sol.y_b - sol.bvp.bc.C).max() <= 1e-9
 
