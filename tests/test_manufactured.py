@@ -111,16 +111,21 @@ def test_table10_set2_error_is_bounded_by_conditioning(combination, case):
 
 def test_newton_spends_one_sweep_per_iteration_in_the_region_of_full_steps():
     """Each accepted full step's residual comes with the Jacobian of the next iteration (one sweep,
-    not a residual sweep and then a sensitivity sweep); only the last, converging step is a residual
-    alone.  An affine problem (linear model and conditions) takes one Jacobian and one residual."""
+    not a residual sweep and then a sensitivity sweep), until the contraction predicts that the
+    factors at hand finish the solve: the last steps are then residual sweeps alone.  An affine
+    problem (linear model and conditions) takes one Jacobian and one residual."""
     model = thesis_chain(TABLE10[1], 4, "d")
     bvp, _ = manufactured(model, YA_2DOF, 0.0, 100.0, PATTERNS_2DOF["table9"], step=0.02, segments=20)
     sol = casbvp.solve(bvp, segments=20, step=0.02, guess="simulate", estimate_error=False)
     assert sol.success and relative_error(sol, YA_2DOF) < 1e-8
-    lams = [entry["lam"] for entry in sol.stats["log"]]
-    assert lams == [1.0] * len(lams) and sol.stats["iterations"] >= 3
-    assert sol.stats["jacobian_evaluations"] == sol.stats["iterations"]
+    log = sol.stats["log"]
+    assert [entry["lam"] for entry in log] == [1.0] * len(log) and sol.stats["iterations"] >= 3
     assert sol.stats["residual_evaluations"] == sol.stats["iterations"] + 1
+    # Quadratic convergence: from the third step on, a correction is small enough for the factors of
+    # the step before to finish the solve in one or two residual sweeps.
+    reused = [entry.get("jacobian") == "broyden" for entry in log]
+    assert 1 <= sum(reused) <= 2 and all(reused[-sum(reused):])
+    assert sol.stats["jacobian_evaluations"] == sol.stats["iterations"] - sum(reused)
 
     linear = casbvp.chain(m=[1.0, 1.0], k=[100.0, 100.0], c=[0.1, 0.1])
     assert linear.affine_in_states(linear.param_values()) and not model.affine_in_states(model.param_values())

@@ -40,7 +40,8 @@ def _norm(x: np.ndarray, scale: np.ndarray) -> float:
 # Quasi-Newton steps reuse the last Jacobian's factors (with Broyden updates) while that pays: one
 # Jacobian costs about as many residual sweeps as it has sensitivity columns plus the state, and
 # the observed contraction must predict convergence in at most half that many residual-only steps.
-# Below this cost a fresh Jacobian's quadratic convergence is the cheaper way.
+# Below this cost, a full step's residual is evaluated with the next Jacobian (one sweep for both),
+# unless the contraction predicts that the factors at hand finish the solve in that many steps.
 QUASI_NEWTON_MIN_COST = 8
 QUASI_NEWTON_MAX_CONTRACTION = 0.5  # Deuflhard's bound for the quasi-Newton iteration to converge
 
@@ -117,10 +118,14 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
         speculate = False
         if lam == 1.0 and jacobian_cost < QUASI_NEWTON_MIN_COST:
             if previous_step:
-                predicted = contraction * step_norm / previous_step * step_norm
+                predicted_contraction = contraction * step_norm / previous_step
+                predicted = predicted_contraction * step_norm
             else:  # no full step yet: only an affine residual is known to be solved by this one
-                predicted = 0.0 if tr.affine else math.inf
-            speculate = predicted > step_tol
+                predicted_contraction, predicted = math.inf, 0.0 if tr.affine else math.inf
+            # The last Jacobian of a quadratically converging solve is often not needed: from a
+            # correction this small, steps with the factors at hand finish it for a residual sweep each.
+            speculate = predicted > step_tol and not _quasi_newton_pays(predicted_contraction, predicted, step_tol,
+                                                                          jacobian_cost)
         J_try = None
         accepted = False
         while lam >= lambda_min:
@@ -154,7 +159,8 @@ def newton(tr, z0: np.ndarray, *, tol: float = 1e-9, max_iter: int = 50, step_to
         res_new = float(np.max(np.abs(r_try * tr.weights(z))))
         if lam == 1.0 and res_new <= tol and _norm(dz_bar, tr.variable_scale(z)) <= step_tol:
             return NewtonResult(z, Status.SOLVED, iteration, "", log, lu, J)
-        if lam == 1.0 and _quasi_newton_pays(theta, _norm(dz_bar, scale), step_tol, jacobian_cost):
+        # A Jacobian evaluated with the trial's residual is used; otherwise the factors at hand may be.
+        if lam == 1.0 and J_try is None and _quasi_newton_pays(theta, _norm(dz_bar, scale), step_tol, jacobian_cost):
             z, steps, solved = _quasi_newton_steps(tr, z, r_try, dz, dz_bar, lu, scale, tol=tol, step_tol=step_tol,
                                                    budget=max_iter - iteration, cost=jacobian_cost, log=log,
                                                    verbose=verbose, first_iteration=iteration, deadline=deadline)
@@ -171,7 +177,7 @@ def _quasi_newton_pays(theta: float, correction: float, step_tol: float, cost: f
     """Whether steps contracting like ``theta`` are predicted (at that linear rate, a pessimistic
     bound for the superlinear quasi-Newton steps) to converge in at most half the residual sweeps
     that a fresh Jacobian costs."""
-    if cost < QUASI_NEWTON_MIN_COST or not (0.0 <= theta < QUASI_NEWTON_MAX_CONTRACTION):
+    if not (0.0 <= theta < QUASI_NEWTON_MAX_CONTRACTION):
         return False
     if correction <= step_tol or theta == 0.0:
         return True
