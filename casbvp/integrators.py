@@ -6,7 +6,9 @@ Every flow map works on uniform segments of length ``H`` and evaluates all segme
 * ``propagate(Y0, q)``: end states of every segment (no sensitivities);
 * ``sensitivities(Y0, q)``: end states and ``S_i = d y_{i+1} / d (y_i, p_unknown)``;
 * ``dense(Y_nodes, q, t)``: states at arbitrary times, re-integrated from the node that precedes
-  each time with the same integrator (never interpolated between nodes).
+  each time with the same integrator (never interpolated between nodes);
+* ``samples(Y_nodes, q, per_segment)``: states along the whole trajectory, at least that many per
+  segment (a fixed-step map's own steps where they are as many).
 
 ``q`` is the vector of all parameter values followed by the input values.
 
@@ -146,6 +148,12 @@ class FlowMap:
         # Column i of `sens` is vec(S_i) in column-major order.
         S = sens.reshape(self.n, self.n_sens, self.n_segments, order="F")
         return end, S
+
+    def samples(self, Y_nodes: np.ndarray, q: np.ndarray, per_segment: int) -> np.ndarray:
+        """States along the trajectory from the nodes, at least ``per_segment`` per segment (n x k):
+        dense output at evenly spaced times."""
+        t = np.linspace(self.t_nodes[0], self.t_nodes[-1], per_segment * self.n_segments + 1)
+        return self.dense(Y_nodes, q, t)
 
     def segment_of(self, t: np.ndarray) -> np.ndarray:
         index = np.searchsorted(self.t_nodes, t, side="right") - 1
@@ -398,6 +406,13 @@ class RK4Flow(FlowMap):
         starts = np.vstack([Y_nodes[:, segments], self.t_nodes[segments][None, :]])
         states = self._mapped("_trajectory", segments.size)(starts, q, self.h)[0][:n]
         return states.reshape(n, segments.size, self.steps_per_segment)[:, :, :steps].transpose(0, 2, 1)
+
+    def samples(self, Y_nodes: np.ndarray, q: np.ndarray, per_segment: int) -> np.ndarray:
+        # Every step's end, where the steps are at least as many: one sweep, and no partial steps.
+        if self.steps_per_segment < per_segment:
+            return super().samples(Y_nodes, q, per_segment)
+        grids = self._grids_of(Y_nodes, np.arange(self.n_segments), q, self.steps_per_segment)
+        return np.concatenate([Y_nodes[:, :1], grids.transpose(0, 2, 1).reshape(self.n, -1)], axis=1)
 
     # Mapped functions kept per flow, by how many columns they take (a flow's dense output is asked
     # for a few counts: all its segments, one time, a sampling grid).

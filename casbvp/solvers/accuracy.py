@@ -121,9 +121,8 @@ def state_scales(tr, Y: np.ndarray, q: np.ndarray) -> np.ndarray:
     nodes are too few to show it (a single segment over half an oscillation)."""
     scale = np.abs(Y).max(axis=1)
     if tr.M < 50:
-        t = np.linspace(tr.t_nodes[0], tr.t_nodes[-1], 10 * tr.M + 1)
         with np.errstate(all="ignore"):
-            dense = tr.flow.dense(Y, q, t)
+            dense = tr.flow.samples(Y, q, 10)
         if np.all(np.isfinite(dense)):
             scale = np.maximum(scale, np.abs(dense).max(axis=1))
     # A state that vanishes everywhere is measured against a millionth of the largest one; a
