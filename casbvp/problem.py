@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from types import MappingProxyType
 
@@ -40,7 +39,7 @@ class BVP:
 
     __slots__ = ("model", "a", "b", "bc", "params", "unknowns", "inputs", "title", "solver_options",
                  "source", "_p", "_u", "_unknown_index", "_bc_function", "_bc_scale", "_bc_derivatives",
-                 "_bc_numeric", "_horizon_rates", "_affine")
+                 "_bc_numeric", "_start_eigenvalues", "_affine")
 
     def __new__(cls, model=None, interval=None, bc=None, **options):
         from .multipoint import MultipointBC, MultipointBVP
@@ -135,7 +134,7 @@ class BVP:
         p.setflags(write=False)
         copy = object.__new__(type(self))
         for slot in self.__slots__:
-            if slot not in ("_horizon_rates", "_affine") and hasattr(self, slot):
+            if slot not in ("_start_eigenvalues", "_affine") and hasattr(self, slot):
                 object.__setattr__(copy, slot, getattr(self, slot))
         object.__setattr__(copy, "_p", p)
         object.__setattr__(copy, "params", MappingProxyType(dict(zip(self.model.param_names, p.tolist()))))
@@ -209,16 +208,23 @@ class BVP:
     def input_vector(self) -> np.ndarray:
         return self._u
 
+    def start_eigenvalues(self) -> tuple[complex, ...] | None:
+        """The eigenvalues of the linearization at y = 0, t = a (None where it is not finite)."""
+        try:
+            return self._start_eigenvalues  # the BVP is frozen: computed once
+        except AttributeError:
+            pass
+        jacobian = self.model.jacobian(self.a, np.zeros(self.n_states), self._p, self._u)
+        eigenvalues = tuple(map(complex, np.linalg.eigvals(jacobian))) if np.all(np.isfinite(jacobian)) else None
+        object.__setattr__(self, "_start_eigenvalues", eigenvalues)
+        return eigenvalues
+
     def horizon_rates(self) -> tuple[float, float]:
         """(fastest |eigenvalue|, largest growth rate) of the linearization at y = 0, t = a."""
-        try:
-            omega, growth = self._horizon_rates  # the BVP is frozen: computed once
-        except AttributeError:
-            omega, growth = self.model.fastest_rate(self.a, np.zeros(self.n_states), self._p, self._u)
-            object.__setattr__(self, "_horizon_rates", (omega, growth))
-        if not math.isfinite(omega):
+        eigenvalues = self.start_eigenvalues()
+        if eigenvalues is None:
             raise InputError(self._nonfinite_jacobian_message())
-        return omega, growth
+        return max(map(abs, eigenvalues)), max(lam.real for lam in eigenvalues)
 
     def _nonfinite_jacobian_message(self) -> str:
         """Which equation of which file, and the part of it that is likely singular at 0."""

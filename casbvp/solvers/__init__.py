@@ -437,10 +437,9 @@ def _first_h_omega(bvp, integrator, step, accuracy, estimate_error) -> float | N
     """The first step's h·ω_max when the error control picks the step (see accuracy.first_h_omega)."""
     if step is not None or not estimate_error or bvp.n_states > FIRST_STEP_MAX_STATES:
         return None
-    jacobian = bvp.model.jacobian(bvp.a, np.zeros(bvp.n_states), bvp.param_vector, bvp.input_vector)
-    if not np.all(np.isfinite(jacobian)):
+    eigenvalues = bvp.start_eigenvalues()
+    if eigenvalues is None:
         return None  # said where the step is chosen
-    eigenvalues = tuple(complex(lam) for lam in np.linalg.eigvals(jacobian))
     return first_h_omega(integrator, accuracy, eigenvalues, bvp.b - bvp.a)
 
 
