@@ -192,9 +192,16 @@ class _ShootingFamily:
         return self.tr.residual(x)[:-1]
 
     def jacobian(self, x):
+        # The corrector's convergence check evaluates the Jacobian at the point it accepts, and the
+        # tangent there asks for it again: kept while the point and the transcription are the same
+        # (accepting a point may renew the transcription: a periodic family's phase condition).
+        key = x.tobytes()
+        last = getattr(self, "_last_jacobian", None)
+        if last is not None and last[0] == key and last[2] is self.tr:
+            return last[3], last[4]
         r, J = self.tr.residual_and_jacobian(x)
-        self._last_jacobian = (x.tobytes(), J)
-        return r[:-1], J[:-1, :]
+        self._last_jacobian = (key, J, self.tr, r[:-1], J[:-1, :])
+        return self._last_jacobian[3], self._last_jacobian[4]
 
     def row_weights(self, x):
         return self.tr.weights(x)[:-1]
