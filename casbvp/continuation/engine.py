@@ -66,11 +66,13 @@ class Settings:
     max_refinement: float | None = None
 
 
-def _det_sign(lu) -> float:
-    """Sign of det of the matrix factorized by scipy's splu (P_r A P_c = L U, L unit lower)."""
+def _determinant(lu) -> tuple[float, float]:
+    """(sign, log |det|) of the matrix factorized by scipy's splu (P_r A P_c = L U, L unit lower)."""
     diag = lu.U.diagonal()
     sign = float(np.prod(np.sign(diag)))
-    return sign * _parity(lu.perm_r) * _parity(lu.perm_c)
+    with np.errstate(divide="ignore"):
+        log_abs = float(np.sum(np.log(np.abs(diag))))
+    return sign * _parity(lu.perm_r) * _parity(lu.perm_c), log_abs
 
 
 def _parity(perm: np.ndarray) -> float:
@@ -110,6 +112,25 @@ def _augmented(J, row):
     return csc_matrix((data, indices, indptr), shape=(m + 1, n))
 
 
+# The tangent's system [J; r] and the point's [J; τᵀW] differ in their last row only; the second
+# is solved from the first's factors (Sherman-Morrison) while the weighted norm of the first's
+# solution, 1 / cos of the angle between r and τ for r = the previous tangent, stays below this: its
+# rounding is amplified by about the square of it.  Beyond (a sharp turn) it is factorized itself.
+ROW_UPDATE_MAX_NORM = 4.0
+
+
+class _RowReplaced:
+    """Solves with ``A + e_n vᵀ`` from the factors ``lu`` of A, given ``u = A⁻¹ e_n`` and the
+    denominator ``1 + vᵀu`` (Sherman-Morrison)."""
+
+    def __init__(self, lu, u, v, denominator):
+        self.lu, self.u, self.v, self.denominator = lu, u, v, denominator
+
+    def solve(self, b):
+        y = self.lu.solve(b)
+        return y - np.multiply.outer(self.u, (self.v @ y) / self.denominator)
+
+
 class Engine:
     """Pseudo-arclength / natural continuation of ``family`` (see the module docstring)."""
 
@@ -146,12 +167,20 @@ class Engine:
         if not (norm > 0 and math.isfinite(norm)):
             return None, 0.0
         t /= norm
-        # The determinant's sign of [J; τᵀ] itself (not of the system used to find τ); its
-        # factors are kept for the error estimate of the point (nonsingular at a fold, unlike J's
-        # square part with λ fixed).
+        # The determinant of [J; τᵀW] itself (not of the system used to find τ) and factors that
+        # solve with it are kept for the error estimate of the point (nonsingular at a fold, unlike
+        # J's square part with λ fixed).  By the matrix determinant lemma, with u = t_raw / rhs_last
+        # and v = τᵀW - r: det [J; τᵀW] = det [J; r] · (1 + vᵀu) = det [J; r] · norm / rhs_last.
+        new_row = t * self.weights(x)
+        if norm <= ROW_UPDATE_MAX_NORM:
+            sign, log_abs = _determinant(lu)
+            sign *= math.copysign(1.0, rhs_last)
+            self.last_log_abs_det = log_abs + math.log(norm / abs(rhs_last))
+            self.last_lu = _RowReplaced(lu, t * (norm / rhs_last), new_row - row, norm / rhs_last)
+            return t, sign
         try:
-            self.last_lu = splu(_augmented(J, t * self.weights(x)))
-            sign = _det_sign(self.last_lu)
+            self.last_lu = splu(_augmented(J, new_row))
+            sign, self.last_log_abs_det = _determinant(self.last_lu)
         except RuntimeError:
             self.last_lu = None
             sign = 0.0
@@ -589,8 +618,7 @@ class Engine:
 
     def _log_abs_det(self, x, previous) -> float:
         self.tangent(x, previous=previous)
-        lu = getattr(self, "last_lu", None)
-        return math.nan if lu is None else float(np.sum(np.log(np.abs(lu.U.diagonal()))))
+        return math.nan if getattr(self, "last_lu", None) is None else self.last_log_abs_det
 
     def _determinant_test(self, old: _Point, reference: float):
         def test(x):
@@ -598,7 +626,7 @@ class Engine:
             lu = getattr(self, "last_lu", None)
             if lu is None or sign == 0.0:
                 return 0.0
-            return sign * math.exp(min(float(np.sum(np.log(np.abs(lu.U.diagonal())))) - reference, 700.0))
+            return sign * math.exp(min(self.last_log_abs_det - reference, 700.0))
         return test
 
     def _located(self, old: _Point, new: _Point, bracket):
