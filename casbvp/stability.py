@@ -346,14 +346,14 @@ def finite_time_growth(blocks: np.ndarray) -> float:
     # The product as a tree of pairwise products (a few batched matmuls instead of M small ones),
     # every partial product renormalized (its scale kept as a log): the directions that shrink are
     # lost to rounding, but the largest singular value -- the one wanted -- is not.
-    P = np.ascontiguousarray(np.moveaxis(S[:, :n, :], 2, 0))  # P[i] = S_i
+    P = np.array(np.moveaxis(S[:, :n, :], 2, 0), order="C")  # P[i] = S_i, a copy scaled in place
     log_scale = 0.0
     while True:
         size = np.abs(P).max(axis=(1, 2))
-        if np.any(size == 0.0):
+        if not size.all():
             return -math.inf
-        P = P / size[:, None, None]
-        log_scale += float(np.sum(np.log(size)))
+        P /= size[:, None, None]
+        log_scale += float(np.log(size).sum())
         if len(P) == 1:
             break
         # Later segments multiply from the left: (S_1 S_0), (S_3 S_2), ...; an odd last one waits.

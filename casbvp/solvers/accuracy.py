@@ -63,22 +63,30 @@ def expected_ratio(flow, coarse, p: float | None) -> float:
     factor (2^p for an even step count); 100 for CVODES' tolerances."""
     if p is None:
         return 100.0
-    k = _steps(flow) / _steps(coarse)
+    return _ratio(_steps(flow) / _steps(coarse), p)
+
+
+def _ratio(k: float, p: float) -> float:
     return (k ** p - 1.0) / (1.0 - 2.0 ** -p)
 
 
 def _observed_order(flow, coarse, ratio: float) -> float | None:
-    """The order p whose expected ratio is the observed one (bisection: the ratio grows with p)."""
+    """The order p whose expected ratio is the observed one: log2 of it for half the steps (the
+    ratio is then 2^p), else by bisection (the ratio grows with p) to 1e-7, far finer than the
+    order is reported or compared."""
     if not (math.isfinite(ratio) and ratio > 0):
         return None
     low, high = 1e-6, 40.0
-    if ratio <= expected_ratio(flow, coarse, low):
+    k = _steps(flow) / _steps(coarse)
+    if ratio <= _ratio(k, low):
         return 0.0
-    if ratio >= expected_ratio(flow, coarse, high):
+    if ratio >= _ratio(k, high):
         return high
-    for _ in range(60):
+    if k == 2.0:
+        return math.log2(ratio)
+    for _ in range(30):
         middle = 0.5 * (low + high)
-        low, high = (middle, high) if expected_ratio(flow, coarse, middle) < ratio else (low, middle)
+        low, high = (middle, high) if _ratio(k, middle) < ratio else (low, middle)
     return 0.5 * (low + high)
 
 
