@@ -239,3 +239,39 @@ def test_the_fallback_verdict_does_not_depend_on_the_speed_of_the_machine(monkey
     assert not few.success and few.stats["fallback_limit"] == "steps" and few.stats["fallback_steps"] == 10
     # Half of them at rk8's step, half left to the retry with rk4 after it.
     assert "5 steps made" in few.message and "retried with rk4" in few.message
+
+
+@pytest.mark.parametrize("angle", [0.3, 1.2, 1.4])
+def test_the_points_bordered_system_from_the_tangents_factors_is_the_direct_one(comb3_40s, angle):
+    """[J; τᵀW] is solved from the factors of [J; rᵀ] by Sherman-Morrison and its determinant by the
+    matrix determinant lemma while 1/cos(angle(r, τ)) ≤ 4 (angles 0.3 and 1.2 rad), factorized
+    itself beyond (1.4 rad): solves, sign and log|det| agree with a factorization of [J; τᵀW]."""
+    from scipy.sparse.linalg import splu
+
+    from casbvp.continuation import _family
+    from casbvp.continuation.engine import ROW_UPDATE_MAX_NORM, Engine, Settings, _augmented, _determinant
+
+    family, x0 = _family(comb3_40s, "homotopy:bc", guess=None, segments=None, integrator=None, step=None, rtol=None,
+                         atol=None, tol=1e-9, params=None, inputs=None, jit=False)
+    engine = Engine(family, Settings(to=1.0, ds=0.01, ds_min=1e-8, ds_max=0.2, max_steps=10, arclength=True, tol=1e-9))
+    tangent, _ = engine.tangent(x0, direction=1.0)
+    w = engine.weights(x0)
+    # A unit vector (in the W norm) at the given angle from the tangent: the previous tangent.
+    other = np.random.default_rng(3).normal(size=x0.size)
+    other -= (np.sum(w * other * tangent)) * tangent
+    other /= np.sqrt(np.sum(w * other * other))
+    previous = np.cos(angle) * tangent + np.sin(angle) * other
+    t, sign = engine.tangent(x0, previous=previous)
+    assert np.sqrt(np.sum(w * (t - tangent) ** 2)) < 1e-8  # the same null direction, oriented alike
+    updated = (1.0 / np.cos(angle)) <= ROW_UPDATE_MAX_NORM
+    assert (type(engine.last_lu).__name__ == "_RowReplaced") == updated
+    _, J = family.jacobian(x0)
+    direct = splu(_augmented(J, t * w))
+    direct_sign, direct_log = _determinant(direct)
+    assert sign == direct_sign and engine.last_log_abs_det == pytest.approx(direct_log, rel=1e-12, abs=1e-10)
+    b = np.random.default_rng(4).normal(size=(x0.size, 2))
+    expected = direct.solve(b)
+    # Measured 1e-15 of the largest entry; rounding amplified by (1/cos)^2 and the conditioning.
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(engine.last_lu.solve(b), expected, rtol=0, atol=1e-11 * scale)
+    np.testing.assert_allclose(engine.last_lu.solve(b[:, 0]), expected[:, 0], rtol=0, atol=1e-11 * scale)
