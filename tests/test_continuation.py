@@ -275,3 +275,26 @@ def test_the_points_bordered_system_from_the_tangents_factors_is_the_direct_one(
     scale = np.abs(expected).max()
     np.testing.assert_allclose(engine.last_lu.solve(b), expected, rtol=0, atol=1e-11 * scale)
     np.testing.assert_allclose(engine.last_lu.solve(b[:, 0]), expected[:, 0], rtol=0, atol=1e-11 * scale)
+
+
+def test_a_jacobians_last_row_replaced_is_the_slice_bordered(comb3_40s):
+    """The corrector's [J; r] built by replacing the placeholder row of the family's full Jacobian
+    is, entry for entry, J without that row bordered by r: for a dense row, a natural one (e_λ) and
+    a sparse one, and again from the index maps kept for the layout."""
+    from casbvp.continuation import _family
+    from casbvp.continuation.engine import _augmented, _with_last_row
+
+    family, x0 = _family(comb3_40s, "homotopy:bc", guess=None, segments=None, integrator=None, step=None, rtol=None,
+                         atol=None, tol=1e-9, params=None, inputs=None, jit=False)
+    _, J = family.full_jacobian(x0)
+    _, sliced = family.jacobian(x0)
+    assert (sliced != J[:-1, :]).nnz == 0
+    rng = np.random.default_rng(5)
+    rows = [rng.normal(size=x0.size), np.eye(x0.size)[-1], np.where(rng.random(x0.size) < 0.3, 1.0, 0.0)]
+    for _ in range(2):
+        for row in rows:
+            built, expected = _with_last_row(J, row), _augmented(J[:-1, :], row)
+            assert built.shape == expected.shape and built.has_sorted_indices
+            np.testing.assert_array_equal(built.indptr, expected.indptr)
+            np.testing.assert_array_equal(built.indices, expected.indices)
+            np.testing.assert_array_equal(built.data, expected.data)

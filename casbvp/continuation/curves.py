@@ -443,6 +443,10 @@ class _OrbitCurve:
         return self.tr.size - 2 if self.curve_of == "fold" else n * (M + 1)
 
     # -- the family's system ----------------------------------------------------------------------
+    # Its Jacobian has the test functions' rows in place of the placeholders: the engine borders it
+    # as it is (not the transcription's whole Jacobian with its last row replaced).
+    full_jacobian = None
+
     def residual(self, x):
         _, J = self.tr.residual_and_jacobian(x)
         r = self.tr.residual(x)

@@ -112,6 +112,47 @@ def _augmented(J, row):
     return csc_matrix((data, indices, indptr), shape=(m + 1, n))
 
 
+# Index maps of _with_last_row, by Jacobian layout and pattern of the new row: a branch's Jacobians
+# share their layout (the transcription's), and an arclength row's pattern rarely changes.
+_LAST_ROW_MAPS: dict = {}
+_LAST_ROW_MAPS_KEPT = 16
+
+
+def _with_last_row(J, row):
+    """The square CSC matrix J (rows ascending in each column) with its last row replaced by
+    ``row``'s nonzeros: entry for entry ``_augmented(J[:-1, :], row)``, without building the slice
+    (each sparse matrix scipy builds costs about as much as these few array passes)."""
+    from scipy.sparse import csc_matrix
+
+    m, n = J.shape
+    row = np.asarray(row, dtype=float).reshape(-1)
+    new = row != 0
+    key = (id(J.indptr), m, n, new.tobytes())
+    maps = _LAST_ROW_MAPS.get(key)
+    if maps is None or maps[0] is not J.indptr or not np.array_equal(maps[1], J.indices):
+        indptr, indices = J.indptr, J.indices
+        keep = indices != m - 1
+        kept_before = np.zeros(indices.size + 1, dtype=np.int64)
+        np.cumsum(keep, out=kept_before[1:])
+        kept = np.diff(kept_before[indptr])
+        new_indptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(kept + new, out=new_indptr[1:])
+        moved = np.arange(kept_before[-1]) + np.repeat(new_indptr[:-1] - kept_before[indptr[:-1]], kept)
+        last = new_indptr[1:][new] - 1
+        new_indices = np.empty(new_indptr[-1], dtype=indices.dtype)
+        new_indices[moved], new_indices[last] = indices[keep], m - 1
+        # The layout's arrays are kept with the maps, so their identities are not reused meanwhile.
+        maps = (indptr, indices.copy(), np.flatnonzero(keep), moved, last, new_indices,
+                new_indptr.astype(indptr.dtype))
+        if len(_LAST_ROW_MAPS) >= _LAST_ROW_MAPS_KEPT:
+            _LAST_ROW_MAPS.pop(next(iter(_LAST_ROW_MAPS)))
+        _LAST_ROW_MAPS[key] = maps
+    _, _, keep_at, moved, last, new_indices, new_indptr = maps
+    data = np.empty(new_indices.size)
+    data[moved], data[last] = J.data[keep_at], row[new]
+    return csc_matrix((data, new_indices.copy(), new_indptr.copy()), shape=(m, n))
+
+
 # The tangent's system [J; r] and the point's [J; τᵀW] differ in their last row only; the second
 # is solved from the first's factors (Sherman-Morrison) while the weighted norm of the first's
 # solution, 1 / cos of the angle between r and τ for r = the previous tangent, stays below this: its
@@ -145,10 +186,21 @@ class Engine:
         w[:-1] /= max(1, x.size - 1)
         return w
 
+    def _jacobian(self, x):
+        """(F, J, bordered): F and J from the family, and ``bordered(row)``, [J; row] in CSC.  A
+        family that offers its full Jacobian (its last row a placeholder the engine's row replaces)
+        has that row replaced, not J sliced and then bordered."""
+        full = getattr(self.family, "full_jacobian", None)
+        if full is None:
+            F, J = self.family.jacobian(x)
+            return F, J, lambda row: _augmented(J, row)
+        F, J = full(x)
+        return F, J, lambda row: _with_last_row(J, row)
+
     def tangent(self, x, previous=None, direction: float = 1.0):
         from scipy.sparse.linalg import splu
 
-        _, J = self.family.jacobian(x)
+        _, J, bordered = self._jacobian(x)
         if previous is None:
             row = np.zeros(x.size)
             row[-1] = 1.0
@@ -157,7 +209,7 @@ class Engine:
             row = previous * self.weights(x)
             rhs_last = 1.0
         try:
-            lu = splu(_augmented(J, row))
+            lu = splu(bordered(row))
         except RuntimeError:
             return None, 0.0
         b = np.zeros(x.size)
@@ -179,7 +231,7 @@ class Engine:
             self.last_lu = _RowReplaced(lu, t * (norm / rhs_last), new_row - row, norm / rhs_last)
             return t, sign
         try:
-            self.last_lu = splu(_augmented(J, new_row))
+            self.last_lu = splu(bordered(new_row))
             sign, self.last_log_abs_det = _determinant(self.last_lu)
         except RuntimeError:
             self.last_lu = None
@@ -194,7 +246,7 @@ class Engine:
         w = self.weights(x_pred)
         previous = math.inf
         for iteration in range(self.s.max_corrector):
-            F, J = self.family.jacobian(x)
+            F, J, bordered = self._jacobian(x)
             if not (np.all(np.isfinite(F)) and np.all(np.isfinite(J.data))):
                 return None, iteration
             size = float(np.max(np.abs(F * self.family.row_weights(x)))) if F.size else 0.0
@@ -211,7 +263,7 @@ class Engine:
                 return None, iteration  # not contracting: the step is too long
             previous = size
             try:
-                lu = splu(_augmented(J, row))
+                lu = splu(bordered(row))
             except RuntimeError:
                 return None, iteration
             dx = -lu.solve(np.append(F, constraint))

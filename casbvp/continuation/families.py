@@ -192,16 +192,25 @@ class _ShootingFamily:
         return self.tr.residual(x)[:-1]
 
     def jacobian(self, x):
+        F, J = self.full_jacobian(x)
+        last = self._last_jacobian
+        if last[4] is None:
+            last[4] = J[:-1, :]
+        return F, last[4]
+
+    def full_jacobian(self, x):
+        """F (without the placeholder row) and the transcription's whole Jacobian, whose last row
+        is the placeholder's: the engine replaces it by its own."""
         # The corrector's convergence check evaluates the Jacobian at the point it accepts, and the
         # tangent there asks for it again: kept while the point and the transcription are the same
         # (accepting a point may renew the transcription: a periodic family's phase condition).
         key = x.tobytes()
         last = getattr(self, "_last_jacobian", None)
         if last is not None and last[0] == key and last[2] is self.tr:
-            return last[3], last[4]
+            return last[3], last[1]
         r, J = self.tr.residual_and_jacobian(x)
-        self._last_jacobian = (key, J, self.tr, r[:-1], J[:-1, :])
-        return self._last_jacobian[3], self._last_jacobian[4]
+        self._last_jacobian = [key, J, self.tr, r[:-1], None]  # the slice without that row when asked
+        return r[:-1], J
 
     def row_weights(self, x):
         return self.tr.weights(x)[:-1]
