@@ -161,15 +161,15 @@ ROW_UPDATE_MAX_NORM = 4.0
 
 
 class _RowReplaced:
-    """Solves with ``A + e_n vᵀ`` from the factors ``lu`` of A, given ``u = A⁻¹ e_n`` and the
-    denominator ``1 + vᵀu`` (Sherman-Morrison)."""
+    """Solves with ``A + e_n vᵀ`` from the factors ``lu`` of A (Sherman-Morrison), given
+    ``w = A⁻¹e_n / (1 + vᵀA⁻¹e_n)``: the solution is ``A⁻¹b - w·(vᵀA⁻¹b)``."""
 
-    def __init__(self, lu, u, v, denominator):
-        self.lu, self.u, self.v, self.denominator = lu, u, v, denominator
+    def __init__(self, lu, w, v):
+        self.lu, self.w, self.v = lu, w, v
 
     def solve(self, b):
         y = self.lu.solve(b)
-        return y - np.multiply.outer(self.u, (self.v @ y) / self.denominator)
+        return y - np.multiply.outer(self.w, self.v @ y)
 
 
 class Engine:
@@ -228,7 +228,8 @@ class Engine:
             sign, log_abs = _determinant(lu)
             sign *= math.copysign(1.0, rhs_last)
             self.last_log_abs_det = log_abs + math.log(norm / abs(rhs_last))
-            self.last_lu = _RowReplaced(lu, t * (norm / rhs_last), new_row - row, norm / rhs_last)
+            # A⁻¹e_n = t_raw / rhs_last over 1 + vᵀu = norm / rhs_last: the unit tangent t itself.
+            self.last_lu = _RowReplaced(lu, t, new_row - row)
             return t, sign
         try:
             self.last_lu = splu(bordered(new_row))
