@@ -6,6 +6,7 @@ Hopf point, the van der Pol branch at labelled values against DOP853, and bad in
 from __future__ import annotations
 
 import math
+import re
 
 import casadi as ca
 import numpy as np
@@ -130,6 +131,21 @@ def test_a_fold_of_equilibria_and_a_pitchfork_are_located_at_their_exact_values(
     points = [e for e in branch.attrs["events"] if e["kind"] == "branch_point"]
     assert len(points) == 1 and points[0]["located"] and abs(points[0]["lam"]) < 1e-10
     assert not [e for e in branch.attrs["events"] if e["kind"] == "fold"]
+
+
+@pytest.mark.parametrize("ds", [0.5, 1.0])
+def test_a_long_step_does_not_jump_over_a_pair_of_folds(ds):
+    # x' = β + x - x³: the S-shaped branch β = x³ - x folds at x = ∓1/√3, β = ±2/(3√3).  A step of
+    # 0.5 from the lower fold lands past the upper one, where both tangents (and the determinant)
+    # have their old signs again: only λ going back against them shows the two folds inside it.
+    model = casbvp.Model(["x"], lambda t, y, p: [p["b"] + y["x"] - y["x"] ** 3], {"b": -1.0})
+    branch = casbvp.continuation(model, "b", to=1.0, guess=[-1.3], params={"b": -1.0}, ds=ds, ds_max=ds)
+    assert branch.attrs["stop"] == "target reached"
+    folds = [e["b"] for e in branch.attrs["events"] if e["kind"] == "fold"]
+    beta = 2 / (3 * math.sqrt(3))
+    assert len(folds) == 2 and abs(folds[0] - beta) < 1e-9 and abs(folds[1] + beta) < 1e-9
+    # Every accepted point is on the branch and λ moves along the tangents between points.
+    np.testing.assert_allclose(branch["b"], branch["x"] ** 3 - branch["x"], atol=1e-10)
 
 
 def test_brusselator_hopf_point():
@@ -705,12 +721,21 @@ def _torus_curve(model, **options):
     return orbit, event, casbvp.continuation(orbit, ("mu", "nu"), start=event, to=0.8, **options)
 
 
+def _assert_stops_at_resonance(stop: str, q: int, mu_r: float):
+    # The stop names the resonance where the curve ends, located to the accuracy (1e-8) on ν = μ².
+    found = re.match(rf"1:{q} resonance at mu = ([-+0-9.e]+), nu = ([-+0-9.e]+)", stop)
+    assert found, stop
+    mu, nu = map(float, found.groups())
+    assert abs(mu - mu_r) <= 1e-8 and abs(nu - mu_r ** 2) <= 1e-8 * (1 + mu_r ** 2)
+
+
 def test_neimark_sacker_curve_ends_at_its_one_to_two_resonance():
     beta, mu_r = 0.3, 0.5
     _, _, curve = _torus_curve(twisted_torus_model(beta=beta, mu_resonance=mu_r))
     assert curve.attrs["kind"] == "neimark_sacker_curve"
     stop = curve.attrs["stop"]
-    assert stop.startswith("1:2 resonance at mu = 0.5, nu = 0.25") and "ends here" in stop
+    _assert_stops_at_resonance(stop, 2, mu_r)
+    assert "ends here" in stop
     events = {e["kind"]: e for e in curve.attrs["events"]}
     # 1:q where θ = π - 2π√c reaches 2π/q: √c = 1/2 - 1/q, at μ = μ_R(1 - (1/2 - 1/q)²/β²).  Along the
     # curve |dκ/dμ| > 2, so an event's μ is off by at most half κ's error (the accuracy, 2e-8 at |κ| = 1).
@@ -722,7 +747,8 @@ def test_neimark_sacker_curve_ends_at_its_one_to_two_resonance():
         assert abs(event["kappa"] - math.cos(2 * math.pi / q)) <= 1e-8 * (1 + abs(event["kappa"]))
     # The curve ends on the resonance: its last row is that point, and no row is a neutral saddle.
     last = curve.iloc[-1]
-    assert last["event"] == "resonance_1_2" and last["mu"] == pytest.approx(events["resonance_1_2"]["mu"], abs=1e-9)
+    # A row's event lists every event of the step that led to it (1:3 too, after a long step).
+    assert "resonance_1_2" in last["event"].split(",") and last["mu"] == pytest.approx(events["resonance_1_2"]["mu"], abs=1e-9)
     assert abs(last["kappa"] + 1) <= 2e-8
     assert abs(last["theta"] - math.pi) <= math.sqrt(2 * 2e-8)  # θ ≈ π - √(2(1 + κ)) there
     assert (curve["kappa"] >= -1 - 2e-8).all() and (curve["mu"] <= mu_r + 1e-8).all()
@@ -738,7 +764,7 @@ def test_neimark_sacker_curve_ends_at_its_one_to_one_resonance():
     # folds, κ = 1, crosses the curve: a branch point of its equations).
     beta, mu_r = 0.3, 0.5
     _, _, curve = _torus_curve(twisted_torus_model(twist=False, beta=beta, mu_resonance=mu_r))
-    assert curve.attrs["stop"].startswith("1:1 resonance at mu = 0.5, nu = 0.25")
+    _assert_stops_at_resonance(curve.attrs["stop"], 1, mu_r)
     events = {e["kind"]: e for e in curve.attrs["events"]}
     assert "resonance_1_3" not in events  # θ = 2π√c runs from 0.6π down to 0
     exact = mu_r * (1 - (1 / 4) ** 2 / beta ** 2)  # 1:4: √c = 1/4

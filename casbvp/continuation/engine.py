@@ -428,6 +428,10 @@ class Engine:
                 if shrink(f"the branch turns too sharply to follow at {where}", restore=True):
                     continue
                 break
+            if not natural and self._folds_twice(current, x_new, t_new):
+                if shrink(f"the branch folds twice within the smallest step ({s.ds_min:g}) at {where}", restore=True):
+                    continue
+                break
             if s.window is not None and not (s.window[0] <= x_new[-1] <= s.window[1]):
                 stop = (f"{self.family.name} = {x_new[-1]:.8g} left the window [{s.window[0]:g}, {s.window[1]:g}]: "
                         "the branch does not reach the target there")
@@ -620,6 +624,18 @@ class Engine:
         cosine = float(np.sum(w * current.tangent * t_new))
         moved = math.sqrt(float(np.sum(w * (x_new - x_pred) ** 2)))
         return cosine >= self.MIN_TANGENT_COSINE and moved <= self.MAX_CORRECTION * ds
+
+    def _folds_twice(self, old: _Point, x_new, t_new) -> bool:
+        """Whether the step went back in λ against both tangents.  On a smooth arc λ then turns
+        twice inside the step: two folds, whose signs cancel in the tangents and the determinant, so
+        neither would be seen (an S-shaped branch jumped over by one long step); or the corrector
+        left the arc for another part of the curve.  Either way the step is too long."""
+        lam_old, lam_new = float(old.x[-1]), float(x_new[-1])
+        if old.tangent[-1] * t_new[-1] <= 0:
+            return False  # one fold (or the tangent's λ-part at zero): the events find it
+        # λ of a converged point is known to about the corrector's tolerance, or the accuracy.
+        margin = 10.0 * max(self.s.tol, self.s.accuracy or 0.0) * (1.0 + abs(lam_old))
+        return (lam_new - lam_old) * old.tangent[-1] < 0 and abs(lam_new - lam_old) > margin
 
     def _events(self, old: _Point, new: _Point, tests_old, tests_new, index):
         events = []
