@@ -56,6 +56,7 @@ def median(call, repeats=REPEATS):
         started = time.perf_counter()
         result = call()
         times.append(time.perf_counter() - started)
+        suite.forget_kept_sweeps(result)  # each repeat a first solve, not a replay of the last one
     return statistics.median(times), result
 
 
@@ -74,7 +75,7 @@ def reference_b(p) -> None:
 
 def measure(p) -> dict:
     bvp = p.bvp.replace(solver_options={})  # a file's integrator (rk4) would be kept: leave it to the accuracy
-    casbvp.solve(bvp, accuracy=ACCURACY, jit=True)  # compile and fill the cache
+    suite.forget_kept_sweeps(casbvp.solve(bvp, accuracy=ACCURACY, jit=True))  # compile and fill the cache
     seconds, sol = median(lambda: casbvp.solve(bvp, accuracy=ACCURACY, jit=True))
     step, integrator, M = sol.stats["step"], sol.stats["integrator"], len(sol.t_nodes) - 1
     error = suite.rel_error(suite.sample(sol, p.t), p.reference)
@@ -83,7 +84,7 @@ def measure(p) -> dict:
           f"{len(sol.stats['refinements'])} solve(s) ({solves}), estimate {sol.error_estimate:.2e}, "
           f"true error {error:.2e} ({sol.status.value})")
     by_hand = dict(integrator=integrator, step=step, segments=M, accuracy=ACCURACY, jit=True)
-    casbvp.solve(bvp, **by_hand)
+    suite.forget_kept_sweeps(casbvp.solve(bvp, **by_hand))
     hand_seconds, hand = median(lambda: casbvp.solve(bvp, **by_hand))
     print(f"  the same step by hand: {hand_seconds * 1e3:.1f} ms ({hand.status.value}); the accuracy control "
           f"costs {seconds / hand_seconds:.2f}x a single solve (goal <= 2)")

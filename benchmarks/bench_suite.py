@@ -291,14 +291,29 @@ def make_reference(p: Problem, *, segments=None, guess=None, check=True, only_ch
 # =====================================================================================================
 # Timing helpers
 # =====================================================================================================
+def forget_kept_sweeps(result) -> None:
+    """Drop the last sensitivity sweep that a casbvp solution's flow maps keep for reuse within a
+    solve (solvers/shooting.py: the corrector's last Jacobian serves the tangent, the estimate and
+    the multipliers).  The flow maps outlive the solve, so a repeat of the very same solve would
+    find its final sweeps there (the coarser flow's, for the conditioning check: 5 % of (b)) and
+    take less time than any solve of a new problem does."""
+    flow = getattr(result, "_flow", None)
+    if flow is None:
+        return
+    for each in (flow, flow.__dict__.get("_refined"), flow.__dict__.get("_coarsened")):
+        if each is not None:
+            each.__dict__.pop("_last_sweep", None)
+
+
 def median_run(call, repeats: int):
-    """(median seconds, all seconds, result of the median run)."""
+    """(median seconds, all seconds, result of the median run); each run as a first solve."""
     times, results = [], []
     for _ in range(max(1, repeats)):
         started = time.perf_counter()
         result = call()
         times.append(time.perf_counter() - started)
         results.append(result)
+        forget_kept_sweeps(result)
     order = np.argsort(times)
     return float(statistics.median(times)), times, results[int(order[len(times) // 2])]
 
