@@ -1,11 +1,11 @@
-"""How much of a verified solve of the suite's (b) is compiled work, against solve_bvp, in one run.
+"""How much of a verified solve of the suite's (a) and (b) is compiled work, against solve_bvp.
 
-``casbvp.solve(bvp, accuracy=1e-8, jit=True)`` on (b) (benchmarks/bench_suite.py) is recorded once:
+``casbvp.solve(bvp, accuracy=1e-8, jit=True)`` on each (benchmarks/bench_suite.py) is recorded once:
 every call of the compiled steppers (the Newton sweeps, the residual sweeps, the error estimate's
 finer and coarser flows, the states' scales, the conditioning check's coarser Jacobian) with its
 inputs, and every matrix handed to SuperLU.  Those calls are then replayed alone, interleaved with
-whole solves and with solve_bvp at its fastest setting for 1e-8 (initial mesh 4103, tol 2e-9, as
-bench_accuracy.py tunes it).  The replay is what the solve would cost if everything between the
+whole solves and with solve_bvp at its fastest setting for 1e-8 as bench_accuracy.py tunes it
+((a): initial mesh 13 023, tol 5e-9; (b): 4103, tol 2e-9).  The replay is what the solve would cost if everything between the
 compiled calls (Newton's and the verification's Python) took no time: the bound on the ratio that
 the present design can reach at this discretization.
 
@@ -32,7 +32,7 @@ import bench_suite as suite  # noqa: E402
 
 ROUNDS = 5
 SOLVES_PER_ROUND = 20
-SCIPY_NODES, SCIPY_TOL = 4103, 2e-9
+SCIPY_SETTING = {"a": (13023, 5e-9), "b": (4103, 2e-9)}  # initial mesh, tol
 # The modules that call the LU factorization by a name of their own.
 FACTOR_USERS = ("casbvp.solvers.newton", "casbvp.solvers.shooting", "casbvp._linear")
 
@@ -63,9 +63,7 @@ def record(bvp):
     return calls, matrices, solution
 
 
-def main():
-    print(f"load average at start: {os.getloadavg()}")
-    p = suite.problem_b()
+def measure(p):
     bvp = p.bvp.replace(solver_options={})
     suite.forget_kept_sweeps(casbvp.solve(bvp, accuracy=1e-8, jit=True))  # compile and fill the cache
     calls, matrices, solution = record(bvp)
@@ -86,7 +84,7 @@ def main():
     for _ in range(ROUNDS):
         for label, call, repeats in (("casbvp solve", whole_solve, SOLVES_PER_ROUND),
                                      ("its compiled calls alone", compiled_alone, SOLVES_PER_ROUND),
-                                     ("solve_bvp", lambda: direct(SCIPY_NODES, SCIPY_TOL), 1)):
+                                     ("solve_bvp", lambda: direct(*SCIPY_SETTING[p.key]), 1)):
             for _ in range(repeats):
                 started = time.perf_counter()
                 call()
@@ -99,6 +97,12 @@ def main():
     print(f"  solve_bvp / casbvp: {scipy / solve:.1f}x; with no time between the compiled calls it would be "
           f"{scipy / compiled:.1f}x; 50x needs {scipy / 50 * 1e3:.2f} ms, so at most "
           f"{(scipy / 50 - compiled) * 1e3:.2f} ms between them (now {(solve - compiled) * 1e3:.2f} ms)")
+
+
+def main():
+    print(f"load average at start: {os.getloadavg()}")
+    for factory in (suite.problem_a, suite.problem_b):
+        measure(factory())
     print(f"load average at end: {os.getloadavg()}")
 
 
