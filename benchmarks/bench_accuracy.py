@@ -46,6 +46,7 @@ import bench_suite as suite  # noqa: E402
 ACCURACY = 1e-8
 REPEATS = 21  # a solve takes milliseconds and the machine's speed wanders: many, for a steady median
 SCIPY_REPEATS = 3
+CLI_REPEATS = 5  # a process each: seconds apiece
 SCIPY_DENSITIES = (20, 40, 80, 160)  # initial mesh nodes per period of the fastest mode
 SCIPY_TOLS = (1e-7, 5e-8, 2e-8, 1e-8, 5e-9, 2e-9, 1e-9, 5e-10, 2e-10, 1e-10)
 
@@ -111,7 +112,7 @@ def main():
         else:
             reference_b(p)
         measure(p)
-    bench_startup.end_to_end(repeats=REPEATS)
+    bench_startup.end_to_end(repeats=CLI_REPEATS)
     print(f"load average at end: {os.getloadavg()}")
 
 
