@@ -42,8 +42,10 @@ def test_shooting_methods_agree_with_the_cvodes_reference(table4):
     # so what is measured is the RK4 error, and it cannot be tiny either.
     assert (frame["error"] < 1e-5).all() and (frame["error"] > 1e-8).all()
     # The three methods solve the same discrete equations (same RK4 step, same nodes): their
-    # errors agree far below their size.
-    assert np.ptp(frame["error"]) <= 1e-6 * frame["error"].max()
+    # solutions differ by at most the conditioning times the residuals they left, and the rounding
+    # of the sweeps (about 1e-13 of the states over 1000 RK4 steps) -- far below the errors' size.
+    bound = 2 * frame["conditioning"].max() * (frame["max_residual"].max() + 1e-13)
+    assert np.ptp(frame["error"]) <= bound < 1e-2 * frame["error"].min()
     assert frame["isolated"].all() and (frame["peak_rss_mb"] > 20).all()
     reference = frame.attrs["reference"]
     # Its CVODES tolerances are tightened until it is ten times more accurate than the runs are asked to be.
@@ -75,12 +77,13 @@ def test_error_falls_with_the_fourth_power_of_the_step(table4):
 
 
 def test_a_failing_method_keeps_its_row_next_to_a_solved_one():
-    # One segment over 100 s cannot carry modes growing by e^160: newton fails (non_finite);
+    # One segment over 100 s cannot carry modes growing by e^160: newton fails (non_finite or
+    # not_converged, decided at rounding level: tests/test_failures.py, ONE_SEGMENT_FAILURES);
     # kalnins-lestingi on 80 segments (its own option) solves in the same comparison.
     frame = casbvp.compare(casbvp.load("divergence-2dof"), ("newton", "kalnins-lestingi"), segments=1,
                            fallback=None, method_options={"kalnins-lestingi": {"segments": 80}})
     newton, kalnins = (row for _, row in frame.iterrows())
-    assert newton["method"] == "newton" and not newton["success"] and newton["status"] == "non_finite"
+    assert newton["method"] == "newton" and not newton["success"] and newton["status"] in ("non_finite", "not_converged")
     assert "more segments" in newton["message"] and newton["segments"] == 1
     assert not newton["meets_accuracy"] and newton["reason"]
     assert kalnins["success"] and kalnins["segments"] == 80 and kalnins["error"] < 1e-4
@@ -234,7 +237,9 @@ def test_a_figure_with_every_method_failed_says_so_without_warnings(recwarn):
     assert not frame["success"].any() and not frame["meets_accuracy"].any()
     fig = plot_comparison(frame)
     texts = [t.get_text() for ax in fig.axes for t in ax.texts]
-    assert any(t.startswith("every method failed; nothing to draw:") and "newton (non_finite" in t for t in texts)
+    # non_finite or not_converged: decided at rounding level (tests/test_failures.py, ONE_SEGMENT_FAILURES)
+    assert any(t.startswith("every method failed; nothing to draw:")
+               and ("newton (non_finite" in t or "newton (not_converged" in t) for t in texts)
     assert not [w for w in recwarn if "matplotlib" in str(w.filename) or "legend" in str(w.message).lower()]
 
 
@@ -263,7 +268,9 @@ def test_cli_exit_code_1_when_a_method_does_not_solve(capsys):
     code = main(["compare", "divergence-2dof", "--methods", "newton", "--segments", "1", "--no-fallback", "--json"])
     summary = json.loads(capsys.readouterr().out)  # one JSON object on stdout
     assert code == 1 and summary["all_solved"] is False and summary["all_meet_accuracy"] is False
-    assert summary["methods"][0]["status"] == "non_finite" and summary["reference"]["success"] is True
+    # non_finite or not_converged: decided at rounding level (tests/test_failures.py, ONE_SEGMENT_FAILURES)
+    assert summary["methods"][0]["status"] in ("non_finite", "not_converged")
+    assert summary["reference"]["success"] is True
     assert summary["methods"][0]["meets_accuracy"] is False and summary["methods"][0]["reason"]
 
 

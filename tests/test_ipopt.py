@@ -32,8 +32,9 @@ def test_jit_ipopt_uses_the_compiled_residual_and_agrees(thesis_case):
     assert plain.discretely_solved and compiled.discretely_solved and again.discretely_solved
     assert not plain.stats["backend"]["compiled_residual"]
     assert compiled.stats["backend"]["compiled_residual"] and again.stats["backend"]["compiled_residual"]
-    # Same Newton-like iterates: the compiled Jacobian is the AD one up to rounding.
-    assert compiled.stats["iterations"] == plain.stats["iterations"]
+    # Nearly the same iterates: the compiled Jacobian is the AD one up to rounding, which may move
+    # one of IPOPT's step decisions, not the path.
+    assert abs(compiled.stats["iterations"] - plain.stats["iterations"]) <= 1
     assert np.max(np.abs(compiled.y_nodes - plain.y_nodes)) < 1e-10
     # The same library, loaded from the cache, on the same inputs in the same process: the same bits
     # (any difference would mean the cache handed back other code).
