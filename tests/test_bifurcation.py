@@ -148,6 +148,23 @@ def test_a_long_step_does_not_jump_over_a_pair_of_folds(ds):
     np.testing.assert_allclose(branch["b"], branch["x"] ** 3 - branch["x"], atol=1e-10)
 
 
+@pytest.mark.parametrize("ds", [None, 0.2])
+def test_a_pair_of_hopf_points_inside_one_step_is_not_jumped_over(ds):
+    # x' = a x - y, y' = x + a y with a = (μ - 1)(μ - 1.1): eigenvalues a ± i, Hopf points at μ = 1
+    # and 1.1.  The equilibrium branch is straight, so the steps grow to where one (0.66 -> 1.17 by
+    # default) has a > 0 at both ends: the test function heading for zero and back is what shows them.
+    def f(t, y, p):
+        a = (p["mu"] - 1.0) * (p["mu"] - 1.1)
+        return [a * y["x"] - y["y"], y["x"] + a * y["y"]]
+
+    model = casbvp.Model(["x", "y"], f, {"mu": 0.0})
+    options = {} if ds is None else {"ds": ds}
+    branch = casbvp.continuation(model, "mu", to=2.0, guess=[0.0, 0.0], params={"mu": 0.0}, **options)
+    assert branch.attrs["stop"] == "target reached"
+    hopf = [e["mu"] for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    assert len(hopf) == 2 and abs(hopf[0] - 1.0) < 1e-9 and abs(hopf[1] - 1.1) < 1e-9
+
+
 def test_brusselator_hopf_point():
     model = _brusselator()
     branch = casbvp.continuation(model, "B", to=3.0, guess=[1.0, 1.5], params={"A": 1.0, "B": 1.5})

@@ -329,6 +329,7 @@ class Engine:
                            "detail": f"{self.family.name} = {s.to:g} reached"})
             return events, "target reached"
         before = None  # the point before the current one: with it, the predictor follows the curve's bend
+        tests_before = {}  # the test functions there
         for _ in range(s.max_steps):
             if s.deadline is not None and time.perf_counter() > s.deadline:
                 stop = f"time limit reached at {self.family.name} = {current.x[-1]:.8g}"
@@ -444,6 +445,12 @@ class Engine:
                 events.append({"kind": "stopped", "index": index, self.family.name: float(current.x[-1]), "detail": stop})
                 break
             tests_new = self.family.tests(x_new)
+            hidden = self._hidden_pair(before, tests_before, current, tests, x_new, tests_new, ds)
+            if hidden is not None:
+                if shrink(f"the {hidden} test function turns back before zero within the smallest step at {where}",
+                          restore=True):
+                    continue
+                break
             index += 1
             grow = 1.5 if iterations <= 3 else (1.0 if iterations <= 5 else 0.7)
             new = _Point(x_new, t_new, min(s.ds_max, ds * grow), sign_new)
@@ -482,7 +489,7 @@ class Engine:
             if s.progress:
                 print(f"continuation ({self.family.kind}) {self.family.name}: point {index}, {self.family.name} = {x_new[-1]:.8g} "
                       f"(target {s.to:g}), ds {ds:.3g}", file=sys.stderr)
-            before, (current, tests) = current, (new, tests_new)
+            (before, tests_before), (current, tests) = (current, tests), (new, tests_new)
             if target_crossed or abs(x_new[-1] - s.to) <= 1e-12 * (1.0 + abs(s.to)):
                 events.append({"kind": "target", "index": index, self.family.name: float(x_new[-1]),
                                "detail": f"{self.family.name} = {goal:g} reached"})
@@ -636,6 +643,32 @@ class Engine:
         # λ of a converged point is known to about the corrector's tolerance, or the accuracy.
         margin = 10.0 * max(self.s.tol, self.s.accuracy or 0.0) * (1.0 + abs(lam_old))
         return (lam_new - lam_old) * old.tangent[-1] < 0 and abs(lam_new - lam_old) > margin
+
+    # A step is not shortened for a test function that turns back below the first step ds, nor
+    # below this share of ds_max: a pair of zeros closer than that can still be missed, and a test
+    # function that only touches zero (a tangency) is passed at that step, not crawled towards.
+    HIDDEN_PAIR_MIN_SHARE = 1.0 / 16.0
+
+    def _hidden_pair(self, before, tests_before, current, tests, x_new, tests_new, ds) -> str | None:
+        """The test function (if any) that the last two points predict to pass zero within this
+        step but that ends it with its old sign: two zeros inside the step, such as a pair of Hopf
+        points between two points of an equilibrium branch, would look like that and cancel.
+        The step is then too long to tell, down to the first step or HIDDEN_PAIR_MIN_SHARE · ds_max."""
+        if before is None or ds <= min(self.s.ds, self.HIDDEN_PAIR_MIN_SHARE * self.s.ds_max):
+            return None
+        w = self.weights(current.x)
+        behind = math.sqrt(float(np.sum(w * (current.x - before.x) ** 2)))
+        ahead = math.sqrt(float(np.sum(w * (x_new - current.x) ** 2)))
+        if not (behind > 0 and math.isfinite(ahead)):
+            return None
+        for key, value in tests.items():
+            old, new = tests_before.get(key), tests_new.get(key)
+            if old is None or new is None or not all(map(math.isfinite, (old, value, new))):
+                continue
+            predicted = value + (value - old) * ahead / behind
+            if value * new > 0 and predicted * value < 0:
+                return key
+        return None
 
     def _events(self, old: _Point, new: _Point, tests_old, tests_new, index):
         events = []
