@@ -295,8 +295,9 @@ def forget_kept_sweeps(result) -> None:
     """Drop the last sensitivity sweep that a casbvp solution's flow maps keep for reuse within a
     solve (solvers/shooting.py: the corrector's last Jacobian serves the tangent, the estimate and
     the multipliers).  The flow maps outlive the solve, so a repeat of the very same solve would
-    find its final sweeps there (the coarser flow's, for the conditioning check: 5 % of (b)) and
-    take less time than any solve of a new problem does."""
+    find its final sweeps there and take less time than any solve of a new problem does: the
+    conditioning check's coarser Jacobian (5 % of (b)), and on a linear problem such as (a) its one
+    Newton sweep, from the same guess every time (more than half of the solve)."""
     flow = getattr(result, "_flow", None)
     if flow is None:
         return
