@@ -133,13 +133,15 @@ def test_a_fold_of_equilibria_and_a_pitchfork_are_located_at_their_exact_values(
     assert not [e for e in branch.attrs["events"] if e["kind"] == "fold"]
 
 
-@pytest.mark.parametrize("ds", [0.5, 1.0])
-def test_a_long_step_does_not_jump_over_a_pair_of_folds(ds):
+@pytest.mark.parametrize("ds, at", [(0.5, ()), (1.0, ()), (0.8, (-0.2,))])
+def test_a_long_step_does_not_jump_over_a_pair_of_folds(ds, at):
     # x' = β + x - x³: the S-shaped branch β = x³ - x folds at x = ∓1/√3, β = ±2/(3√3).  A step of
     # 0.5 from the lower fold lands past the upper one, where both tangents (and the determinant)
     # have their old signs again: only λ going back against them shows the two folds inside it.
+    # With a label at -0.2 the step that carries λ back past it lands on it by a natural step,
+    # which must be checked as well.
     model = casbvp.Model(["x"], lambda t, y, p: [p["b"] + y["x"] - y["x"] ** 3], {"b": -1.0})
-    branch = casbvp.continuation(model, "b", to=1.0, guess=[-1.3], params={"b": -1.0}, ds=ds, ds_max=ds)
+    branch = casbvp.continuation(model, "b", to=1.0, guess=[-1.3], params={"b": -1.0}, ds=ds, ds_max=ds, at=at)
     assert branch.attrs["stop"] == "target reached"
     folds = [e["b"] for e in branch.attrs["events"] if e["kind"] == "fold"]
     beta = 2 / (3 * math.sqrt(3))
@@ -163,6 +165,38 @@ def test_a_pair_of_hopf_points_inside_one_step_is_not_jumped_over(ds):
     assert branch.attrs["stop"] == "target reached"
     hopf = [e["mu"] for e in branch.attrs["events"] if e["kind"] == "hopf"]
     assert len(hopf) == 2 and abs(hopf[0] - 1.0) < 1e-9 and abs(hopf[1] - 1.1) < 1e-9
+
+
+def test_a_resumed_branch_still_sees_a_pair_of_hopf_points(tmp_path):
+    # The same pair, the run stopped at μ = 0.66 where its step has grown: a resumed run has no
+    # point before its first to check the next step against, so it starts with a first step.
+    def f(t, y, p):
+        a = (p["mu"] - 1.0) * (p["mu"] - 1.1)
+        return [a * y["x"] - y["y"], y["x"] + a * y["y"]]
+
+    model = casbvp.Model(["x", "y"], f, {"mu": 0.0})
+    first = casbvp.continuation(model, "mu", to=2.0, guess=[0.0, 0.0], params={"mu": 0.0}, out=tmp_path, max_steps=5)
+    assert first["mu"].iloc[-1] < 1.0
+    branch = casbvp.continuation(model, "mu", to=2.0, guess=[0.0, 0.0], params={"mu": 0.0}, out=tmp_path, resume=True)
+    hopf = [e["mu"] for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    assert branch.attrs["stop"] == "target reached" and len(hopf) == 2
+    assert abs(hopf[0] - 1.0) < 1e-9 and abs(hopf[1] - 1.1) < 1e-9
+
+
+@pytest.mark.parametrize("options", [{}, {"ds": 0.2, "ds_max": 0.8, "ds_min": 0.1}])
+def test_a_test_function_that_only_comes_close_to_zero_costs_no_steps(options):
+    # a = (μ - 1)² + 1e-4 comes within 1e-4 of zero and turns back: no pair of zeros, and no reason
+    # to shorten a step or, with a ds_min the halving would pass, to stop.
+    def f(t, y, p):
+        a = (p["mu"] - 1.0) ** 2 + 1e-4
+        return [a * y["x"] - y["y"], y["x"] + a * y["y"]]
+
+    model = casbvp.Model(["x", "y"], f, {"mu": 0.0})
+    branch = casbvp.continuation(model, "mu", to=2.0, guess=[0.0, 0.0], params={"mu": 0.0}, **options)
+    assert branch.attrs["stop"] == "target reached"
+    assert not [e for e in branch.attrs["events"] if e["kind"] == "hopf"]
+    # The straight branch's steps grow by 1.5 each (ds_max caps them): none was rejected.
+    assert branch.attrs["steps"] == len(branch) - 1
 
 
 def test_brusselator_hopf_point():

@@ -315,7 +315,9 @@ class Engine:
             self.limit = "accuracy"
             self.last = _Point(x0, tangent0, ds0 or s.ds, sign0)
             return [], f"accuracy not reached at the start ({self.family.name} = {x0[-1]:.8g}): {reason}"
-        current = _Point(x0, tangent0, ds0 or s.ds, sign0)
+        # A resumed run has no point before its first, which the predictor's bend and the check for
+        # a hidden pair of zeros need: its first step is at most a new run's first step.
+        current = _Point(x0, tangent0, min(ds0, s.ds) if ds0 and start_index > 0 else ds0 or s.ds, sign0)
         events = []
         index = start_index
         info = {**self.family.describe(x0), **self._accuracy_columns(error0)}
@@ -429,7 +431,8 @@ class Engine:
                 if shrink(f"the branch turns too sharply to follow at {where}", restore=True):
                     continue
                 break
-            if not natural and self._folds_twice(current, x_new, t_new):
+            # Also after a natural step onto a label: it may carry on what the arclength corrector did.
+            if s.arclength and self._folds_twice(current, x_new, t_new):
                 if shrink(f"the branch folds twice within the smallest step ({s.ds_min:g}) at {where}", restore=True):
                     continue
                 break
@@ -447,7 +450,7 @@ class Engine:
             tests_new = self.family.tests(x_new)
             hidden = self._hidden_pair(before, tests_before, current, tests, x_new, tests_new, ds)
             if hidden is not None:
-                if shrink(f"the {hidden} test function turns back before zero within the smallest step at {where}",
+                if shrink(f"the {hidden} test function dips through zero and back within the smallest step at {where}",
                           restore=True):
                     continue
                 break
@@ -644,29 +647,37 @@ class Engine:
         margin = 10.0 * max(self.s.tol, self.s.accuracy or 0.0) * (1.0 + abs(lam_old))
         return (lam_new - lam_old) * old.tangent[-1] < 0 and abs(lam_new - lam_old) > margin
 
-    # A step is not shortened for a test function that turns back below the first step ds, nor
-    # below this share of ds_max: a pair of zeros closer than that can still be missed, and a test
-    # function that only touches zero (a tangency) is passed at that step, not crawled towards.
-    HIDDEN_PAIR_MIN_SHARE = 1.0 / 16.0
+    # A step is not shortened for a hidden pair of zeros below this share of ds_max (nor below
+    # ds_min): a pair closer than that can still be missed.  The parabola's test is specific enough
+    # (a convex approach that levels off does not trip it) that the share can be small.
+    HIDDEN_PAIR_MIN_SHARE = 1.0 / 64.0
 
     def _hidden_pair(self, before, tests_before, current, tests, x_new, tests_new, ds) -> str | None:
-        """The test function (if any) that the last two points predict to pass zero within this
-        step but that ends it with its old sign: two zeros inside the step, such as a pair of Hopf
-        points between two points of an equilibrium branch, would look like that and cancel.
-        The step is then too long to tell, down to the first step or HIDDEN_PAIR_MIN_SHARE · ds_max."""
-        if before is None or ds <= min(self.s.ds, self.HIDDEN_PAIR_MIN_SHARE * self.s.ds_max):
+        """The test function (if any) whose parabola through the point before, this one and the
+        new one dips through zero inside the step while both ends have the same sign: two zeros
+        there, such as a pair of Hopf points between two points of an equilibrium branch, would
+        cancel in the signs the events look at.  (A function that levels off, or only touches
+        zero, is a parabola that does not.)  The step is then halved, down to HIDDEN_PAIR_MIN_SHARE
+        · ds_max, and never below ds_min."""
+        s = self.s
+        if before is None or ds <= self.HIDDEN_PAIR_MIN_SHARE * s.ds_max or 0.5 * ds < s.ds_min:
             return None
         w = self.weights(current.x)
         behind = math.sqrt(float(np.sum(w * (current.x - before.x) ** 2)))
         ahead = math.sqrt(float(np.sum(w * (x_new - current.x) ** 2)))
-        if not (behind > 0 and math.isfinite(ahead)):
+        if not (behind > 0 and ahead > 0 and math.isfinite(behind + ahead)):
             return None
         for key, value in tests.items():
             old, new = tests_before.get(key), tests_new.get(key)
-            if old is None or new is None or not all(map(math.isfinite, (old, value, new))):
+            if old is None or new is None or not all(map(math.isfinite, (old, value, new))) or value * new <= 0:
+                continue  # a sign change (or a zero) is the events' to find
+            # p(σ) = value + β σ + γ σ² through (-behind, old), (0, value), (ahead, new).
+            gamma = ((new - value) / ahead + (old - value) / behind) / (ahead + behind)
+            beta = (new - value) / ahead - gamma * ahead
+            if gamma == 0.0:
                 continue
-            predicted = value + (value - old) * ahead / behind
-            if value * new > 0 and predicted * value < 0:
+            vertex = -beta / (2.0 * gamma)
+            if 0.0 < vertex < ahead and (value - beta * beta / (4.0 * gamma)) * value < 0:
                 return key
         return None
 
