@@ -146,7 +146,7 @@ def test_a_long_step_does_not_jump_over_a_pair_of_folds(ds, at):
     folds = [e["b"] for e in branch.attrs["events"] if e["kind"] == "fold"]
     beta = 2 / (3 * math.sqrt(3))
     assert len(folds) == 2 and abs(folds[0] - beta) < 1e-9 and abs(folds[1] + beta) < 1e-9
-    # Every accepted point is on the branch and λ moves along the tangents between points.
+    # Every accepted point is on the branch.
     np.testing.assert_allclose(branch["b"], branch["x"] ** 3 - branch["x"], atol=1e-10)
 
 
@@ -154,7 +154,8 @@ def test_a_long_step_does_not_jump_over_a_pair_of_folds(ds, at):
 def test_a_pair_of_hopf_points_inside_one_step_is_not_jumped_over(ds):
     # x' = a x - y, y' = x + a y with a = (μ - 1)(μ - 1.1): eigenvalues a ± i, Hopf points at μ = 1
     # and 1.1.  The equilibrium branch is straight, so the steps grow to where one (0.66 -> 1.17 by
-    # default) has a > 0 at both ends: the test function heading for zero and back is what shows them.
+    # default) has a > 0 at both ends: the parabola through the test function's last three values,
+    # dipping below zero inside the step, is what shows them.
     def f(t, y, p):
         a = (p["mu"] - 1.0) * (p["mu"] - 1.1)
         return [a * y["x"] - y["y"], y["x"] + a * y["y"]]
