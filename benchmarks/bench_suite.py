@@ -298,12 +298,14 @@ def forget_kept_sweeps(result) -> None:
     find its final sweeps there and take less time than any solve of a new problem does: the
     conditioning check's coarser Jacobian (5 % of (b)), and on a linear problem such as (a) its one
     Newton sweep, from the same guess every time (more than half of the solve)."""
+    from casbvp.solvers.shooting import forget_sweep
+
     flow = getattr(result, "_flow", None)
     if flow is None:
         return
-    for each in (flow, flow.__dict__.get("_refined"), flow.__dict__.get("_coarsened")):
+    for each in (flow, flow.__dict__.get("_refined"), flow.__dict__.get("_coarsened")):  # accuracy._companion's
         if each is not None:
-            each.__dict__.pop("_last_sweep", None)
+            forget_sweep(each)
 
 
 def median_run(call, repeats: int):

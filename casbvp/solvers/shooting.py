@@ -414,6 +414,12 @@ def _sweep(flow, Y0: np.ndarray, q: np.ndarray):
     return end, S
 
 
+def forget_sweep(flow) -> None:
+    """Drop the sweep the flow keeps (see _swept): a later solve from the same nodes computes it
+    again, as a solve of any other problem would (the benchmarks time repeats that way)."""
+    flow.__dict__.pop("_last_sweep", None)
+
+
 def segment_blocks(tr: Transcription, J) -> np.ndarray:
     """The segments' state sensitivity matrices S_i, shape (n, n, M), read off the shooting Jacobian."""
     cached = getattr(tr, "_blocks_of", None)
